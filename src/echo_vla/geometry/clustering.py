@@ -20,7 +20,8 @@ def lorentz_centroid(x: Tensor, weights: Tensor | None = None, *, c: float = 1.0
     ``sum_i w_i ||x_i - mu||_L^2``, the weighted squared Lorentzian distance. ``x [..., N, n+1]``,
     ``weights [..., N]`` (non-negative, not all zero; uniform when None) -> ``[..., n+1]``.
 
-    The normalisation is computed in float64: ``-<s, s>_L`` cancels badly in float32 for far points.
+    Computed in float64 from the space parts (time coordinates recomputed there): ``-<s, s>_L`` cancels
+    badly in float32 for far points. The result has ``x``'s dtype.
     """
     c = check_curvature(c)
     check_points(x, "x")
@@ -35,16 +36,19 @@ def lorentz_centroid(x: Tensor, weights: Tensor | None = None, *, c: float = 1.0
             raise ValueError("weights must be finite and non-negative")
         if bool((weights.sum(-1) <= 0).any()):
             raise ValueError("weights must not be all zero")
-    xs = x[..., 1:]
-    x0 = time_from_space(xs, c=c)
-    w = weights.to(x.dtype).unsqueeze(-1)
-    s0 = (w * x0).sum(-2).double()
+    xs = x[..., 1:].double()
+    w = weights.double().unsqueeze(-1)
+    s0 = (w * time_from_space(xs, c=c)).sum(-2)
     ss = (w * xs).sum(-2)
-    ss64 = ss.double()
+    return _normalise_sum(s0, ss, c).to(x.dtype)
+
+
+def _normalise_sum(s0: Tensor, ss: Tensor, c: float) -> Tensor:
+    """Scale a time-like sum ``s = (s0, ss)`` onto L^n: ``s / (sqrt(c) sqrt(-<s, s>_L))`` (in float64)."""
+    s0, ss64 = s0.double(), ss.double()
     neg_sq = torch.clamp_min(s0 * s0 - (ss64 * ss64).sum(-1, keepdim=True), 1e-300)
-    scale = (1.0 / (math.sqrt(c) * torch.sqrt(neg_sq))).to(x.dtype)
-    mu_s = ss * scale
-    return torch.cat([time_from_space(mu_s, c=c), mu_s], dim=-1)
+    mu_s = ss64 / (math.sqrt(c) * torch.sqrt(neg_sq))
+    return torch.cat([time_from_space(mu_s, c=c), mu_s], dim=-1).to(ss.dtype)
 
 
 def _kmeanspp(x: Tensor, k: int, gen: torch.Generator, c: float) -> Tensor:
@@ -85,21 +89,28 @@ def lorentz_kmeans(
         raise ValueError(f"iters must be >= 1, got {iters}")
     w = torch.ones(n, dtype=x.dtype, device=x.device) if weights is None else weights.to(x.dtype)
     gen = torch.Generator(device="cpu").manual_seed(int(seed))
+    x = torch.cat([time_from_space(x[:, 1:], c=c), x[:, 1:]], dim=-1)
     centroids = _kmeanspp(x, k, gen, c)
     labels = torch.full((n,), -1, dtype=torch.long, device=x.device)
     for _ in range(iters):
         d = pairwise_dist(x, centroids, c=c)
         new_labels = d.argmin(dim=1)
+        own = d.gather(1, new_labels[:, None]).squeeze(1)
         counts = torch.bincount(new_labels, minlength=k)
         for empty in torch.nonzero(counts == 0).flatten().tolist():
-            far = int(d.gather(1, new_labels[:, None]).squeeze(1).argmax())
+            # take the point farthest from its centroid among clusters that can spare one
+            movable = counts[new_labels] > 1
+            far = int(torch.where(movable, own, torch.full_like(own, -1.0)).argmax())
+            counts[new_labels[far]] -= 1
             new_labels[far] = empty
-            counts = torch.bincount(new_labels, minlength=k)
+            counts[empty] = 1
+            own[far] = -1.0
         if torch.equal(new_labels, labels):
             break
         labels = new_labels
-        onehot = torch.zeros(n, k, dtype=x.dtype, device=x.device)
-        onehot[torch.arange(n), labels] = w
-        # centroid j = lorentz_centroid of its members: one batched weighted sum via the assignment matrix
-        centroids = torch.stack([lorentz_centroid(x, onehot[:, j], c=c) for j in range(k)])
+        assign = torch.zeros(k, n, dtype=x.dtype, device=x.device)
+        assign[labels, torch.arange(n)] = w
+        # every cluster's weighted Lorentzian centroid from one product with the assignment matrix
+        sums = assign @ x
+        centroids = _normalise_sum(sums[:, :1], sums[:, 1:], c)
     return labels, centroids
