@@ -1,0 +1,151 @@
+"""Per-connection episode bookkeeping: when an episode starts and ends, and what one message does.
+
+A new episode starts on the first observation of a connection, when the prompt changes, when the message
+carries ``"reset": true``, or when its ``"episode_id"`` differs from the current one. An episode that ends
+implicitly (new episode, disconnect, shutdown) ends as unsuccessful, so its pending memories are discarded:
+nothing reaches the long-term memory without a passed check. ``"episode_end": {"success": bool}`` ends it
+explicitly; that message is a control message and is answered with the episode summary instead of actions.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+import uuid
+from typing import Any
+
+import numpy as np
+
+from echo_vla.serve import codec
+from echo_vla.serve.codec import ProtocolError
+from echo_vla.serve.protocol import ServedPolicy
+from echo_vla.serve.spec import CONTROL_KEYS, ObservationSpec
+
+__all__ = ["Session"]
+
+log = logging.getLogger("echo_vla.serve")
+_MAX_EPISODE_ID_CHARS = 200
+
+
+def _as_bool(key: str, value: Any) -> bool:
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ProtocolError(f"{key!r} must be a boolean, got {type(value).__name__}")
+
+
+def _parse_control(msg: dict) -> tuple[bool, str | None, bool | None]:
+    """``(reset, episode_id, episode_end_success)`` from a message's control keys."""
+    reset = _as_bool("reset", msg["reset"]) if "reset" in msg else False
+    episode_id = None
+    if "episode_id" in msg:
+        raw = msg["episode_id"]
+        if isinstance(raw, np.integer):
+            raw = int(raw)
+        if isinstance(raw, bool) or not isinstance(raw, (str, int)):
+            raise ProtocolError(f"'episode_id' must be a string or an integer, got {type(raw).__name__}")
+        episode_id = str(raw)
+        if not episode_id or len(episode_id) > _MAX_EPISODE_ID_CHARS:
+            raise ProtocolError(f"'episode_id' must have 1 to {_MAX_EPISODE_ID_CHARS} characters")
+    end = None
+    if "episode_end" in msg:
+        raw = msg["episode_end"]
+        if not isinstance(raw, dict) or "success" not in raw:
+            raise ProtocolError("'episode_end' must be a map {'success': bool}")
+        end = _as_bool("episode_end.success", raw["success"])
+    return reset, episode_id, end
+
+
+def _check_actions(actions: Any) -> np.ndarray:
+    arr = np.asarray(actions)
+    if arr.ndim != 2 or arr.dtype.kind not in "fiu" or not np.isfinite(arr).all():
+        raise RuntimeError(f"policy returned invalid actions: shape {arr.shape}, dtype {arr.dtype}")
+    return np.ascontiguousarray(arr, dtype=np.float32)
+
+
+class Session:
+    """One connection: decodes a message, validates it fully, then drives the policy.
+
+    ``handle`` is called from a worker thread, one message at a time. A message that fails validation
+    changes nothing: the episode boundary logic and the policy run only after every check has passed.
+    """
+
+    _ids = itertools.count()
+
+    def __init__(self, policy: ServedPolicy, spec: ObservationSpec, label: str | None = None) -> None:
+        self.policy = policy
+        self.spec = spec
+        self.uid = uuid.uuid4().hex[:8]
+        self.label = label or f"conn{next(self._ids)}"
+        self.episode_key: str | None = None
+        self.client_episode_id: str | None = None
+        self.prompt: str | None = None
+        self.step = 0
+        self.episodes = 0
+        self.requests = 0
+        self.errors = 0
+        self._prev_total_ms: float | None = None
+
+    # --- episode boundaries -------------------------------------------------------------------------
+    def _start(self, prompt: str, client_episode_id: str | None) -> None:
+        self.episodes += 1
+        # Prefixed with the session id so that two robots sending episode_id 0 never share pending memories.
+        key = f"{self.uid}/{client_episode_id if client_episode_id is not None else self.episodes}"
+        self.policy.start_episode(key, prompt)
+        self.episode_key, self.client_episode_id, self.prompt, self.step = key, client_episode_id, prompt, 0
+        log.info("%s: episode %s started: %r", self.label, key, prompt)
+
+    def end(self, success: bool) -> dict[str, Any]:
+        """End the current episode (no-op summary when none is running)."""
+        if self.episode_key is None:
+            return {"episode_id": None, "success": bool(success), "steps": 0}
+        key, steps = self.episode_key, self.step
+        self.episode_key = self.client_episode_id = self.prompt = None
+        summary = dict(self.policy.end_episode(bool(success)) or {})
+        summary.update(episode_id=key, success=bool(success), steps=steps)
+        log.info("%s: episode %s ended: %s", self.label, key, summary)
+        return summary
+
+    # --- one message ---------------------------------------------------------------------------------
+    def handle(self, raw: bytes | str) -> dict[str, Any]:
+        """Reply to one frame; raises ProtocolError/ValueError for bad input (the caller sends the text)."""
+        t0 = time.perf_counter()
+        self.requests += 1
+        msg = codec.unpack(raw)
+        if not isinstance(msg, dict):
+            raise ProtocolError(f"a message must be a msgpack map, got {type(msg).__name__}")
+        reset, client_episode_id, end_success = _parse_control(msg)
+        if end_success is not None:
+            if self.episode_key is None:
+                raise ProtocolError("'episode_end' received but no episode is running on this connection")
+            reply: dict[str, Any] = {"episode": self.end(end_success)}
+        else:
+            obs = self.spec.validate({k: v for k, v in msg.items() if k not in CONTROL_KEYS})
+            prompt = obs.get("prompt", "")
+            new_episode = (
+                self.episode_key is None
+                or reset
+                or (client_episode_id is not None and client_episode_id != self.client_episode_id)
+                or prompt != self.prompt
+            )
+            if new_episode:
+                self.end(False)
+                self._start(prompt, client_episode_id)
+            t_infer = time.perf_counter()
+            actions = _check_actions(self.policy.infer(obs))
+            infer_ms = 1e3 * (time.perf_counter() - t_infer)
+            reply = {"actions": actions, "episode_id": self.episode_key, "step": self.step}
+            reply["server_timing"] = {"infer_ms": infer_ms}
+            self.step += 1
+        if self._prev_total_ms is not None:
+            reply.setdefault("server_timing", {})["prev_total_ms"] = self._prev_total_ms
+        self._prev_total_ms = 1e3 * (time.perf_counter() - t0)
+        return reply
+
+    def sent(self, received_at: float) -> None:
+        """The reply left: the next reply reports this request's receive-to-send time as prev_total_ms."""
+        self._prev_total_ms = 1e3 * (time.perf_counter() - received_at)
+
+    def close(self) -> dict[str, Any]:
+        """Connection gone: an unfinished episode counts as unsuccessful."""
+        return self.end(False)
