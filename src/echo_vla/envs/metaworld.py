@@ -1,0 +1,160 @@
+"""Meta-World (v3, ``metaworld==3.1.1``) behind the project's ``Env`` interface.
+
+``metaworld`` and ``mujoco`` are imported only when an environment is built. The observation ``state`` is
+Meta-World's 39-d vector (hand xyz, gripper opening, object poses, goal); actions are 4-d (hand xyz
+delta, gripper effort; +1 closes). Sub-goal signals are the step ``info`` flags ``near_object``,
+``grasp_success`` and ``success``.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from .base import Obs, rotate_180
+
+# Task lists of the standard benchmarks (checked against metaworld.env_dict by tests/test_envs_metaworld.py).
+MT10 = [
+    "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
+    "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
+]
+ML10_TRAIN = [
+    "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v3", "button-press-topdown-v3",
+    "peg-insert-side-v3", "window-open-v3", "sweep-v3", "basketball-v3",
+]
+ML10_TEST = ["drawer-open-v3", "door-close-v3", "shelf-place-v3", "sweep-into-v3", "lever-pull-v3"]
+SUITES = {"mt10": MT10, "ml10_train": ML10_TRAIN, "ml10_test": ML10_TEST}
+
+# Meta-World has no language; these are the task descriptions used as instructions.
+INSTRUCTIONS = {
+    "reach-v3": "reach the goal position",
+    "push-v3": "push the puck to the goal",
+    "pick-place-v3": "pick up the puck and place it at the goal",
+    "door-open-v3": "open the door",
+    "door-close-v3": "close the door",
+    "drawer-open-v3": "open the drawer",
+    "drawer-close-v3": "close the drawer",
+    "button-press-topdown-v3": "press the button from the top",
+    "peg-insert-side-v3": "insert the peg into the hole from the side",
+    "window-open-v3": "slide the window open",
+    "window-close-v3": "slide the window closed",
+    "sweep-v3": "sweep the puck off the table",
+    "sweep-into-v3": "sweep the puck into the hole",
+    "basketball-v3": "dunk the basketball into the basket",
+    "shelf-place-v3": "pick up the puck and place it on the shelf",
+    "lever-pull-v3": "pull the lever up",
+}
+SUBGOAL_FLAGS = ("near_object", "grasp_success", "success")
+NUM_VARIANTS = 50  # goal/object variations per task in MT1
+
+
+def instruction_for(task: str) -> str:
+    """The instruction for a Meta-World task name (a generic phrase for tasks without a curated one)."""
+    return INSTRUCTIONS.get(task, task.removesuffix("-v3").replace("-", " "))
+
+
+def all_tasks() -> list[str]:
+    """All 50 Meta-World v3 task names (needs metaworld)."""
+    import metaworld.env_dict as env_dict
+
+    return list(env_dict.ALL_V3_ENVIRONMENTS)
+
+
+class MetaWorldEnv:
+    """One Meta-World task. ``reset(seed, init_state)``: ``init_state`` picks one of the task's 50 fixed
+    goal/object variations (default ``seed % 50``); ``seed`` seeds the simulator."""
+
+    suite = "metaworld"
+
+    def __init__(self, task: str, *, render: bool = False, camera: str = "corner2", image_size: int = 224,
+                 max_steps: int | None = None) -> None:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        import metaworld
+
+        if task not in metaworld.MT1.ENV_NAMES:
+            raise ValueError(f"unknown Meta-World task {task!r}; e.g. {', '.join(MT10[:4])}, ...")
+        self.task = task
+        self.name = f"metaworld:{task}"
+        self.instruction = instruction_for(task)
+        self.render = render
+        self._bench = metaworld.MT1(task, seed=0)
+        kwargs: dict[str, Any] = {}
+        if render:
+            kwargs = {"render_mode": "rgb_array", "camera_name": camera, "width": image_size, "height": image_size}
+        self._env = self._bench.train_classes[task](**kwargs)
+        self.max_steps = int(max_steps or self._env.max_path_length)  # 500
+        self.action_dim = int(self._env.action_space.shape[0])
+        self._last_raw: np.ndarray | None = None
+        self._t = 0
+        self.init_state: int | None = None
+
+    @property
+    def raw(self) -> Any:
+        """The underlying Meta-World environment (for privileged access by experts and judges)."""
+        return self._env
+
+    def subgoal_names(self) -> list[str]:
+        return list(SUBGOAL_FLAGS)
+
+    def _obs(self, raw: np.ndarray, info: dict[str, Any]) -> Obs:
+        obs: Obs = {
+            "state": np.asarray(raw, dtype=np.float32),
+            "subgoals": {k: bool(info.get(k, 0.0) > 0.5) for k in SUBGOAL_FLAGS},
+            "success": bool(info.get("success", 0.0) > 0.5),
+            "instruction": self.instruction,
+        }
+        if self.render:
+            obs["image"] = rotate_180(self._env.render())  # Meta-World's offscreen frames come out rotated
+        return obs
+
+    def reset(self, seed: int | None = None, init_state: int | None = None) -> Obs:
+        seed = 0 if seed is None else int(seed)
+        variant = seed % NUM_VARIANTS if init_state is None else int(init_state)
+        if not 0 <= variant < NUM_VARIANTS:
+            raise ValueError(f"init_state must be in [0, {NUM_VARIANTS}), got {variant}")
+        self._env.set_task(self._bench.train_tasks[variant])
+        raw, _ = self._env.reset(seed=seed)
+        self._last_raw = raw
+        self._t = 0
+        self.init_state = variant
+        return self._obs(raw, {})
+
+    def step(self, action: np.ndarray) -> tuple[Obs, float, bool, dict[str, Any]]:
+        if self._last_raw is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.clip(np.asarray(action, dtype=np.float32).reshape(self.action_dim), -1.0, 1.0)
+        raw, reward, terminated, truncated, info = self._env.step(action)
+        self._last_raw = raw
+        self._t += 1
+        obs = self._obs(raw, info)
+        done = bool(terminated or truncated or obs["success"] or self._t >= self.max_steps)
+        return obs, float(reward), done, dict(info)
+
+    def close(self) -> None:
+        self._env.close()
+
+
+class MetaWorldExpert:
+    """Meta-World's own scripted policy for the task (``metaworld.policies.ENV_POLICY_MAP``); it reads the
+    39-d state."""
+
+    name = "metaworld-expert"
+
+    def __init__(self, task: str) -> None:
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if task not in ENV_POLICY_MAP:
+            raise ValueError(f"no scripted Meta-World policy for {task!r}")
+        self._policy = ENV_POLICY_MAP[task]()
+
+    def reset(self, instruction: str) -> None:
+        return None
+
+    def __call__(self, obs: Obs) -> np.ndarray:
+        import warnings
+
+        with warnings.catch_warnings():  # the policies warn that their gains exceed the action range
+            warnings.simplefilter("ignore", UserWarning)
+            return np.asarray(self._policy.get_action(np.asarray(obs["state"], dtype=np.float64)), dtype=np.float32)
