@@ -1,0 +1,81 @@
+"""``echo-vla serve``: an openpi-compatible websocket policy server, ECHO memory per connection."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command(name="serve")(serve)
+
+
+def _load_service(policy: str, memory: Path | None, variant: str, seed: int):
+    if policy == "linear":
+        if memory is not None:
+            raise typer.BadParameter("the linear reference policy keeps no memory bank; drop --memory", param_hint="--memory")
+        from echo_vla.serve.reference import LinearPolicyService
+
+        return LinearPolicyService(seed=seed)
+    from echo_vla.serve.echo import EchoPolicyService
+
+    return EchoPolicyService.from_paths(policy, memory=memory, variant=variant, seed=seed)
+
+
+def serve(
+    policy: str = typer.Option(
+        ..., "--policy", help="A TinyPi0 checkpoint folder (config.json + model.safetensors), or 'linear' for "
+        "the deterministic NumPy reference policy (wiring checks, no weights)."),
+    memory: Path | None = typer.Option(
+        None, "--memory", help="Memory bank folder (echo-vla memory build); successful episodes are committed to it."),
+    variant: str = typer.Option("echo", "--variant", help="ECHO variant: vanilla | short_term | flat_knn | "
+                                "hyperbolic_knn | cone_tree | echo."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind. Loopback by default; "
+                             "use 0.0.0.0 only on a trusted network, with an API key."),
+    port: int = typer.Option(8000, "--port", help="TCP port (0 picks a free one; the chosen port is printed)."),
+    api_key_env: str | None = typer.Option(
+        None, "--api-key-env", help="Name of an environment variable holding the API key clients must send "
+        "as 'Authorization: Api-Key <key>'."),
+    max_message_mb: float = typer.Option(16.0, "--max-message-mb", help="Largest accepted message, in MiB."),
+    workers: int = typer.Option(4, "--workers", min=1, help="Inference worker threads."),
+    seed: int = typer.Option(0, "--seed", help="Seed for the policy's sampling noise (and the linear policy's weights)."),
+    log_level: str = typer.Option("info", "--log-level", help="debug | info | warning | error"),
+) -> None:
+    """Serve a policy over openpi's websocket protocol until SIGTERM or Ctrl-C.
+
+    Each connection is one robot: a new episode starts on connect, on a changed prompt, or on
+    "reset": true / a new "episode_id"; "episode_end": {"success": bool} commits or discards its memories.
+    """
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    from echo_vla.serve.server import PolicyServer, ServerConfig
+
+    api_key = None
+    if api_key_env:
+        api_key = os.environ.get(api_key_env)
+        if not api_key:
+            raise typer.BadParameter(f"environment variable {api_key_env} is not set or empty", param_hint="--api-key-env")
+    if max_message_mb <= 0:
+        raise typer.BadParameter("must be > 0", param_hint="--max-message-mb")
+    if host not in ("127.0.0.1", "localhost", "::1") and not api_key:
+        typer.echo(f"warning: serving on {host} without an API key; anyone who can reach it can drive the policy",
+                   err=True)
+    service = _load_service(policy, memory, variant, seed)
+    config = ServerConfig(host=host, port=port, api_key=api_key, max_message_bytes=int(max_message_mb * 2**20),
+                          workers=workers)
+    server = PolicyServer(service, config)
+    meta = service.metadata()
+
+    bank = meta.get("memory") if isinstance(meta.get("memory"), dict) else None
+    bank_text = f"{bank.get('entries')} committed entries" if bank else "none"
+
+    def ready(bound: int) -> None:
+        typer.echo(f"echo-vla serve: listening on ws://{host}:{bound} (policy {meta.get('policy')}, horizon "
+                   f"{meta.get('action_horizon')}, action_dim {meta.get('action_dim')}, memory {bank_text})")
+
+    server.run(on_ready=ready)
+    typer.echo(f"echo-vla serve: stopped after {server.stats['requests']} requests "
+               f"({server.stats['errors']} errors, {server.stats['connections']} connections)")
