@@ -75,6 +75,8 @@ class ObservationSpec:
             value = msg[key]
             if not isinstance(value, str):
                 raise ProtocolError(f"{key!r} must be a string, got {type(value).__name__}")
+            if not value.strip():
+                raise ProtocolError(f"{key!r} is empty")
             if len(value) > self.max_text_chars:
                 raise ProtocolError(f"{key!r} is {len(value)} characters long; the limit is {self.max_text_chars}")
             out[key] = value.strip()

@@ -1,0 +1,107 @@
+"""Serving TinyPi0 through the websocket server: actions equal the policy's own, episodes are reproducible."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+import torch
+
+from echo_vla.policies.text import TEXT_DIM, pad_token_rows
+from echo_vla.policies.tiny_pi0 import TinyPi0, TinyPi0Config
+from echo_vla.serve import BackgroundServer, PolicyClient, ServerConfig, ServerError
+from echo_vla.serve.echo import EchoPolicyService
+
+
+class HashTextEncoder:
+    """Deterministic stand-in for MiniLM (no model load): 4 token rows per instruction from its sha256."""
+
+    dim = TEXT_DIM
+
+    def encode(self, instructions):
+        rows = []
+        for text in instructions:
+            seed = int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little")
+            rows.append(torch.from_numpy(np.random.default_rng(seed).standard_normal((4, TEXT_DIM)).astype(np.float32)))
+        return pad_token_rows(rows, TEXT_DIM)
+
+
+def tiny_policy(seed: int = 0) -> TinyPi0:
+    torch.manual_seed(seed)
+    cfg = TinyPi0Config(state_dim=8, action_dim=7, chunk_size=10, width=32, depth=1, heads=2, expert_width=32,
+                        expert_depth=1, expert_heads=2, num_steps=4)
+    return TinyPi0(cfg, text_encoder=HashTextEncoder()).eval()
+
+
+def wire(k: int, prompt: str = "put the bowl on the plate", images: bool = True) -> dict:
+    obs = {"observation/state": np.linspace(-1.0, 1.0, 8) * (k + 1), "prompt": prompt}
+    if images:
+        obs["observation/image"] = np.full((224, 224, 3), k, np.uint8)
+        obs["observation/wrist_image"] = np.zeros((224, 224, 3), np.uint8)
+    return obs
+
+
+def direct(policy: TinyPi0, states: list[np.ndarray], prompt: str, seed: int) -> list[np.ndarray]:
+    g = torch.Generator().manual_seed(seed)
+    return [policy.act({"state": s.astype(np.float32)}, prompt, generator=g) for s in states]
+
+
+@pytest.fixture()
+def policy_dir(tmp_path):
+    policy = tiny_policy(1)
+    policy.set_normalization(torch.randn(64, 8) * 2 + 1, torch.randn(64, 7) * 0.5)
+    return policy.save(tmp_path / "policy")
+
+
+def test_served_actions_equal_the_policy(policy_dir):
+    service = EchoPolicyService.from_paths(policy_dir, variant="vanilla", seed=5, text_encoder=HashTextEncoder())
+    reference = TinyPi0.load(policy_dir, text_encoder=HashTextEncoder())
+    obs = [wire(k) for k in range(3)]
+    want = direct(reference, [o["observation/state"] for o in obs], obs[0]["prompt"], seed=5)
+    with BackgroundServer(service, ServerConfig(port=0)) as srv, PolicyClient(srv.url) as client:
+        meta = client.metadata
+        got = [client.infer(o)["actions"] for o in obs]
+    assert (meta["action_horizon"], meta["action_dim"], meta["state_dim"]) == (10, 7, 8)
+    assert meta["policy"] == "tiny-pi0:policy" and meta["variant"] == "vanilla"
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == (10, 7)
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(got[0], got[1])  # the state (and the noise stream) moves the actions
+
+
+def test_episodes_are_reproducible_and_independent_across_clients():
+    service = EchoPolicyService(tiny_policy(2), seed=0)
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        with PolicyClient(srv.url) as a, PolicyClient(srv.url) as b:
+            a0 = a.infer(wire(0))["actions"]
+            b0 = b.infer(wire(0))["actions"]  # interleaved with a's episode
+            a1 = a.infer(wire(1))["actions"]
+            b1 = b.infer(wire(1))["actions"]
+            a_again = a.infer(dict(wire(0), reset=True))["actions"]  # a new episode re-seeds the noise
+        np.testing.assert_array_equal(a0, b0)
+        np.testing.assert_array_equal(a1, b1)
+        np.testing.assert_array_equal(a0, a_again)
+
+
+def test_failed_requests_leave_the_episode_untouched():
+    service = EchoPolicyService(tiny_policy(3), seed=1)
+    with BackgroundServer(service, ServerConfig(port=0)) as srv, PolicyClient(srv.url) as client:
+        first = client.infer(wire(0, images=False))["actions"]  # cameras are optional for this policy
+        with pytest.raises(ServerError, match=r"'observation/state' has shape \[39\], expected \[8\]"):
+            client.infer(dict(wire(1), **{"observation/state": np.zeros(39)}))
+        with pytest.raises(ServerError, match="'prompt' is empty"):
+            client.infer(dict(wire(1), prompt="  "))
+        with pytest.raises(ServerError, match="'observation/image' has shape"):
+            client.infer(dict(wire(1), **{"observation/image": np.zeros((10, 10, 3), np.uint8)}))
+        second = client.infer(wire(1))
+    want = direct(service.policy, [wire(0)["observation/state"], wire(1)["observation/state"]], wire(0)["prompt"], 1)
+    np.testing.assert_allclose(first, want[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(second["actions"], want[1], rtol=1e-5, atol=1e-5)
+    assert second["step"] == 1
+
+
+def test_refuses_policies_the_wire_cannot_feed():
+    cfg = TinyPi0Config(state_dim=8, action_dim=7, image_dim=16, width=32, heads=2, expert_width=32, expert_heads=2)
+    with pytest.raises(ValueError, match="image features"):
+        EchoPolicyService(TinyPi0(cfg, text_encoder=HashTextEncoder()))
