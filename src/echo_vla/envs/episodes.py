@@ -210,9 +210,13 @@ class EpisodeWriter:
         entry = {k: meta[k] for k in ("episode_id", "task", "suite", "instruction", "success", "verified",
                                       "num_steps", "seed", "policy")}
         entry["num_events"] = len(ep.events)
-        self._index["episodes"].append(entry)
-        _atomic_write_json(self._index_path, self._index)
+        index = {**self._index, "episodes": [*self._index["episodes"], entry]}
+        _atomic_write_json(self._index_path, index)
+        self._index = index  # only once the new index is on disk
         return ep.episode_id
+
+    def has(self, episode_id: str) -> bool:
+        return any(e["episode_id"] == episode_id for e in self._index["episodes"])
 
 
 def _load_index(root: Path) -> dict[str, Any]:

@@ -143,7 +143,7 @@ def collect(specs: Sequence[str], episodes: int, out: str | Path, *, seed: int =
                              max_steps=max_steps, privileged=policy_factory is None)
                 ep.episode_id = f"{_slug(spec)}-seed{ep_seed}"
                 n = 1
-                while any(e["episode_id"] == ep.episode_id for e in writer._index["episodes"]):
+                while writer.has(ep.episode_id):
                     n += 1  # appending to an existing directory with the same seeds
                     ep.episode_id = f"{_slug(spec)}-seed{ep_seed}-{n}"
                 writer.write(ep)

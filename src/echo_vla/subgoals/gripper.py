@@ -69,11 +69,11 @@ def speed_minima(states: np.ndarray, cfg: GripperConfig) -> list[int]:
 
 
 def plan_repeats(instruction: str) -> int:
-    """How many pick-and-place cycles an instruction asks for (a heuristic: "both" or "... and put ..."
-    mean two)."""
+    """How many pick-and-place cycles an instruction asks for (a heuristic: one per "put", at least one,
+    and two for "both")."""
     text = instruction.lower()
-    n = 1 + len(re.findall(r"\band (put|place|pick)\b", text))
-    return max(n, 2 if re.search(r"\bboth\b", text) else 1)
+    n = max(1, len(re.findall(r"\bput\b", text)))
+    return max(n, 2) if re.search(r"\bboth\b", text) else n
 
 
 class GripperEventJudge:
