@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from echo_vla.envs.episodes import Episode, SubgoalEvent
-from echo_vla.subgoals import GripperConfig, GripperEventJudge, OracleJudge, SubgoalTracker, gate_episode, speed_minima
+from echo_vla.subgoals import (
+    GripperConfig,
+    GripperEventJudge,
+    OracleJudge,
+    SubgoalTracker,
+    gate_episode,
+    speed_minima,
+)
 from echo_vla.subgoals.gripper import plan_repeats
 
 
