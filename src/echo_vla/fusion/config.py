@@ -1,0 +1,81 @@
+"""ECHO's configuration; every ablation of Table 3 is one value of ``variant``."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+# Table 3, in the paper's order.
+VARIANTS = ("vanilla", "short_term", "flat_knn", "hyperbolic_knn", "cone_tree", "echo")
+
+# variant -> which retriever it searches the memory bank with
+RETRIEVER_OF = {"flat_knn": "euclidean", "hyperbolic_knn": "hyperbolic", "cone_tree": "cone_tree", "echo": "cone_tree"}
+
+
+@dataclass
+class EchoConfig:
+    """Settings of :class:`~echo_vla.fusion.EchoMemory` (paper defaults where the paper gives one).
+
+    ``variant``:
+      * ``vanilla``: ECHO off; the residual is exactly zero.
+      * ``short_term``: z_ctx = z_short (Eq. 7) only; no long-term memory.
+      * ``flat_knn``: memories retrieved by Euclidean kNN on their tangent vectors log0(z).
+      * ``hyperbolic_knn``: exact Lorentz-distance kNN.
+      * ``cone_tree``: hierarchical beam search in the entailment-cone tree; episodes are committed but the
+        tree is not consolidated.
+      * ``echo``: cone tree + background consolidation (full ECHO).
+    All retrieval variants share the gate, the alignment, the short-term buffer and the injector, as in the
+    paper's ablation protocol.
+    """
+
+    variant: str = "echo"
+    k_ret: int = 4  # retrieved memories (K_ret); the paper does not state a value
+    beam_width: int = 3  # App. C.1
+    alpha_0: float = 0.03  # App. D.2
+    synthesis: bool = True  # one synthesised slot (Eq. 6); a learned null slot when off
+    latent_dim: int = 512  # n (App. A.2); must match the HAE
+    heads: int = 8  # App. C.2 (d_k = 64)
+    gate_hidden: int = 256
+    short_term_len: int = 64  # buffer bound, in action chunks
+    consolidate_on_end: bool | None = None  # None: only the echo variant consolidates after an episode
+    exclude_same_episode: bool = False  # never retrieve memories recorded in the current episode
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown ECHO variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+        if self.k_ret < 1:
+            raise ValueError(f"k_ret must be >= 1, got {self.k_ret}")
+        if self.beam_width < 1:
+            raise ValueError(f"beam_width must be >= 1, got {self.beam_width}")
+        if not 0.0 <= self.alpha_0 <= 1.0:
+            raise ValueError(f"alpha_0 must be in [0, 1], got {self.alpha_0}")
+        if self.latent_dim % self.heads:
+            raise ValueError(f"latent_dim {self.latent_dim} must be divisible by heads {self.heads}")
+        if self.short_term_len < 1 or self.gate_hidden < 1:
+            raise ValueError("short_term_len and gate_hidden must be >= 1")
+
+    @property
+    def uses_retrieval(self) -> bool:
+        return self.variant in RETRIEVER_OF
+
+    @property
+    def uses_short_term(self) -> bool:
+        return self.variant != "vanilla"
+
+    @property
+    def retriever_kind(self) -> str | None:
+        return RETRIEVER_OF.get(self.variant)
+
+    @property
+    def consolidates(self) -> bool:
+        return self.variant == "echo" if self.consolidate_on_end is None else bool(self.consolidate_on_end)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> EchoConfig:
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown EchoConfig keys: {sorted(unknown)}")
+        return cls(**data)

@@ -1,0 +1,444 @@
+"""``EchoMemory``: the per-step orchestrator (Sec. 3.3, 3.4).
+
+It owns the HAE, the memory (a ``MemoryBank`` or a ``ConeTree``), the retriever its variant asks for, the
+short-term buffer, the fusion modules and the injector, and implements ``ResidualSource`` for the policy
+adapters. Control-loop API::
+
+    echo.reset(instruction)                      # episode start: clears the short-term buffer
+    suffix = echo.step(h, h_mask, suffix)        # or, through an adapter, echo.residual(...) per chunk
+    echo.record_transition(h, subgoal, chunk)    # at a sub-goal transition: into the unconsolidated pool
+    echo.end_episode(success)                    # commit (and, for the echo variant, consolidate) or discard
+
+One memory lookup per call of ``residual``; adapters call it once per action chunk. ``echo.traces`` holds a
+trace per lookup (retrieved ids, scores, s_t, alpha_t, beta, attention, the retriever's own trace, timings).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from echo_vla import geometry
+from echo_vla.fusion.config import EchoConfig
+from echo_vla.fusion.modules import (
+    FusionGate,
+    MemoryAlignment,
+    ResidualInjector,
+    ShortTermBuffer,
+    gate_mix,
+    synthesis_weight,
+    tangent_mean,
+)
+
+FORMAT = "echo-vla/echo-fusion"
+
+
+def pick_last(h: torch.Tensor, h_mask: torch.Tensor | None) -> torch.Tensor:
+    """``h_last [B, D]``: ``h [B, D]`` as is, or the last valid position of ``h [B, L, D]``."""
+    if h.dim() == 2:
+        return h
+    if h_mask is None:
+        return h[:, -1]
+    from echo_vla.policies.base import BackboneAdapter
+
+    return BackboneAdapter.pick_last(h, h_mask)
+
+
+@dataclass
+class FusionOutput:
+    """Everything one fusion pass computes (all batched, ``B`` rows)."""
+
+    residual: torch.Tensor  # [B, 1, D_expert]
+    alpha_t: torch.Tensor  # [B] in [0, alpha_0]
+    beta: torch.Tensor  # [B] in [0, 1]
+    s_t: torch.Tensor  # [B] in [0, 1]
+    v_prior: torch.Tensor  # [B, D]
+    z_ctx: torch.Tensor  # [B, n]
+    z_mem: torch.Tensor | None  # [B, n]
+    attention: torch.Tensor | None  # [B, K_ret + 1]
+
+
+@dataclass
+class Retrieved:
+    """Memories found for a batch of queries, padded to ``K_ret`` slots."""
+
+    z: torch.Tensor  # [B, K, n+1]
+    valid: torch.Tensor  # [B, K] bool
+    scores: torch.Tensor  # [B, K] retriever scores (0 where invalid)
+    ids: list[list[str]]
+    traces: list[dict]
+
+
+class EchoMemory(nn.Module):
+    """ECHO between a policy's prefix hidden states and its action expert; see the module docstring.
+
+    Args:
+        hae: a ``HyperbolicAutoencoder`` whose ``in_dim`` is the policy's prefix width D.
+        expert_dim: the action expert's suffix width D_expert (proj's output).
+        memory: a ``MemoryBank`` (durable; ``append``/``commit``/``discard``/``consolidate``) or a ``ConeTree``
+            (read-only); ``None`` for the variants without long-term memory.
+        config: :class:`EchoConfig`; ``variant`` selects the Table 3 ablation.
+        retriever: overrides the retriever built from ``memory`` (anything with ``search(query, k)``).
+    """
+
+    def __init__(self, hae: nn.Module, expert_dim: int, memory: Any | None = None, config: EchoConfig | None = None,
+                 retriever: Any | None = None) -> None:
+        super().__init__()
+        self.config = cfg = config or EchoConfig()
+        if int(hae.latent_dim) != cfg.latent_dim:
+            raise ValueError(f"the HAE's latent_dim {hae.latent_dim} differs from EchoConfig.latent_dim {cfg.latent_dim}")
+        if cfg.uses_retrieval and memory is None and retriever is None:
+            raise ValueError(f"variant {cfg.variant!r} retrieves memories: pass memory= (a MemoryBank or ConeTree) or retriever=")
+        self.hae = hae
+        self.expert_dim = int(expert_dim)
+        self.alignment = MemoryAlignment(cfg.latent_dim, cfg.heads)
+        self.gate = FusionGate(cfg.latent_dim, cfg.gate_hidden)
+        self.injector = ResidualInjector(int(hae.in_dim), self.expert_dim, cfg.alpha_0)
+        self.null_slot = nn.Parameter(torch.zeros(cfg.latent_dim))
+        self.memory = memory
+        self._explicit_retriever = retriever
+        self._retriever: Any | None = None
+        self._retriever_key: Any = None
+        self.buffer = ShortTermBuffer(cfg.short_term_len, c=self.c)
+        self.instruction: str = ""
+        self.episode_id: str = ""
+        self.source_name: str = ""
+        self.traces: list[dict] = []
+        self.pending: list[Any] = []  # entries recorded this episode (also appended to a bank's pool)
+        self._lookups = 0
+
+    # ------------------------------------------------------------------------------------ properties
+    @property
+    def c(self) -> float:
+        return float(self.hae.c)
+
+    @property
+    def variant(self) -> str:
+        return self.config.variant
+
+    @property
+    def last_trace(self) -> dict | None:
+        return self.traces[-1] if self.traces else None
+
+    def pathway_parameters(self) -> list[nn.Parameter]:
+        """The memory pathway's trainable parameters: alignment, gate, proj, null slot (not the HAE)."""
+        mods = [self.alignment, self.gate, self.injector]
+        return [p for m in mods for p in m.parameters()] + [self.null_slot]
+
+    # ------------------------------------------------------------------------------------- encoding
+    def encode_state(self, h: torch.Tensor, h_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(h_last [B, D], z [B, n+1])``: the current latent state on the Lorentz manifold."""
+        h_last = pick_last(h, h_mask).float()
+        return h_last, self.hae.encode(h_last)
+
+    # ------------------------------------------------------------------------------------ retrieval
+    def _tree(self) -> Any:
+        from echo_vla.memory import ConeTree
+
+        if isinstance(self.memory, ConeTree):
+            return self.memory
+        tree = getattr(self.memory, "tree", None)
+        if not isinstance(tree, ConeTree):
+            raise ValueError(f"memory must be a MemoryBank or a ConeTree, got {type(self.memory).__name__}")
+        return tree
+
+    @property
+    def retriever(self) -> Any | None:
+        """The retriever of this variant, rebuilt when the memory's tree changes (flat kNN indexes it)."""
+        if self._explicit_retriever is not None:
+            return self._explicit_retriever
+        if not self.config.uses_retrieval:
+            return None
+        from echo_vla.memory import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN
+
+        kind = self.config.retriever_kind
+        tree = self._tree()
+        key = (kind, id(tree), len(tree))
+        if self._retriever is None or self._retriever_key != key:
+            if kind == "cone_tree":
+                # a bank as source: the retriever reads the bank's current tree on every search
+                self._retriever = ConeTreeRetriever(self.memory, beam_width=self.config.beam_width)
+            elif kind == "hyperbolic":
+                self._retriever = HyperbolicKNN(self.memory)
+            else:
+                table = tree.table
+                tangent = geometry.logmap0(torch.from_numpy(np.asarray(table.z, dtype=np.float32)), c=tree.c)
+                self._retriever = EuclideanKNN(tangent, table)
+            self._retriever_key = key
+        return self._retriever
+
+    def _query(self, z: torch.Tensor) -> torch.Tensor:
+        # flat kNN searches tangent vectors; every other retriever searches Lorentz points
+        if self._explicit_retriever is None and self.config.retriever_kind == "euclidean":
+            return geometry.logmap0(z, c=self.c)
+        return z
+
+    @torch.no_grad()
+    def retrieve(self, z: torch.Tensor) -> Retrieved:
+        """Search the memory for each row of ``z [B, n+1]``; pads to ``K_ret`` slots with a validity mask."""
+        cfg = self.config
+        retr = self.retriever
+        if retr is None:
+            raise ValueError(f"variant {cfg.variant!r} has no retriever")
+        B, n1 = z.shape
+        K = cfg.k_ret
+        out_z = torch.zeros(B, K, n1)
+        out_z[..., 0] = 1.0 / self.c ** 0.5  # padding slots hold the origin (masked anyway)
+        valid = torch.zeros(B, K, dtype=torch.bool)
+        scores = torch.zeros(B, K)
+        ids: list[list[str]] = []
+        traces: list[dict] = []
+        q = self._query(z.detach().float())
+        extra = K if cfg.exclude_same_episode and self.episode_id else 0
+        for b in range(B):
+            res = retr.search(q[b], K + extra)
+            entries, vecs, sc = list(res.entries), res.vectors, res.scores
+            keep = [i for i, e in enumerate(entries) if not (extra and getattr(e, "episode_id", "") == self.episode_id)][:K]
+            if vecs is None and keep:
+                vecs = torch.stack([entries[i].z for i in range(len(entries))])
+            for j, i in enumerate(keep):
+                out_z[b, j] = torch.as_tensor(vecs[i], dtype=torch.float32)
+                scores[b, j] = float(sc[i])
+                valid[b, j] = True
+            ids.append([entries[i].id for i in keep])
+            traces.append(dict(res.trace) if isinstance(res.trace, dict) else {})
+        return Retrieved(out_z, valid, scores, ids, traces)
+
+    # ---------------------------------------------------------------------------------------- slots
+    def memory_slots(self, z: torch.Tensor, mem_z: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The K_ret + 1 tangent slots ``[B, K+1, n]`` and their validity (App. C.2, DESIGN "Memory slots").
+
+        Slot K is the synthesised memory z_syn = Exp_{z_1}(rho Log_{z_1}(z_2)) between the two best hits
+        (Eq. 6, rho from their normalised similarities to the query) when synthesis is on and two hits exist;
+        otherwise the learned null slot, which lets attention put its mass on "nothing relevant".
+        """
+        B, K, _ = mem_z.shape
+        c = self.c
+        slots = geometry.logmap0(mem_z.float(), c=c)
+        extra = self.null_slot.expand(B, -1)
+        if self.config.synthesis and K >= 2:
+            two = valid[:, 0] & valid[:, 1]
+            if bool(two.any()):
+                s1 = geometry.similarity(z, mem_z[:, 0], c=c)
+                s2 = geometry.similarity(z, mem_z[:, 1], c=c)
+                rho = synthesis_weight(s1, s2)
+                syn = self._synthesize(z, mem_z[:, 0], mem_z[:, 1], s1, s2, rho)
+                extra = torch.where(two.unsqueeze(-1), geometry.logmap0(syn, c=c), extra)
+        slots = torch.cat([slots, extra.unsqueeze(1)], dim=1)
+        slot_valid = torch.cat([valid.bool(), torch.ones(B, 1, dtype=torch.bool)], dim=1)
+        return slots, slot_valid
+
+    def _synthesize(self, q: torch.Tensor, zi: torch.Tensor, zj: torch.Tensor, si: torch.Tensor, sj: torch.Tensor,
+                    rho: torch.Tensor) -> torch.Tensor:
+        try:
+            from echo_vla.memory import synthesize
+        except ImportError:  # the memory package exposes it once synthesis lands; same Eq. (6)
+            return geometry.geodesic(zi, zj, rho, c=self.c)
+        return torch.as_tensor(synthesize(q, zi, zj, si, sj), dtype=torch.float32)
+
+    # ----------------------------------------------------------------------------------------- fuse
+    def fuse(
+        self,
+        h_last: torch.Tensor,
+        z: torch.Tensor,
+        z_short: torch.Tensor | None,
+        mem_z: torch.Tensor | None = None,
+        mem_valid: torch.Tensor | None = None,
+    ) -> FusionOutput:
+        """The differentiable part: alignment, gate, decode and injection for a batch.
+
+        ``z_short [B, n]`` (tangent mean of the buffer; ``None`` uses log0 z), ``mem_z [B, K, n+1]`` with
+        ``mem_valid [B, K]`` (``None`` for the variants without retrieval).
+        """
+        cfg = self.config
+        B = h_last.shape[0]
+        c = self.c
+        q = geometry.logmap0(z.float(), c=c)
+        zero = torch.zeros(B)
+        if cfg.variant == "vanilla":
+            res = torch.zeros(B, 1, self.expert_dim)
+            return FusionOutput(res, zero, zero, zero, h_last.detach().float(), q, None, None)
+        if z_short is None:
+            z_short = q
+        z_mem = attn = None
+        if cfg.uses_retrieval:
+            if mem_z is None or mem_valid is None:
+                raise ValueError(f"variant {cfg.variant!r} needs retrieved memories (mem_z, mem_valid)")
+            slots, slot_valid = self.memory_slots(z, mem_z, mem_valid)
+            z_mem, attn = self.alignment(q, slots, slot_valid)
+            beta = self.gate(z_short, z_mem)
+            z_ctx = gate_mix(beta, z_short, z_mem)
+            # s_t: similarity of the current state to the best retrieved memory; 0 when nothing was found
+            s_t = torch.where(mem_valid[:, 0].bool(), geometry.similarity(z, mem_z[:, 0], c=c), zero)
+        else:  # short-term only: z_ctx = z_short, and alpha follows how well the buffer matches now
+            beta = torch.ones(B, 1)
+            z_ctx = z_short
+            s_t = geometry.similarity(z, geometry.expmap0(z_short, c=c), c=c)
+        v_prior = self.hae.decode_tangent(z_ctx)
+        residual, alpha_t = self.injector(v_prior, h_last, s_t)
+        return FusionOutput(residual, alpha_t, beta.reshape(-1), s_t, v_prior, z_ctx, z_mem, attn)
+
+    # ------------------------------------------------------------------------------ control loop API
+    def reset(self, instruction: str, episode_id: str | None = None, source: str = "") -> None:
+        """Start an episode: clear the short-term buffer, the traces and the pending entries."""
+        self.instruction = str(instruction)
+        self.episode_id = episode_id or uuid.uuid4().hex[:16]
+        self.source_name = source
+        self.buffer.reset()
+        self.traces = []
+        self.pending = []
+        self._lookups = 0
+
+    def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
+        """``ResidualSource``: one memory lookup, ``[B, 1, D_expert]`` to add to ``suffix``."""
+        t0 = time.perf_counter()
+        B = h.shape[0]
+        trace: dict[str, Any] = {"lookup": self._lookups, "variant": self.variant}
+        self._lookups += 1
+        if self.variant == "vanilla":
+            self.traces.append(trace)
+            return torch.zeros(B, 1, suffix.shape[-1], dtype=suffix.dtype)
+        h_last, z = self.encode_state(h, h_mask)
+        if len(self.buffer) and self.buffer._items[-1].shape[0] != B:
+            self.buffer.reset()  # a different batch is a different rollout
+        self.buffer.push(z)
+        z_short = self.buffer.mean()
+        t1 = time.perf_counter()
+        mem_z = mem_valid = None
+        if self.config.uses_retrieval:
+            found = self.retrieve(z)
+            mem_z, mem_valid = found.z, found.valid
+            trace.update(ids=found.ids[0] if B == 1 else found.ids,
+                         scores=found.scores[0].tolist() if B == 1 else found.scores.tolist(),
+                         retrieval=found.traces[0] if B == 1 else found.traces)
+        t2 = time.perf_counter()
+        out = self.fuse(h_last, z, z_short, mem_z, mem_valid)
+        t3 = time.perf_counter()
+        row = (lambda x: float(x.detach()[0])) if B == 1 else (lambda x: x.detach().tolist())
+        trace.update(s_t=row(out.s_t), alpha_t=row(out.alpha_t), beta=row(out.beta), buffer=len(self.buffer),
+                     ms={"encode": 1e3 * (t1 - t0), "retrieve": 1e3 * (t2 - t1), "fuse": 1e3 * (t3 - t2)})
+        if out.attention is not None:
+            trace["attention"] = out.attention.detach()[0].tolist() if B == 1 else out.attention.detach().tolist()
+        self.traces.append(trace)
+        return out.residual.to(dtype=suffix.dtype)
+
+    def step(self, h: torch.Tensor, h_mask: torch.Tensor, suffix_embeddings: torch.Tensor) -> torch.Tensor:
+        """``E'_suffix = E_suffix + proj(alpha_t (v_prior - h_last))`` (Eq. 9), one lookup."""
+        return suffix_embeddings + self.residual(h, h_mask, suffix_embeddings)
+
+    @torch.no_grad()
+    def record_transition(self, h: torch.Tensor, subgoal: str, action_chunk: Any, h_mask: torch.Tensor | None = None,
+                          step: int | None = None) -> Any:
+        """Encode a sub-goal transition state into a ``MemoryEntry`` of this episode.
+
+        ``h``: ``[D]``, ``[1, D]`` (already ``h_last``) or ``[1, L, D]`` with ``h_mask``. The entry goes to the
+        bank's unconsolidated pool (``MemoryBank.append``) and to ``self.pending``; nothing reaches the
+        long-term tree before ``end_episode(success=True)``.
+        """
+        from echo_vla.memory import MemoryEntry
+
+        if not self.instruction:
+            raise RuntimeError("call reset(instruction) before record_transition")
+        h = torch.as_tensor(h, dtype=torch.float32)
+        if h.dim() == 1:
+            h = h.unsqueeze(0)
+        if h.shape[0] != 1:
+            raise ValueError(f"record_transition takes one state, got batch {h.shape[0]}")
+        _, z = self.encode_state(h, h_mask)
+        entry = MemoryEntry(
+            z=z[0].detach().cpu(), instruction=self.instruction, subgoal=str(subgoal),
+            actions=torch.as_tensor(np.asarray(action_chunk, dtype=np.float32)), episode_id=self.episode_id,
+            step=int(self._lookups if step is None else step), source=self.source_name,
+        )
+        self.pending.append(entry)
+        if hasattr(self.memory, "append"):
+            self.memory.append(entry)
+        return entry
+
+    def end_episode(self, success: bool) -> dict[str, Any]:
+        """Commit this episode's entries if it succeeded (and passed the caller's consistency check), else
+        discard them; the echo variant then consolidates. Returns a summary."""
+        summary: dict[str, Any] = {"episode_id": self.episode_id, "entries": len(self.pending),
+                                   "committed": False, "consolidated": False, "lookups": self._lookups}
+        mem = self.memory
+        if mem is not None and hasattr(mem, "commit"):
+            if success:
+                mem.commit(self.episode_id)
+                summary["committed"] = True
+                if self.config.consolidates:
+                    mem.consolidate()
+                    summary["consolidated"] = True
+            else:
+                mem.discard(self.episode_id)
+        elif mem is not None and success and self.pending and self.config.consolidates:
+            # a bare ConeTree is immutable: consolidation returns the next version
+            from echo_vla.memory import EntryTable
+
+            self.memory = mem.consolidated(EntryTable.from_entries(self.pending))
+            summary.update(committed=True, consolidated=True)
+        self.pending = []
+        return summary
+
+    # ------------------------------------------------------------------------------------ persistence
+    def save(self, path: str | Path) -> Path:
+        """Write the pathway (alignment, gate, proj, null slot) to ``path/echo.safetensors`` + ``echo.json``.
+
+        The HAE and the memory bank have their own files.
+        """
+        out = Path(path)
+        out.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items() if not k.startswith("hae.")}
+        save_file(tensors, str(out / "echo.safetensors"))
+        meta = {"format": FORMAT, "version": 1, "config": self.config.to_dict(), "expert_dim": self.expert_dim,
+                "in_dim": int(self.hae.in_dim)}
+        (out / "echo.json").write_text(json.dumps(meta, indent=2))
+        return out
+
+    @classmethod
+    def load(cls, path: str | Path, hae: nn.Module, memory: Any | None = None, retriever: Any | None = None,
+             **overrides: Any) -> EchoMemory:
+        """Load a pathway saved by :meth:`save`; ``overrides`` change config fields (e.g. ``variant``)."""
+        src = Path(path)
+        meta_file, weights = src / "echo.json", src / "echo.safetensors"
+        if not meta_file.is_file() or not weights.is_file():
+            raise ValueError(f"{src} is not an ECHO pathway checkpoint (needs echo.json and echo.safetensors)")
+        meta = json.loads(meta_file.read_text())
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"{meta_file} is not an ECHO pathway file (format={meta.get('format')!r})")
+        if int(meta["in_dim"]) != int(hae.in_dim):
+            raise ValueError(f"pathway was trained for D={meta['in_dim']}, the HAE has in_dim={hae.in_dim}")
+        cfg = EchoConfig.from_dict({**meta["config"], **overrides})
+        echo = cls(hae, int(meta["expert_dim"]), memory=memory, config=cfg, retriever=retriever)
+        missing, unexpected = echo.load_state_dict(load_file(str(weights)), strict=False)
+        bad = [k for k in missing if not k.startswith("hae.")] + list(unexpected)
+        if bad:
+            raise ValueError(f"{weights} does not match the pathway: {bad[:5]}")
+        return echo
+
+
+def short_term_means(z: torch.Tensor, episode: torch.Tensor, step: torch.Tensor, stride: int, max_len: int,
+                     c: float = 1.0) -> torch.Tensor:
+    """z_short for offline samples, as the online buffer would have held it (Eq. 7).
+
+    For sample i (episode e, step t) the buffer holds the lookups at steps t, t - stride, ... of the same
+    episode, at most ``max_len`` of them. ``z [N, n+1]`` are the samples' latent states; returns ``[N, n]``.
+    """
+    v = geometry.logmap0(z.float(), c=c)
+    out = torch.zeros_like(v)
+    key = {(int(e), int(t)): i for i, (e, t) in enumerate(zip(episode.tolist(), step.tolist(), strict=True))}
+    for i, (e, t) in enumerate(zip(episode.tolist(), step.tolist(), strict=True)):
+        rows = [key[(e, s)] for s in range(t, -1, -stride)[:max_len] if (e, s) in key]
+        out[i] = v[rows].mean(dim=0)
+    return out
+
+
+__all__ = ["EchoMemory", "FusionOutput", "Retrieved", "pick_last", "short_term_means", "tangent_mean"]
