@@ -119,7 +119,11 @@ class MetaWorldEnv:
         self._last_raw = raw
         self._t = 0
         self.init_state = variant
-        return self._obs(raw, {})
+        try:  # the reset returns no info; evaluate the flags of the initial state (some start true)
+            _, info = self._env.evaluate_state(raw, np.zeros(self.action_dim, dtype=np.float32))
+        except NotImplementedError:
+            info = {}
+        return self._obs(raw, info)
 
     def step(self, action: np.ndarray) -> tuple[Obs, float, bool, dict[str, Any]]:
         if self._last_raw is None:

@@ -1,0 +1,85 @@
+"""Meta-World through the project interface: the real simulator, physics only (a few short episodes)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+from echo_vla.envs import expert_for, make_env, read_episodes  # noqa: E402
+from echo_vla.envs.metaworld import ML10_TEST, ML10_TRAIN, MT10  # noqa: E402
+from echo_vla.envs.rollout import rollout  # noqa: E402
+from echo_vla.subgoals import GripperEventJudge, OracleJudge  # noqa: E402
+
+pytestmark = pytest.mark.sim
+
+
+def test_task_lists_match_metaworld():
+    import metaworld.env_dict as d
+
+    assert MT10 == list(d.MT10_V3)
+    assert ML10_TRAIN == list(d.ML10_V3["train"]) and ML10_TEST == list(d.ML10_V3["test"])
+
+
+def test_env_contract_and_variants():
+    env = make_env("metaworld:pick-place-v3")
+    try:
+        assert (env.action_dim, env.max_steps) == (4, 500)
+        obs = env.reset(seed=0)
+        assert obs["state"].shape == (39,) and obs["state"].dtype == np.float32
+        assert set(obs["subgoals"]) == {"near_object", "grasp_success", "success"} and obs["success"] is False
+        obs2, reward, done, info = env.step(np.zeros(4))
+        assert isinstance(reward, float) and not done and "grasp_success" in info
+        other = env.reset(seed=0, init_state=7)
+        assert not np.allclose(other["state"][4:7], obs["state"][4:7])  # another object placement
+        with pytest.raises(ValueError, match="init_state"):
+            env.reset(init_state=50)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="unknown Meta-World task"):
+        make_env("metaworld:no-such-task-v3")
+
+
+@pytest.mark.parametrize("task", ["pick-place-v3", "drawer-open-v3"])
+def test_expert_succeeds_with_subgoal_events_in_order(task):
+    env = make_env(f"metaworld:{task}")
+    expert = expert_for(env)
+    judge = OracleJudge.for_env(env)
+    try:
+        for seed in range(3):
+            ep = rollout(env, expert, seed=seed, judge=judge)
+            assert ep.success and ep.verified, (task, seed)
+            steps = {e.name: e.step for e in ep.events}
+            assert "near_object" in steps and "success" in steps
+            assert steps["near_object"] <= steps.get("grasp_success", steps["success"]) <= steps["success"]
+            assert steps["success"] == ep.num_steps - 1  # the episode ends on success
+            assert ep.signals["success"][-1] and not ep.signals["success"][0]
+            if task == "pick-place-v3":
+                assert steps["near_object"] < steps["grasp_success"] < steps["success"]
+                # proprioception alone also sees the grasp, after the hand reached the puck
+                gripper = GripperEventJudge.for_env(env).segment(ep, with_pauses=False)
+                grasp = [e.step for e in gripper if e.name.startswith("grasp")]
+                assert grasp and steps["near_object"] <= grasp[0] <= steps["success"]
+    finally:
+        env.close()
+
+
+def test_collect_cli_writes_readable_episodes(tmp_path):
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    out = tmp_path / "collect"
+    res = CliRunner().invoke(app, ["collect", "--env", "metaworld:reach-v3", "--episodes", "2", "--out", str(out),
+                                   "--seed", "5"])
+    assert res.exit_code == 0, res.output
+    eps = list(read_episodes(out))
+    assert [e.seed for e in eps] == [5, 6] and all(e.success for e in eps)
+    assert [e.episode_id for e in eps] == ["metaworld-reach-v3-seed5", "metaworld-reach-v3-seed6"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["tasks"]["metaworld:reach-v3"]["success"] == 2
+    bad = CliRunner().invoke(app, ["collect", "--env", "nope", "--out", str(out)])
+    assert bad.exit_code != 0 and "bad environment spec" in bad.output
