@@ -1,0 +1,141 @@
+"""``echo-vla viz``, ``echo-vla explore``, ``echo-vla sweep-alpha``: the paper's figures from a memory bank
+and an eval run, a browsable HTML page of the tree, and the alpha_0 sweep (docs/viz.md)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+DEFAULT_LATENCY = Path("benchmarks/results/retrieval.json")
+
+
+def register(app: typer.Typer) -> None:
+    app.command(name="viz")(viz_cmd)
+    app.command(name="explore")(explore_cmd)
+    app.command(name="sweep-alpha")(sweep_alpha_cmd)
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code=2)
+
+
+def _parse_alphas(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"--alphas must be comma-separated numbers, got {text!r}") from None
+    if not values or any(v < 0 for v in values) or len(set(values)) != len(values):
+        raise typer.BadParameter("--alphas needs distinct non-negative values")
+    return sorted(values)
+
+
+def viz_cmd(
+    bank: Path = typer.Argument(..., help="Memory bank directory, or a tree-snapshot JSON (docs/viz.md)."),
+    out: Path = typer.Option(..., "--out", help="Folder for the PNGs, the trace table and figures.json."),
+    run: Path | None = typer.Option(
+        None, "--run", help="Eval run folder: traces.jsonl (visits, trace table) and/or sweep_alpha.json."
+    ),
+    latency: Path | None = typer.Option(
+        None, "--latency", help=f"Benchmark rows for the latency figure [default: {DEFAULT_LATENCY} if present]."
+    ),
+    max_depth: int = typer.Option(5, "--max-depth", min=0, help="Deepest band of the icicle and the disk view."),
+    max_points: int = typer.Option(3000, "--max-points", min=1, help="Memories drawn on the Poincaré disk."),
+    chosen_alpha: float | None = typer.Option(
+        None, "--chosen-alpha", help="alpha_0 to star when the sweep does not name one [default: 0.03]."
+    ),
+    min_recall: float = typer.Option(
+        0.95, "--min-recall", min=0.0, max=1.0, help="Latency figure: fastest setting with at least this recall@10."
+    ),
+    top_k: int = typer.Option(3, "--top-k", min=1, help="Memories per keyframe in the trace table."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the disk view's sample of memories."),
+) -> None:
+    """Write the memory figures (icicle, depth statistics, Poincaré disk) and, with --run / --latency, the
+    retrieval visits, trace table, alpha_0 sweep and latency scaling."""
+    from echo_vla.viz.adapter import load_bank
+    from echo_vla.viz.report import render_figures
+
+    if latency is None and DEFAULT_LATENCY.is_file():
+        latency = DEFAULT_LATENCY
+    try:
+        tree = load_bank(bank)
+        summary = render_figures(
+            tree, out, run=run, latency=latency, max_depth=max_depth, max_points=max_points,
+            chosen_alpha=chosen_alpha, min_recall=min_recall, top_k=top_k, seed=seed,
+        )
+    except ValueError as exc:
+        _fail(str(exc))
+    d = summary["data"]
+    typer.echo(f"bank: {d['n_memories']} memories, {d['n_nodes']} nodes, depth {d['max_depth']}")
+    for name, fname in summary["files"].items():
+        typer.echo(f"  {name:<15} {out / fname}")
+    for name, why in summary["skipped"].items():
+        typer.echo(f"  {name:<15} skipped: {why}")
+    typer.echo(f"data behind the figures: {out / 'figures.json'}")
+
+
+def explore_cmd(
+    bank: Path = typer.Argument(..., help="Memory bank directory, or a tree-snapshot JSON."),
+    out: Path = typer.Option(Path("explorer.html"), "--out", help="HTML file to write."),
+    run: Path | None = typer.Option(None, "--run", help="Eval run folder whose traces.jsonl gives node visit counts."),
+    max_entries: int = typer.Option(
+        500, "--max-entries-per-node", min=1, help="Entries a leaf lists in the page (sizes and search count all)."
+    ),
+    title: str = typer.Option("ECHO memory tree", "--title", help="Page title."),
+) -> None:
+    """Write a self-contained HTML explorer of the tree: zoomable icicle, node entries, instruction search."""
+    from echo_vla.viz.adapter import load_bank
+    from echo_vla.viz.explorer import write_explorer
+    from echo_vla.viz.runs import load_traces
+    from echo_vla.viz.stats import node_visit_counts
+
+    try:
+        tree = load_bank(bank)
+        visits = node_visit_counts(load_traces(run), tree) if run is not None else None
+        path = write_explorer(tree, out, title=title, max_entries_per_node=max_entries, visits=visits)
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(f"{path}: {tree.n_memories} memories, {len(tree)} nodes ({path.stat().st_size / 1024:.0f} KiB)")
+
+
+def sweep_alpha_cmd(
+    out: Path = typer.Option(..., "--out", help="Run folder: sweep_alpha.json and alpha_sweep.png go here."),
+    alphas: str = typer.Option("0,0.01,0.03,0.05,0.1,0.3", "--alphas", help="Comma-separated alpha_0 values."),
+    config: Path | None = typer.Option(None, "--config", help="Eval configuration (JSON) passed to the eval engine."),
+    episodes: int = typer.Option(20, "--episodes", min=1, help="Episodes per alpha_0 value."),
+    chosen_alpha: float = typer.Option(0.03, "--chosen-alpha", help="alpha_0 to mark with the red star."),
+    from_json: Path | None = typer.Option(
+        None, "--from-json", help="Plot an existing sweep JSON instead of running the eval."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the eval episodes."),
+) -> None:
+    """Run the eval at several alpha_0 values (echo_vla.eval.run_alpha_sweep) and plot success vs alpha_0."""
+    from echo_vla.viz.figures import plot_alpha_sweep
+    from echo_vla.viz.runs import load_sweep, parse_sweep
+
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        if from_json is not None:
+            sweep = load_sweep(from_json)
+        else:
+            try:
+                from echo_vla.eval import run_alpha_sweep  # type: ignore[attr-defined]
+            except ImportError:
+                _fail("the eval engine (echo_vla.eval.run_alpha_sweep) is not installed; use --from-json")
+            points = run_alpha_sweep(
+                alphas=_parse_alphas(alphas), episodes=episodes, seed=seed, config=config, out=out
+            )
+            sweep = parse_sweep(points, "run_alpha_sweep result")
+        if sweep.chosen is None:
+            sweep.chosen = chosen_alpha
+    except ValueError as exc:
+        _fail(str(exc))
+    payload = {"points": [p.__dict__ for p in sweep.points], "chosen": sweep.chosen}
+    (out / "sweep_alpha.json").write_text(json.dumps(payload, indent=1))
+    fig = plot_alpha_sweep(sweep)
+    fig.savefig(out / "alpha_sweep.png", dpi=150)
+    for p in sweep.points:
+        typer.echo(f"alpha_0 {p.alpha_0:<8g} success {p.success_rate:.3f} +- {p.std:.3f} ({p.episodes} episodes)")
+    typer.echo(f"wrote {out / 'sweep_alpha.json'} and {out / 'alpha_sweep.png'}")

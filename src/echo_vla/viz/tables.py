@@ -1,0 +1,115 @@
+"""The retrieval-trace table of App. D.3: per semantic keyframe, the top-k memories with id and similarity."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["TraceRow", "trace_table", "trace_table_markdown", "trace_table_csv"]
+
+
+@dataclass
+class TraceRow:
+    episode: str
+    step: int
+    keyframe: str
+    query: str
+    hits: list[dict[str, Any]]  # up to k of {"id", "instruction", "subgoal", "score"}, best first
+
+
+def _keyframe_records(traces: Sequence[Mapping[str, Any]]) -> list[tuple[Mapping[str, Any], str]]:
+    """Which steps are semantic keyframes: those a run marks with ``keyframe``; else the first step of every
+    run of the same ``subgoal`` within an episode (a sub-goal transition); else every step."""
+    ordered = sorted(traces, key=lambda t: (str(t["episode"]), int(t["step"])))
+    if any("keyframe" in t for t in ordered):
+        out = []
+        for t in ordered:
+            kf = t.get("keyframe")
+            if kf:
+                out.append((t, kf if isinstance(kf, str) else str(t.get("subgoal", ""))))
+        return out
+    if any("subgoal" in t for t in ordered):
+        out, prev = [], None
+        for t in ordered:
+            key = (str(t["episode"]), t.get("subgoal"))
+            if key != prev:
+                out.append((t, str(t.get("subgoal") or "")))
+            prev = key
+        return out
+    return [(t, "") for t in ordered]
+
+
+def trace_table(traces: Sequence[Mapping[str, Any]], *, k: int = 3, episode: str | None = None) -> list[TraceRow]:
+    """Rows of the trace table, ordered by episode then step; ``episode`` keeps one episode only."""
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    if episode is not None:
+        traces = [t for t in traces if str(t["episode"]) == str(episode)]
+        if not traces:
+            raise ValueError(f"no trace records for episode {episode!r}")
+    rows = []
+    for t, kf in _keyframe_records(traces):
+        hits = sorted(t["topk"], key=lambda h: -float(h["score"]))[:k]
+        rows.append(
+            TraceRow(
+                episode=str(t["episode"]),
+                step=int(t["step"]),
+                keyframe=kf,
+                query=str(t.get("instruction", "")),
+                hits=[
+                    {
+                        "id": str(h["id"]),
+                        "instruction": str(h.get("instruction", "")),
+                        "subgoal": str(h.get("subgoal", "")),
+                        "score": float(h["score"]),
+                    }
+                    for h in hits
+                ],
+            )
+        )
+    return rows
+
+
+def _md(text: str) -> str:
+    return text.replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
+
+
+def trace_table_markdown(rows: Sequence[TraceRow], *, k: int = 3) -> str:
+    """App. D.3 layout: Step | Episode | Semantic keyframe | Top-1 .. Top-k (instruction, ID) | Similarity."""
+    head = ["Step", "Episode", "t", "Semantic keyframe"] + [f"Top-{j + 1} retrieved memory" for j in range(k)]
+    head.append("Similarity")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for i, r in enumerate(rows):
+        cells = [f"S{i + 1}", _md(r.episode), str(r.step), _md(r.keyframe)]
+        for j in range(k):
+            if j < len(r.hits):
+                h = r.hits[j]
+                cells.append(f"{_md(h['instruction'])} <br> ID: {_md(h['id'])}")
+            else:
+                cells.append("")
+        cells.append(" / ".join(f"{h['score']:.2f}" for h in r.hits))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def trace_table_csv(rows: Sequence[TraceRow], *, k: int = 3) -> str:
+    """One CSV line per keyframe with full-precision scores."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    head = ["row", "episode", "step", "keyframe", "query_instruction"]
+    for j in range(1, k + 1):
+        head += [f"top{j}_id", f"top{j}_instruction", f"top{j}_subgoal", f"top{j}_score"]
+    w.writerow(head)
+    for i, r in enumerate(rows):
+        line: list[Any] = [f"S{i + 1}", r.episode, r.step, r.keyframe, r.query]
+        for j in range(k):
+            if j < len(r.hits):
+                h = r.hits[j]
+                line += [h["id"], h["instruction"], h["subgoal"], repr(h["score"])]
+            else:
+                line += ["", "", "", ""]
+        w.writerow(line)
+    return buf.getvalue()
