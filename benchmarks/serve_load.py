@@ -150,13 +150,14 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--single-seconds", type=float, default=30.0, help="length of the single-client baseline")
     p.add_argument("--episode-steps", type=int, default=100)
-    p.add_argument("--workers", type=int, default=4)
+    p.add_argument("--workers", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "serve_load.json")
     args = p.parse_args()
     if not 1 <= args.clients <= MAX_CLIENTS or not 0 < args.seconds <= MAX_SECONDS or not 0 < args.hz <= 100:
         p.error(f"clients must be 1..{MAX_CLIENTS}, seconds 0..{MAX_SECONDS}, hz 0..100")
 
+    load_before = os.getloadavg()
     proc, url = start_server(args)
     try:
         single = phase(url, 1, args.hz, args.single_seconds, args.episode_steps, args.seed)
@@ -183,7 +184,10 @@ def main() -> None:
         "server_exit_code": proc.returncode,
         "policy": args.policy, "memory": args.memory, "variant": args.variant, "workers": args.workers,
         "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
-                    "processor": platform.processor()},
+                    "processor": platform.processor(),
+                    # the machine is shared: 1-minute load averages before and after tell how busy it was
+                    "loadavg_before": [round(x, 2) for x in load_before],
+                    "loadavg_after": [round(x, 2) for x in os.getloadavg()]},
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
     }

@@ -105,3 +105,69 @@ def test_refuses_policies_the_wire_cannot_feed():
     cfg = TinyPi0Config(state_dim=8, action_dim=7, image_dim=16, width=32, heads=2, expert_width=32, expert_heads=2)
     with pytest.raises(ValueError, match="image features"):
         EchoPolicyService(TinyPi0(cfg, text_encoder=HashTextEncoder()))
+
+
+def test_batcher_groups_waiting_requests_and_isolates_failures():
+    import threading
+
+    from echo_vla.serve.echo import Batcher, _Request
+
+    gate, sizes = threading.Event(), []
+
+    def run_batch(batch):
+        sizes.append(len(batch))
+        if len(sizes) == 1:
+            gate.wait(10)  # hold the first batch while the others queue up
+        if any(r.prompt == "bad" for r in batch):
+            raise ValueError("bad prompt")
+        return np.stack([np.full((2, 2), r.state[0]) for r in batch])
+
+    batcher = Batcher(run_batch, max_batch=8)
+    results: dict = {}
+
+    def call(i, prompt="ok"):
+        try:
+            results[i] = batcher.submit(_Request(np.array([float(i)], np.float32), prompt, torch.zeros(1, 2, 2)))
+        except ValueError as exc:
+            results[i] = exc
+
+    threads = [threading.Thread(target=call, args=(0,))]
+    threads[0].start()
+    while not sizes:
+        threading.Event().wait(0.01)
+    threads += [threading.Thread(target=call, args=(i, "bad" if i == 3 else "ok")) for i in range(1, 6)]
+    for t in threads[1:]:
+        t.start()
+    while batcher._queue.qsize() < 5:
+        threading.Event().wait(0.01)
+    gate.set()
+    for t in threads:
+        t.join(10)
+    batcher.close()
+    assert sizes[:2] == [1, 5]  # the five that queued ran together, then one by one after the failure
+    assert isinstance(results[3], ValueError)
+    for i in (0, 1, 2, 4, 5):
+        np.testing.assert_array_equal(results[i], np.full((2, 2), float(i)))
+
+
+def test_concurrent_clients_get_their_own_episode_actions():
+    import threading
+
+    service = EchoPolicyService(tiny_policy(4), seed=2)
+    prompts = ["put the bowl on the plate", "open the top drawer", "turn on the stove", "pick up the book"]
+    want = {p: direct(service.policy, [wire(k, p)["observation/state"] for k in range(4)], p, 2) for p in prompts}
+    got: dict = {}
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        def robot(p):
+            with PolicyClient(srv.url) as c:
+                got[p] = [c.infer(wire(k, p))["actions"] for k in range(4)]
+
+        threads = [threading.Thread(target=robot, args=(p,)) for p in prompts]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+    assert service.batcher.rows >= 16
+    for p in prompts:
+        for g, w in zip(got[p], want[p], strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)

@@ -40,7 +40,10 @@ def serve(
         None, "--api-key-env", help="Name of an environment variable holding the API key clients must send "
         "as 'Authorization: Api-Key <key>'."),
     max_message_mb: float = typer.Option(16.0, "--max-message-mb", help="Largest accepted message, in MiB."),
-    workers: int = typer.Option(4, "--workers", min=1, help="Inference worker threads."),
+    workers: int = typer.Option(16, "--workers", min=1, help="Request worker threads (about one per robot)."),
+    torch_threads: int = typer.Option(
+        1, "--torch-threads", min=1, help="Intra-op threads for the policy. One is fastest for small per-request "
+        "batches and never spins against other processes."),
     seed: int = typer.Option(0, "--seed", help="Seed for the policy's sampling noise (and the linear policy's weights)."),
     log_level: str = typer.Option("info", "--log-level", help="debug | info | warning | error"),
 ) -> None:
@@ -63,6 +66,10 @@ def serve(
     if host not in ("127.0.0.1", "localhost", "::1") and not api_key:
         typer.echo(f"warning: serving on {host} without an API key; anyone who can reach it can drive the policy",
                    err=True)
+    if policy != "linear":
+        import torch
+
+        torch.set_num_threads(torch_threads)
     service = _load_service(policy, memory, variant, seed)
     config = ServerConfig(host=host, port=port, api_key=api_key, max_message_bytes=int(max_message_mb * 2**20),
                           workers=workers)

@@ -47,7 +47,7 @@ class ServerConfig:
     api_key: str | None = None
     max_message_bytes: int = 16 * 2**20  # two 224x224x3 uint8 images are ~0.3 MB
     max_connections: int = 64
-    workers: int = 4
+    workers: int = 16  # threads mostly wait on the batcher; one per robot keeps batches full
     shutdown_timeout_s: float = 10.0
 
 
