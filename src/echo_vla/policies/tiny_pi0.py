@@ -477,7 +477,7 @@ class ChunkDataset:
             raise ValueError("need at least one episode")
         instructions: list[str] = []
         lookup: dict[str, int] = {}
-        S, A, P, I, E, T = [], [], [], [], [], []
+        S, A, P, Ix, E, T = [], [], [], [], [], []
         for e, ep in enumerate(episodes):
             state = np.asarray(_field(ep, "state", "states"), dtype=np.float32)
             action = np.asarray(_field(ep, "action", "actions"), dtype=np.float32)
@@ -493,14 +493,14 @@ class ChunkDataset:
             S.append(state)
             A.append(action[idx])
             P.append(pad)
-            I.append(np.full(n, lookup[text]))
+            Ix.append(np.full(n, lookup[text]))
             E.append(np.full(n, e))
             T.append(np.arange(n))
         return cls(
             states=torch.from_numpy(np.concatenate(S)),
             actions=torch.from_numpy(np.concatenate(A)),
             is_pad=torch.from_numpy(np.concatenate(P)),
-            instr_index=torch.from_numpy(np.concatenate(I)).long(),
+            instr_index=torch.from_numpy(np.concatenate(Ix)).long(),
             episode_index=torch.from_numpy(np.concatenate(E)).long(),
             step=torch.from_numpy(np.concatenate(T)).long(),
             instructions=instructions,
@@ -594,7 +594,7 @@ def train_policy(policy: TinyPi0, episodes: list[Any], config: PolicyTrainConfig
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
         opt.step()
         sched.step()
-        running += float(loss)
+        running += float(loss.detach())
         if step % cfg.eval_every == 0 or step == cfg.steps:
             n = cfg.eval_every if step % cfg.eval_every == 0 else step % cfg.eval_every
             history["step"].append(step)

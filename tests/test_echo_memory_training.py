@@ -1,0 +1,94 @@
+"""Memory-pathway training (Sec. 3.4) on a task whose demonstrations depend on information that only the
+memory holds: the frozen base cannot know each task's goal, retrieved memories can."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from echo_vla.fusion import EchoConfig, EchoMemory, PathwayTrainConfig, train_memory_pathway
+from echo_vla.hae import HyperbolicAutoencoder
+from echo_vla.memory import ConeTree, EntryTable, MemoryEntry
+from echo_vla.policies import PolicyTrainConfig, TinyPi0, TinyPi0Config, train_policy
+from echo_vla.policies.text import pad_token_rows
+
+
+class ConstantText:
+    """One fixed token per instruction: the synthetic tasks are told apart by their state alone."""
+
+    dim = 384
+
+    def encode(self, instructions):
+        return pad_token_rows([torch.ones(1, self.dim) for _ in instructions], self.dim)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def _task_world(n_tasks: int, seed: int):
+    """State = [task code (4), goal slot (2), noise (2)]; the goal slot is 0 while acting and filled only in
+    the memory's recorded states; every action of task k equals its goal g_k."""
+    rng = np.random.default_rng(seed)
+    codes = rng.normal(0, 2.0, size=(n_tasks, 4)).astype(np.float32)
+    goals = rng.uniform(-1, 1, size=(n_tasks, 2)).astype(np.float32)
+
+    def episode(k: int, T: int = 8):
+        state = np.zeros((T, 8), np.float32)
+        state[:, :4] = codes[k]
+        state[:, 6:] = rng.normal(0, 0.1, size=(T, 2))
+        action = goals[k] + rng.normal(0, 0.05, size=(T, 2)).astype(np.float32)
+        return {"state": state, "action": action, "instruction": "reach the goal", "episode_id": f"task{k}"}
+
+    def memory_state(k: int):
+        s = np.zeros(8, np.float32)
+        s[:4], s[4:6], s[6:] = codes[k], goals[k], rng.normal(0, 0.1, size=2)
+        return s
+
+    return episode, memory_state
+
+
+@pytest.mark.slow
+def test_memory_pathway_lowers_validation_loss_below_frozen_base():
+    torch.manual_seed(0)
+    episode, memory_state = _task_world(48, seed=0)
+    cfg = TinyPi0Config(state_dim=8, action_dim=2, chunk_size=4, width=64, depth=1, heads=4, expert_width=32,
+                        expert_depth=1, expert_heads=4)
+    policy = TinyPi0(cfg, text_encoder=ConstantText())
+    # base: behaviour cloning on tasks 0..11 (it can only learn the goal distribution, not each goal)
+    train_policy(policy, [episode(k) for k in range(12) for _ in range(2)],
+                 PolicyTrainConfig(steps=250, batch_size=64, lr=1e-3, val_fraction=0.0, eval_every=250))
+
+    # memory: three recorded states per task (goal slot filled) for every task
+    hae = HyperbolicAutoencoder(cfg.width, latent_dim=512, hidden_dim=256, dropout=0.0)
+    tokens, mask = policy.encode_instructions(["reach the goal"])
+    rec_states = torch.from_numpy(np.stack([memory_state(k) for k in range(48) for _ in range(3)]))
+    with torch.no_grad():
+        h, hm = TinyPi0.embed_prefix(policy, rec_states, tokens.expand(len(rec_states), -1, -1),
+                                     mask.expand(len(rec_states), -1))
+        h_last = h[:, -1]
+        hae.fit_normalizer(h_last)
+        hae.eval()
+        z = hae.encode(h_last)
+    entries = [MemoryEntry(z=z[i], instruction="reach the goal", subgoal=f"task{i // 3}", episode_id=f"mem{i // 3}")
+               for i in range(len(z))]
+    tree = ConeTree.build(EntryTable.from_entries(entries))
+    echo = EchoMemory(hae, cfg.expert_width, memory=tree, config=EchoConfig(variant="hyperbolic_knn", k_ret=3))
+
+    # one episode per task for tasks 12..47: validation episodes are tasks the pathway never trained on
+    eps = [episode(k) for k in range(12, 48)]
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    hist = train_memory_pathway(echo, policy, eps, PathwayTrainConfig(steps=300, batch_size=64, lr=3e-3,
+                                                                     val_fraction=0.25, eval_every=100))
+    print(hist)
+    base, final = hist["base_val_loss"], hist["val_loss"][-1]
+    assert hist["val_episodes"] == 9
+    assert final < 0.8 * base, hist
+    # the base policy stayed frozen and is left detached
+    assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
+    assert "embed_suffix" not in policy.__dict__
