@@ -37,5 +37,9 @@ bench-setup: $(STAMP)
 bench: bench-setup
 	$(BIN)/python benchmarks/run_all.py $(BENCH_ARGS)
 
+# LeRobot pi0 / pi0.5 / SmolVLA integration tests in their own Python 3.12 venv (.venv-lerobot); see docs/lerobot.md.
+test-lerobot:
+	bash scripts/test_lerobot.sh $(PYTEST_ARGS)
+
 clean:
 	rm -rf $(VENV) build dist src/*.egg-info .pytest_cache
