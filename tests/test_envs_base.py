@@ -64,6 +64,8 @@ def test_suites_list_official_task_sets():
     assert suites["libero_10"][3] == "libero:libero_10:3"
     specs = expand_env_specs("mt10,libero:libero_goal:1")
     assert len(specs) == 11 and specs[-1] == "libero:libero_goal:1"
+    union = expand_env_specs("mt10,ml10_train,ml10_test")  # overlapping suites: each task once
+    assert len(union) == len(set(union)) == 16
     with pytest.raises(ValueError):
         expand_env_specs("nonsense")
 

@@ -84,7 +84,26 @@ def test_oracle_verify_checks_success_and_the_metaworld_flag_chain():
     assert not judge.verify(_ep(good, success=False))
     assert not judge.verify(_ep([(5, "near_object"), (2, "grasp_success"), (9, "success")]))  # grasp before near
     assert not judge.verify(_ep([(2, "near_object"), (5, "grasp_success")]))  # no success event
-    assert judge.verify(_ep([(2, "near_object"), (9, "success")]))  # push-like tasks never grasp
+    assert judge.verify(_ep([(2, "near_object"), (9, "success")]))  # only success is required by default
+    strict = OracleJudge(judge.subgoals, ordered_chain=judge.ordered_chain, required=judge.ordered_chain)
+    assert not strict.verify(_ep([(2, "near_object"), (9, "success")]))  # a pick without a grasp
+
+
+def test_oracle_for_metaworld_tasks_uses_the_grasp_chain_only_where_it_means_grasping():
+    class _Env:
+        def __init__(self, task):
+            self.task, self.name = task, f"metaworld:{task}"
+
+        def subgoal_names(self):
+            return ["near_object", "grasp_success", "success"]
+
+    pick = OracleJudge.for_env(_Env("pick-place-v3"))
+    lever = OracleJudge.for_env(_Env("lever-pull-v3"))
+    # lever-pull's expert fires grasp_success before near_object in genuine successes
+    lever_success = [(33, "grasp_success"), (68, "near_object"), (80, "success")]
+    assert lever.verify(_ep(lever_success, t=81))
+    assert not pick.verify(_ep(lever_success, t=81))
+    assert not pick.verify(_ep([(3, "near_object"), (9, "success")]))
 
 
 def test_oracle_verify_for_predicates_needs_all_of_them_at_the_end():

@@ -102,4 +102,4 @@ def expand_env_specs(spec: str) -> list[str]:
             out.append(part)
     if not out:
         raise ValueError(f"no environments in {spec!r}")
-    return out
+    return list(dict.fromkeys(out))  # suites overlap (MT10 and ML10 share tasks): each task once
