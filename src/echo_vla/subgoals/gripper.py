@@ -79,7 +79,8 @@ def plan_repeats(instruction: str) -> int:
 class GripperEventJudge:
     """Proprioceptive judge: ``plan`` is ``["grasp", "release"]`` per pick-and-place cycle; ``transition``
     detects a settled, closed-on-something gripper (grasp) or a re-opened one (release) in the latest
-    frames; ``verify`` requires simulator success and paired, ordered grasp/release events."""
+    frames; ``verify`` requires simulator success and at least one grasp, with grasps and releases
+    alternating."""
 
     name = "gripper"
     ordered = True  # grasp_1, release_1, grasp_2, ... in order
@@ -137,6 +138,6 @@ class GripperEventJudge:
             names = [e.name.split("_")[0] for e in self.segment(episode, with_pauses=False)]
         except Exception:  # noqa: BLE001
             return False
-        # one or more grasp -> release pairs, strictly alternating
-        return len(names) >= 2 and len(names) % 2 == 0 and all(
-            n == ("grasp" if i % 2 == 0 else "release") for i, n in enumerate(names))
+        # grasp, release, grasp, ... strictly alternating from a grasp; the last grasp may be held at the
+        # end (Meta-World pick-place succeeds with the puck still in hand)
+        return len(names) >= 1 and all(n == ("grasp" if i % 2 == 0 else "release") for i, n in enumerate(names))
