@@ -140,6 +140,9 @@
     panel.appendChild(el("h3", null, "Memories" + (held > shown ? " (first " + shown + " of " + held + ")" : "")));
     if (n.truncated) panel.appendChild(el("p", { "class": "hint" }, "Entry lists were capped when the page was written."));
     var table = el("table", { id: "entries" });
+    var cols = el("colgroup");
+    ["c-ins", "c-sg", "c-src", "c-cnt", "c-id"].forEach(function (c) { cols.appendChild(el("col", { "class": c })); });
+    table.appendChild(cols);
     var head = el("tr");
     ["instruction", "sub-goal", "source", "count", "id"].forEach(function (h) {
       head.appendChild(el("th", h === "count" ? { "class": "num" } : null, h));
@@ -151,7 +154,7 @@
       tr.appendChild(el("td", { "class": "subgoal" }, S.subgoal[E.sg[r]]));
       tr.appendChild(el("td", null, S.source[E.src[r]]));
       tr.appendChild(el("td", { "class": "num" }, E.cnt[r]));
-      tr.appendChild(el("td", { "class": "id" }, E.id[r]));
+      tr.appendChild(el("td", { "class": "id", title: E.id[r] }, E.id[r]));
       table.appendChild(tr);
     });
     panel.appendChild(table);

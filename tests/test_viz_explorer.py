@@ -1,0 +1,201 @@
+"""The HTML explorer in headless Chromium (Debian's ``chromium`` package), driven over the DevTools protocol.
+
+The page must load without console errors; a real mouse click on a node lists that node's entries; the
+search box finds a known instruction; a screenshot lands in test-artifacts/. Nothing is installed here:
+``make setup`` installs chromium (``apt-get install -y chromium``); without it the test skips.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import shutil
+import subprocess
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from echo_vla.viz.demo import demo_snapshot
+from echo_vla.viz.explorer import write_explorer
+
+websockets_sync = pytest.importorskip("websockets.sync.client")
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
+FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--remote-debugging-port=0", "--window-size=1400,900",
+]
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        CHROMIUM is None,
+        reason="chromium is not installed (Debian: apt-get install -y chromium); the explorer browser test needs it",
+    ),
+]
+
+
+class DevTools:
+    """A minimal Chrome DevTools Protocol client over one page session (flattened target attach)."""
+
+    def __init__(self, ws_url: str) -> None:
+        self.ws = websockets_sync.connect(ws_url, max_size=64 * 2**20, open_timeout=20)
+        self.next_id = 0
+        self.events: list[dict] = []
+        target = self.call("Target.createTarget", {"url": "about:blank"})["targetId"]
+        self.session = self.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
+
+    def call(self, method: str, params: dict | None = None, *, page: bool = False, timeout: float = 30.0) -> dict:
+        self.next_id += 1
+        msg = {"id": self.next_id, "method": method, "params": params or {}}
+        if page:
+            msg["sessionId"] = self.session
+        self.ws.send(json.dumps(msg))
+        deadline = time.monotonic() + timeout
+        while True:
+            reply = json.loads(self.ws.recv(timeout=max(0.1, deadline - time.monotonic())))
+            if reply.get("id") == self.next_id:
+                if "error" in reply:
+                    raise RuntimeError(f"{method}: {reply['error']}")
+                return reply.get("result", {})
+            if "method" in reply:
+                self.events.append(reply)
+
+    def page(self, method: str, params: dict | None = None) -> dict:
+        return self.call(method, params, page=True)
+
+    def wait_event(self, name: str, timeout: float = 30.0) -> dict:
+        for ev in self.events:
+            if ev["method"] == name:
+                return ev
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            ev = json.loads(self.ws.recv(timeout=max(0.1, deadline - time.monotonic())))
+            if "method" in ev:
+                self.events.append(ev)
+                if ev["method"] == name:
+                    return ev
+        raise TimeoutError(f"no {name} within {timeout} s")
+
+    def js(self, expr: str):
+        res = self.page("Runtime.evaluate", {"expression": expr, "returnByValue": True, "awaitPromise": True})
+        if "exceptionDetails" in res:
+            raise RuntimeError(f"JS error in {expr!r}: {res['exceptionDetails']}")
+        return res["result"].get("value")
+
+    def click(self, x: float, y: float) -> None:
+        for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
+            self.page("Input.dispatchMouseEvent",
+                      {"type": kind, "x": x, "y": y, "button": "left" if kind != "mouseMoved" else "none",
+                       "clickCount": 1})
+
+    def errors(self) -> list[str]:
+        out = []
+        for ev in self.events:
+            p = ev.get("params", {})
+            if ev["method"] == "Runtime.exceptionThrown":
+                out.append(f"exception: {p['exceptionDetails'].get('text')} {p['exceptionDetails'].get('exception', {})}")
+            elif ev["method"] == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
+                out.append(f"console.{p['type']}: {[a.get('value') for a in p.get('args', [])]}")
+            elif ev["method"] == "Log.entryAdded" and p["entry"].get("level") == "error":
+                out.append(f"log: {p['entry'].get('text')} {p['entry'].get('url', '')}")
+        return out
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    profile = tempfile.mkdtemp(prefix="echo-viz-chromium-")
+    proc = subprocess.Popen(
+        [CHROMIUM, *FLAGS, f"--user-data-dir={profile}", "about:blank"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+    port_file = Path(profile) / "DevToolsActivePort"
+    try:
+        deadline = time.monotonic() + 60
+        while not (port_file.is_file() and len(port_file.read_text().splitlines()) >= 2):
+            if proc.poll() is not None:
+                pytest.fail(f"chromium exited with {proc.returncode}: {proc.stderr.read().decode()[-2000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail("chromium did not open its DevTools port within 60 s")
+            time.sleep(0.1)
+        port, path = port_file.read_text().splitlines()[:2]
+        cdp = DevTools(f"ws://127.0.0.1:{port}{path}")
+        yield cdp
+        cdp.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def test_explorer_in_headless_chromium(browser: DevTools, tmp_path: Path) -> None:
+    tree = demo_snapshot(300, seed=0)
+    page = write_explorer(tree, tmp_path / "explorer.html", title="viz test bank")
+    cdp = browser
+    cdp.page("Runtime.enable")
+    cdp.page("Log.enable")
+    cdp.page("Page.enable")
+    cdp.page("Emulation.setDeviceMetricsOverride", {"width": 1400, "height": 900, "deviceScaleFactor": 1, "mobile": False})
+    cdp.page("Page.navigate", {"url": page.as_uri()})
+    cdp.wait_event("Page.loadEventFired")
+    assert cdp.js("document.title") == "viz test bank"
+    # The page drew one cell per node of the first bands (none narrower than half a pixel here).
+    drawn = cdp.js("Array.from(document.querySelectorAll('#chart .cell')).map(g => g.dataset.nodeId)")
+    assert tree.root in drawn and len(drawn) > 10
+
+    # Click (a real mouse event at its on-screen centre) the largest depth-1 node.
+    node_id = max(tree.nodes[tree.root].children, key=lambda n: tree.nodes[n].size)
+    node = tree.nodes[node_id]
+    box = cdp.js(f"(() => {{ const r = document.querySelector('#chart .cell[data-node-id=\"{node_id}\"] rect')"
+                 ".getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2]; })()")
+    cdp.click(*box)
+    shown = cdp.js("Array.from(document.querySelectorAll('#entries tr.entry')).map(tr => "
+                   "[tr.dataset.entryId, tr.querySelector('td.instruction').textContent, tr.querySelector('td.subgoal').textContent])")
+    rows = tree.subtree_rows(node_id)
+    assert len(shown) == min(200, node.size) == min(200, len(rows))
+    expected = {tree.entries.ids[r]: (tree.entries.instruction[r], tree.entries.subgoal[r]) for r in rows}
+    for eid, ins, sg in shown:
+        assert expected[eid] == (ins, sg)
+    assert cdp.js("document.querySelector('#node-title').textContent") == tree.display_label(node_id)
+    # Zoomed in: the clicked node now spans the top band and its children are drawn below it.
+    top = cdp.js("Array.from(document.querySelectorAll('#chart .cell[data-depth=\"1\"]')).map(g => g.dataset.nodeId)")
+    assert top == [node_id]
+    if node.children:
+        below = set(cdp.js("Array.from(document.querySelectorAll('#chart .cell[data-depth=\"2\"]')).map(g => g.dataset.nodeId)"))
+        assert below <= set(node.children) and below
+
+    # Search: type a known instruction; the result names it with its memory count.
+    target = Counter(tree.entries.instruction).most_common()[-1][0]  # the rarest instruction
+    n_target = sum(int(c) for ins, c in zip(tree.entries.instruction, tree.entries.count, strict=True) if ins == target)
+    cdp.js("document.getElementById('search').focus()")
+    cdp.page("Input.insertText", {"text": target[:18]})
+    results = cdp.js("Array.from(document.querySelectorAll('#results li.result')).map(li => li.dataset.instruction)")
+    assert target in results
+    assert all(target[:18].lower() in r.lower() for r in results)
+    meta = cdp.js(f"Array.from(document.querySelectorAll('#results li.result')).find(li => li.dataset.instruction === {json.dumps(target)})"
+                  ".querySelector('.meta').textContent")
+    assert meta.startswith(f"{n_target} memories")
+    # Clicking the result selects a leaf that holds the instruction.
+    cdp.js(f"Array.from(document.querySelectorAll('#results li.result')).find(li => li.dataset.instruction === {json.dumps(target)}).click()")
+    listed = cdp.js("Array.from(document.querySelectorAll('#entries td.instruction')).map(td => td.textContent)")
+    assert target in listed
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    shot = cdp.page("Page.captureScreenshot", {"format": "png"})
+    out = ARTIFACTS / "viz_explorer.png"
+    out.write_bytes(base64.b64decode(shot["data"]))
+    assert out.stat().st_size > 10_000
+    assert cdp.errors() == []
+
