@@ -53,6 +53,20 @@ def pick_last(h: torch.Tensor, h_mask: torch.Tensor | None) -> torch.Tensor:
     return BackboneAdapter.pick_last(h, h_mask)
 
 
+_SYNTH: list = []
+
+
+def _memory_synthesize() -> Any:
+    """``echo_vla.memory.synthesize`` if the memory package exports it (looked up once)."""
+    if not _SYNTH:
+        try:
+            from echo_vla.memory import synthesize
+        except ImportError:
+            synthesize = None
+        _SYNTH.append(synthesize)
+    return _SYNTH[0]
+
+
 @dataclass
 class FusionOutput:
     """Everything one fusion pass computes (all batched, ``B`` rows)."""
@@ -239,11 +253,10 @@ class EchoMemory(nn.Module):
 
     def _synthesize(self, q: torch.Tensor, zi: torch.Tensor, zj: torch.Tensor, si: torch.Tensor, sj: torch.Tensor,
                     rho: torch.Tensor) -> torch.Tensor:
-        try:
-            from echo_vla.memory import synthesize
-        except ImportError:  # the memory package exposes it once synthesis lands; same Eq. (6)
+        fn = _memory_synthesize()
+        if fn is None:  # the memory package exports synthesize once it lands; the same Eq. (6)
             return geometry.geodesic(zi, zj, rho, c=self.c)
-        return torch.as_tensor(synthesize(q, zi, zj, si, sj), dtype=torch.float32)
+        return torch.as_tensor(fn(q, zi, zj, si, sj), dtype=torch.float32)
 
     # ----------------------------------------------------------------------------------------- fuse
     def fuse(
