@@ -171,3 +171,143 @@ def test_concurrent_clients_get_their_own_episode_actions():
     for p in prompts:
         for g, w in zip(got[p], want[p], strict=True):
             np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------ ECHO memory
+def echo_parts(tmp_path, variant: str = "echo", proj_scale: float = 0.0, seed: int = 0):
+    from echo_vla.fusion import EchoConfig, EchoMemory
+    from echo_vla.hae.model import HyperbolicAutoencoder
+    from echo_vla.memory.store import MemoryBank
+
+    torch.manual_seed(seed)
+    policy = tiny_policy(seed)
+    hae = HyperbolicAutoencoder(in_dim=32, latent_dim=16, hidden_dim=32, dropout=0.0).eval()
+    bank = MemoryBank(tmp_path / "bank", dim=17)
+    echo = EchoMemory(hae, 32, memory=bank, config=EchoConfig(variant=variant, latent_dim=16, heads=8, k_ret=2))
+    if proj_scale:
+        with torch.no_grad():  # a "trained" pathway: the residual is no longer zero
+            echo.injector.proj.weight.copy_(torch.randn_like(echo.injector.proj.weight) * proj_scale)
+            echo.injector.alpha_0 = 1.0
+    return policy, echo.eval(), bank
+
+
+def local_echo_episode(policy, echo_proto, states, prompt, seed):
+    """What one robot would get running TinyPi0 + its own EchoMemory locally (no server, no batching)."""
+    from echo_vla.policies.tiny_pi0 import TinyPi0Adapter
+    from echo_vla.serve.echo import _session_echo
+
+    echo = _session_echo(echo_proto)
+    echo.reset(prompt, episode_id="local")
+    g = torch.Generator().manual_seed(seed)
+    with TinyPi0Adapter().attach(policy, echo):
+        return [policy.act({"state": s.astype(np.float32)}, prompt, generator=g) for s in states]
+
+
+def test_fresh_pathway_leaves_actions_unchanged(tmp_path):
+    policy, echo, bank = echo_parts(tmp_path)
+    want = direct(policy, [wire(k)["observation/state"] for k in range(3)], wire(0)["prompt"], 0)
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    with BackgroundServer(service, ServerConfig(port=0)) as srv, PolicyClient(srv.url) as client:
+        assert client.metadata["variant"] == "echo" and client.metadata["memory"]["entries"] == 0
+        got = [client.infer(wire(k))["actions"] for k in range(3)]
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5)
+    assert service.closed and bank._closed
+
+
+def test_each_robot_gets_its_own_memory_state_in_a_batch(tmp_path):
+    import threading
+
+    policy, echo, bank = echo_parts(tmp_path, variant="short_term", proj_scale=0.5)
+    prompts = ["put the bowl on the plate", "open the top drawer", "turn on the stove"]
+    seqs = {p: [wire(k + 3 * i, p)["observation/state"] for k in range(4)] for i, p in enumerate(prompts)}
+    want = {p: local_echo_episode(policy, echo, seqs[p], p, 0) for p in prompts}
+    vanilla = direct(policy, seqs[prompts[0]], prompts[0], 0)
+    assert not np.allclose(want[prompts[0]][1], vanilla[1], atol=1e-4)  # the short-term memory acts
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    got: dict = {}
+    barrier = threading.Barrier(len(prompts))
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        def robot(p):
+            with PolicyClient(srv.url) as c:
+                out = []
+                for s in seqs[p]:
+                    barrier.wait(10)  # all robots in flight together, so their rows share batches
+                    out.append(c.infer({"observation/state": s, "prompt": p})["actions"])
+                got[p] = out
+
+        threads = [threading.Thread(target=robot, args=(p,)) for p in prompts]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+    assert service.batcher.rows > service.batcher.batches  # some batches held several robots
+    for p in prompts:
+        for g, w in zip(got[p], want[p], strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+
+
+def test_memory_commit_discard_and_failed_requests(tmp_path):
+    from echo_vla.memory.store import MemoryBank
+
+    policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        with PolicyClient(srv.url) as client:
+            client.infer(wire(0))
+            client.infer(dict(wire(1), subgoal="grasp bowl"))
+            with pytest.raises(ServerError, match="has shape"):  # a failed request with a mark writes nothing
+                client.infer(dict(wire(2), subgoal="bad", **{"observation/state": np.zeros(5)}))
+            with pytest.raises(ServerError, match="'subgoal' must be a non-empty string"):
+                client.infer(dict(wire(2), subgoal=""))
+            assert bank.counts()["pool"] == 1
+            client.infer(dict(wire(2), subgoal="place bowl"))
+            summary = client.end_episode(True)
+            assert summary["committed"] == 2 and len(summary["entry_ids"]) == 2
+            assert bank.counts() == {"pool": 0, "committed": 2, "tree": 0}
+            kept = [bank.get(i) for i in summary["entry_ids"]]
+            assert [e.subgoal for e in kept] == ["grasp bowl", "place bowl"]
+            assert all(e.instruction == wire(0)["prompt"] and e.episode_id == summary["episode_id"] for e in kept)
+            assert [e.step for e in kept] == [1, 2] and kept[0].actions.shape == (10, 7)
+            failed = client.infer(dict(wire(3, "open the drawer"), subgoal="pull"))["episode_id"]
+            assert client.end_episode(False) == {"committed": 0, "discarded": 1, "entry_ids": [], "lookups": 1,
+                                                 "episode_id": failed, "success": False, "steps": 1}
+            assert bank.counts()["pool"] == 0
+            client.infer(dict(wire(5), subgoal="left open"))  # the disconnect discards it
+            assert bank.counts()["pool"] == 1
+    reopened = MemoryBank.open(tmp_path / "bank")
+    assert reopened.counts() == {"pool": 0, "committed": 2, "tree": 0}
+    reopened.close()
+
+
+def test_gripper_judge_records_grasp_and_release(tmp_path):
+    policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="gripper")
+
+    def libero_state(width):
+        return np.array([0.1, 0.0, 0.2, 0.0, 0.0, 0.0, width / 2, -width / 2])
+
+    widths = [0.078] * 3 + [0.06, 0.045, 0.04, 0.04, 0.04, 0.04] + [0.06, 0.078, 0.078, 0.078, 0.078]
+    with BackgroundServer(service, ServerConfig(port=0)) as srv, PolicyClient(srv.url) as client:
+        for w in widths:
+            client.infer({"observation/state": libero_state(w), "prompt": "put the bowl on the plate"})
+        summary = client.end_episode(True)
+        subgoals = [bank.get(i).subgoal for i in summary["entry_ids"]]
+    assert subgoals == ["grasp_1", "release_1"]
+
+
+def test_echo_variant_consolidates_in_the_background(tmp_path):
+    policy, echo, bank = echo_parts(tmp_path, variant="echo")
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    with BackgroundServer(service, ServerConfig(port=0)) as srv, PolicyClient(srv.url) as client:
+        for k in range(3):
+            client.infer(dict(wire(k), subgoal=f"step {k}"))
+        summary = client.end_episode(True)
+        assert summary["consolidation"] == "scheduled"
+        assert service.consolidator.wait(timeout=30)
+        counts = bank.counts()
+        assert counts["committed"] == 0 and counts["pool"] == 0 and bank.version >= 1
+        assert sum(e.count for e in bank.tree.table.entries()) == 3  # every committed entry (merged or not)
+        # the next episode retrieves from the consolidated tree
+        client.infer(wire(9, "put the bowl on the plate"))
+        assert service.metadata()["memory"]["tree"] == counts["tree"]

@@ -1,35 +1,50 @@
-"""Serving TinyPi0 (optionally with ECHO memory) behind the :mod:`echo_vla.serve.protocol` contract.
+"""Serving TinyPi0 with ECHO memory behind the :mod:`echo_vla.serve.protocol` contract.
 
-One :class:`EchoPolicyService` holds the policy weights and the memory bank; each connection's
-:class:`EchoSession` keeps its own episode state: the sampling noise generator (seeded per episode, so an
-episode's actions do not depend on what other robots do), the sub-goal tracker, and its ECHO state.
+One :class:`EchoPolicyService` holds what every robot shares: the policy weights, the HAE and the trained
+memory pathway, the durable :class:`~echo_vla.memory.store.MemoryBank` and its background consolidator.
+Each connection's :class:`EchoSession` holds one robot's episode state: its own ``EchoMemory`` view (short-term
+buffer, pending entries, traces) over the shared modules and bank, the sampling-noise generator (seeded per
+episode, so a robot's actions never depend on what other robots do) and the sub-goal tracker.
 
-The policy is shared, and its adapter hooks are per model, so one thread runs it: a :class:`Batcher` takes
-the requests waiting at that moment (from any number of robots) and samples them as one batch. Nothing waits
-for a batch to fill: a lone request runs at once, and under load the requests that queued during one forward
-pass share the next. Each row keeps its own noise (drawn from its session's generator), so batching never
-changes a robot's actions beyond float rounding.
+The policy and its adapter hooks are per model, so one thread runs it: a :class:`Batcher` takes the requests
+waiting at that moment (from any number of robots) and samples them as one batch. Nothing waits for a batch to
+fill: a lone request runs at once; under load the requests that queued during one forward pass share the
+next. Each row keeps its own noise and its own ECHO state (the adapter's residual is computed row by row by
+each robot's ``EchoMemory``), so batching changes a robot's actions by float rounding at most.
+
+Memory writes follow the commit rule: a sub-goal transition (from the proprioceptive gripper judge, or marked
+by the client with ``"subgoal": name``) appends the state's entry to the bank's unconsolidated pool; the
+client's ``"episode_end": {"success": true}`` commits the episode and schedules background consolidation;
+anything else (failure, a new episode, a disconnect, shutdown) discards it. A request that fails writes nothing
+and leaves the short-term buffer, the noise stream and the tracker as they were.
 """
 
 from __future__ import annotations
 
+import copy
+import logging
 import queue
 import threading
+from collections import deque
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from echo_vla.policies.tiny_pi0 import TinyPi0
+from echo_vla.policies.base import BackboneAdapter
+from echo_vla.policies.tiny_pi0 import TinyPi0, TinyPi0Adapter
 from echo_vla.serve.spec import ArraySpec, ObservationSpec
 
-__all__ = ["Batcher", "EchoPolicyService", "EchoSession", "STATE_KEY", "IMAGE_KEYS"]
+__all__ = ["Batcher", "EchoPolicyService", "EchoSession", "STATE_KEY", "IMAGE_KEYS", "SUBGOAL_KEY"]
+
+log = logging.getLogger("echo_vla.serve")
 
 STATE_KEY = "observation/state"
 IMAGE_KEYS = ("observation/image", "observation/wrist_image")
+SUBGOAL_KEY = "subgoal"  # set by the session from the optional control key of the same name
 
 
 @dataclass
@@ -37,11 +52,18 @@ class _Request:
     state: np.ndarray  # [S] float32
     prompt: str
     noise: torch.Tensor  # [1, H, A]
+    session: EchoSession | None = None
     future: Future = field(default_factory=Future)
 
 
+@dataclass
+class _Row:
+    actions: np.ndarray  # [H, A]
+    h_last: torch.Tensor | None  # [D] prefix state of this observation (for memory entries)
+
+
 class Batcher:
-    """One worker thread that runs ``run_batch(requests) -> [B, H, A]`` on whatever requests are waiting.
+    """One worker thread that runs ``run_batch(requests) -> list of per-row results`` on waiting requests.
 
     ``submit`` blocks its caller until that request's row is ready. If a batch raises, its requests are
     retried one by one so that only the request at fault gets the error.
@@ -57,7 +79,7 @@ class Batcher:
         self.batches = 0
         self.rows = 0
 
-    def submit(self, request: _Request) -> np.ndarray:
+    def submit(self, request: _Request) -> Any:
         if not self._thread.is_alive():
             raise RuntimeError("the inference worker has stopped (server shutting down)")
         self._queue.put(request)
@@ -110,22 +132,81 @@ class Batcher:
                 r.future.set_exception(RuntimeError("server shutting down"))
 
 
-class EchoPolicyService:
-    """TinyPi0 (+ ECHO) for the websocket server. ``variant="vanilla"`` serves the bare policy."""
+class _RowRouter:
+    """The adapter's ``ResidualSource`` for a batch of robots: row i asks robot i's ``EchoMemory``.
 
-    def __init__(self, policy: TinyPi0, *, variant: str = "vanilla", seed: int = 0, image_size: int = 224,
-                 name: str = "tiny-pi0", max_batch: int = 16) -> None:
+    It also keeps ``h_last`` of every row, the state a memory entry is made of.
+    """
+
+    def __init__(self) -> None:
+        self.sessions: list[EchoSession] = []
+        self.h_last: torch.Tensor | None = None
+
+    def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
+        self.h_last = BackboneAdapter.pick_last(h, h_mask).detach()
+        rows = []
+        for i, s in enumerate(self.sessions):
+            if s.echo is None:
+                rows.append(torch.zeros(1, 1, suffix.shape[-1], dtype=suffix.dtype))
+            else:
+                rows.append(s.echo.residual(h[i : i + 1], h_mask[i : i + 1], suffix[i : i + 1]).reshape(1, 1, -1))
+        return torch.cat(rows).to(suffix.dtype)
+
+
+def _session_echo(proto: Any) -> Any:
+    """A per-robot ``EchoMemory`` sharing the prototype's HAE, trained modules and memory bank.
+
+    Consolidation after a commit is the service's job (in the background), so the copy never consolidates
+    inline.
+    """
+    from echo_vla.fusion import EchoMemory
+
+    cfg = replace(proto.config, consolidate_on_end=False)
+    echo = EchoMemory(proto.hae, proto.expert_dim, memory=proto.memory, config=cfg,
+                      retriever=proto._explicit_retriever)
+    echo.alignment, echo.gate, echo.injector, echo.null_slot = proto.alignment, proto.gate, proto.injector, proto.null_slot
+    return echo.eval()
+
+
+def _gripper_judge(state_dim: int) -> Any | None:
+    from echo_vla.subgoals.gripper import GripperConfig, GripperEventJudge
+
+    if state_dim == 8:
+        return GripperEventJudge(GripperConfig.libero())
+    if state_dim == 39:
+        return GripperEventJudge(GripperConfig.metaworld())
+    return None
+
+
+class EchoPolicyService:
+    """TinyPi0 (+ ECHO) for the websocket server.
+
+    ``echo``: a loaded or fresh ``EchoMemory`` (the prototype; sessions share its modules and memory), or
+    ``None`` to serve the bare policy. ``bank``: the ``MemoryBank`` the prototype writes to (closed by
+    :meth:`close`). ``judge``: ``"gripper"`` detects grasp/release transitions from the state (LIBERO and
+    Meta-World layouts), ``"client"`` records only transitions the client marks with ``"subgoal"``.
+    """
+
+    def __init__(self, policy: TinyPi0, *, echo: Any | None = None, bank: Any | None = None, seed: int = 0,
+                 image_size: int = 224, name: str = "tiny-pi0", max_batch: int = 16, judge: str = "gripper") -> None:
         if policy.config.image_dim:
             raise ValueError(
                 f"this TinyPi0 takes {policy.config.image_dim}-d image features, which the openpi wire format "
                 "does not carry; serve a policy built with image_dim=0"
             )
-        if variant != "vanilla":
-            raise ValueError(f"variant {variant!r} needs ECHO memory; this build serves only 'vanilla'")
+        if judge not in ("gripper", "client"):
+            raise ValueError(f"judge must be 'gripper' or 'client', got {judge!r}")
+        if echo is not None and int(echo.hae.in_dim) != policy.config.width:
+            raise ValueError(f"the HAE encodes {echo.hae.in_dim}-d states but the policy's prefix width is "
+                             f"{policy.config.width}")
+        if echo is not None and echo.expert_dim != policy.config.expert_width:
+            raise ValueError(f"the ECHO pathway injects into {echo.expert_dim}-d suffixes but the policy's action "
+                             f"expert is {policy.config.expert_width}-d")
         self.policy = policy.eval()
-        self.variant, self.seed, self.image_size, self.name = variant, int(seed), image_size, name
+        self.echo, self.bank = (echo.eval() if echo is not None else None), bank
+        self.variant = echo.variant if echo is not None else "vanilla"
+        self.seed, self.image_size, self.name, self.judge = int(seed), image_size, name, judge
         self.closed = False
-        self.batcher = Batcher(self._sample_batch, max_batch=max_batch)
         cfg = policy.config
         image = ArraySpec((image_size, image_size, 3), kinds="u", cast=None, itemsize=1)
         # The wire carries the cameras (openpi's LIBERO client always sends them); this policy reads
@@ -135,32 +216,80 @@ class EchoPolicyService:
             text=("prompt",),
             optional=frozenset(IMAGE_KEYS),
         )
+        self.router = _RowRouter()
+        self.adapter = TinyPi0Adapter().attach(self.policy, self.router) if echo is not None else None
+        self.consolidator = None
+        if bank is not None and echo is not None and echo.config.consolidates:
+            from echo_vla.memory.consolidation import BackgroundConsolidator
+
+            self.consolidator = BackgroundConsolidator(bank).start()
+        self.batcher = Batcher(self._sample_batch, max_batch=max_batch)
 
     @classmethod
-    def from_paths(cls, policy: str | Path, memory: str | Path | None = None, variant: str = "echo",
-                   seed: int = 0, text_encoder: Any = None) -> EchoPolicyService:
-        """Load a TinyPi0 checkpoint folder (and, for ECHO variants, the memory bank folder)."""
+    def from_paths(cls, policy: str | Path, *, memory: str | Path | None = None, hae: str | Path | None = None,
+                   echo: str | Path | None = None, variant: str = "echo", seed: int = 0, judge: str = "gripper",
+                   text_encoder: Any = None, warm_up: bool = True) -> EchoPolicyService:
+        """Load a TinyPi0 checkpoint; for ECHO also the HAE, the pathway (``echo``; a fresh, zero-initialised
+        one when omitted) and the memory bank folder (created when it does not exist yet)."""
         path = Path(policy)
         if not path.is_dir():
             raise ValueError(f"--policy {policy}: not a folder (expected a TinyPi0 checkpoint or 'linear')")
         model = TinyPi0.load(path, text_encoder=text_encoder)
-        if memory is None and variant != "vanilla":
-            raise ValueError(f"variant {variant!r} needs --memory BANK (or use --variant vanilla)")
-        service = cls(model, variant=variant, seed=seed, name=f"tiny-pi0:{path.name}")
-        service.warm_up()
+        echo_memory = bank = None
+        if variant != "vanilla" or hae is not None:
+            if hae is None:
+                raise ValueError(f"variant {variant!r} needs --hae (the HyperbolicAutoencoder checkpoint)")
+            from echo_vla.fusion import EchoConfig, EchoMemory
+            from echo_vla.hae import load_hae
+
+            autoencoder = load_hae(hae, in_dim=model.config.width)
+            needs_bank = EchoConfig(variant=variant, latent_dim=autoencoder.latent_dim).uses_retrieval
+            if memory is not None:
+                from echo_vla.memory.store import MemoryBank
+
+                bank = MemoryBank(memory, dim=autoencoder.latent_dim + 1, c=float(autoencoder.c))
+            elif needs_bank:
+                raise ValueError(f"variant {variant!r} retrieves memories: pass --memory BANK")
+            try:
+                if echo is not None:
+                    echo_memory = EchoMemory.load(echo, autoencoder, memory=bank, variant=variant)
+                else:
+                    heads = 8 if autoencoder.latent_dim % 8 == 0 else 1
+                    config = EchoConfig(variant=variant, latent_dim=autoencoder.latent_dim, heads=heads)
+                    echo_memory = EchoMemory(autoencoder, model.config.expert_width, memory=bank, config=config)
+                    log.warning("no --echo pathway given: serving a fresh one (zero residual; it records memories)")
+            except Exception:
+                if bank is not None:
+                    bank.close()
+                raise
+        service = cls(model, echo=echo_memory, bank=bank, seed=seed, judge=judge, name=f"tiny-pi0:{path.name}")
+        if warm_up:
+            service.warm_up()
         return service
 
     # --- PolicyService ---------------------------------------------------------------------------------
+    def memory_counts(self) -> dict[str, Any] | None:
+        if self.bank is None:
+            return None
+        counts = self.bank.counts()
+        return {"path": str(self.bank.path), "entries": counts["committed"] + counts["tree"], **counts,
+                "version": self.bank.version}
+
     def metadata(self) -> dict[str, Any]:
         cfg = self.policy.config
-        return {
+        meta = {
             "policy": self.name,
             "action_horizon": cfg.chunk_size,
             "action_dim": cfg.action_dim,
             "state_dim": cfg.state_dim,
             "variant": self.variant,
+            "judge": self.judge,
             "observation_spec": self.spec.describe(),
         }
+        counts = self.memory_counts()
+        if counts is not None:
+            meta["memory"] = counts
+        return meta
 
     def observation_spec(self) -> ObservationSpec:
         return self.spec
@@ -169,7 +298,16 @@ class EchoPolicyService:
         return EchoSession(self)
 
     def close(self) -> None:
+        """Stop inference, let a running consolidation finish, and close the bank (every write is durable)."""
+        if self.closed:
+            return
         self.batcher.close()
+        if self.consolidator is not None:
+            self.consolidator.stop()
+        if self.adapter is not None:
+            self.adapter.detach()
+        if self.bank is not None:
+            self.bank.close()
         self.closed = True
 
     def warm_up(self, prompt: str = "pick up the object") -> None:
@@ -178,20 +316,42 @@ class EchoPolicyService:
 
     # --- inference -------------------------------------------------------------------------------------
     @torch.no_grad()
-    def _sample_batch(self, batch: list[_Request]) -> np.ndarray:
+    def _sample_batch(self, batch: list[_Request]) -> list[_Row]:
         states = torch.from_numpy(np.stack([r.state for r in batch]))
         tokens, mask = self.policy.encode_instructions([r.prompt for r in batch])
         noise = torch.cat([r.noise for r in batch])
-        return self.policy.sample_actions(states, tokens, mask, noise=noise).cpu().numpy()
+        if self.adapter is None:
+            actions = self.policy.sample_actions(states, tokens, mask, noise=noise).cpu().numpy()
+            return [_Row(a, None) for a in actions]
+        sessions = [r.session for r in batch]
+        snapshots = [s.snapshot() if s is not None else None for s in sessions]
+        self.router.sessions, self.router.h_last = [s or _NO_SESSION for s in sessions], None
+        try:
+            actions = self.policy.sample_actions(states, tokens, mask, noise=noise).cpu().numpy()
+        except Exception:
+            for s, snap in zip(sessions, snapshots, strict=True):
+                if s is not None:
+                    s.restore(snap)  # the rows are retried one by one: push each buffer once
+            raise
+        h_last = self.router.h_last
+        return [_Row(a, None if h_last is None else h_last[i].clone()) for i, a in enumerate(actions)]
 
-    def act(self, state: np.ndarray, prompt: str, generator: torch.Generator) -> np.ndarray:
-        """One raw action chunk ``[H, action_dim]``; ``generator`` supplies this request's noise.
+    def act(self, state: np.ndarray, prompt: str, generator: torch.Generator,
+            session: EchoSession | None = None) -> _Row:
+        """One raw action chunk ``[H, action_dim]`` (and the prefix state); ``generator`` supplies the noise.
 
         The noise is drawn exactly as ``TinyPi0.act`` draws it, so a served episode reproduces a local one.
         """
         cfg = self.policy.config
         noise = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=generator)
-        return self.batcher.submit(_Request(np.asarray(state, dtype=np.float32), prompt, noise))
+        return self.batcher.submit(_Request(np.asarray(state, dtype=np.float32), prompt, noise, session))
+
+
+class _NoSession:
+    echo = None
+
+
+_NO_SESSION = _NoSession()
 
 
 class EchoSession:
@@ -199,28 +359,85 @@ class EchoSession:
 
     def __init__(self, service: EchoPolicyService) -> None:
         self.service = service
+        self.echo = _session_echo(service.echo) if service.echo is not None else None
         self.episode_key: str | None = None
         self.prompt: str | None = None
         self.generator = torch.Generator()
+        self.tracker: Any | None = None
         self.steps = 0
+        self.recorded: list[str] = []
 
+    # --- state that a failed request must leave untouched ---------------------------------------------
+    def snapshot(self) -> tuple:
+        if self.echo is None:
+            return ()
+        return (deque(self.echo.buffer._items, maxlen=self.echo.buffer.max_len), len(self.echo.traces),
+                self.echo._lookups)
+
+    def restore(self, snap: tuple) -> None:
+        if self.echo is None or not snap:
+            return
+        items, n_traces, lookups = snap
+        self.echo.buffer._items = deque(items, maxlen=self.echo.buffer.max_len)
+        del self.echo.traces[n_traces:]
+        self.echo._lookups = lookups
+
+    # --- ServedPolicy ----------------------------------------------------------------------------------
     def start_episode(self, episode_key: str, prompt: str) -> None:
-        self.episode_key, self.prompt, self.steps = episode_key, prompt, 0
+        self.episode_key, self.prompt, self.steps, self.recorded = episode_key, prompt, 0, []
         self.generator.manual_seed(self.service.seed)
+        self.tracker = None
+        if self.echo is not None:
+            self.echo.reset(prompt, episode_id=episode_key, source="serve")
+            judge = _gripper_judge(self.service.policy.config.state_dim) if self.service.judge == "gripper" else None
+            if judge is not None:
+                from echo_vla.subgoals.base import SubgoalTracker
+
+                self.tracker = SubgoalTracker(judge, judge.plan(prompt), ordered=True,
+                                              window=judge.cfg.settle_steps + 1)
 
     def infer(self, obs: dict[str, Any]) -> np.ndarray:
         assert self.prompt is not None, "start_episode first"
         state = np.asarray(obs[STATE_KEY], dtype=np.float32)
-        # Keep the generator's state if inference fails, so a failed request changes nothing.
-        snapshot = self.generator.get_state()
+        generator_state, snap = self.generator.get_state(), self.snapshot()
         try:
-            actions = self.service.act(state, self.prompt, self.generator)
+            row = self.service.act(state, self.prompt, self.generator, session=self)
+            tracker = self.tracker
+            if self.echo is not None:
+                tracker, names = self._transitions(state, obs.get(SUBGOAL_KEY))
+                for name in names:  # durable in the pool when this returns; committed only on success
+                    entry = self.echo.record_transition(row.h_last, name, row.actions, step=self.steps)
+                    self.recorded.append(entry.id)
         except Exception:
-            self.generator.set_state(snapshot)
+            self.generator.set_state(generator_state)
+            self.restore(snap)
             raise
+        self.tracker = tracker
         self.steps += 1
-        return actions
+        return row.actions
+
+    def _transitions(self, state: np.ndarray, client_subgoal: str | None) -> tuple[Any, list[str]]:
+        """Sub-goals reached at this observation; works on a copy of the tracker (kept only on success)."""
+        names = [client_subgoal] if client_subgoal else []
+        tracker = self.tracker
+        if tracker is not None:
+            tracker = copy.deepcopy(tracker)
+            if self.steps == 0:
+                tracker.arm({"state": state})
+            else:
+                names += [e.name for e in tracker.update(self.steps - 1, {"state": state})]
+        return tracker, names
 
     def end_episode(self, success: bool) -> dict[str, Any]:
-        self.episode_key, self.prompt = None, None
-        return {"committed": 0, "discarded": 0}
+        recorded, self.recorded = self.recorded, []
+        self.episode_key, self.prompt, self.tracker = None, None, None
+        if self.echo is None:
+            return {"committed": 0, "discarded": 0}
+        summary = self.echo.end_episode(bool(success))
+        out: dict[str, Any] = {"committed": len(recorded) if success else 0,
+                               "discarded": 0 if success else len(recorded), "entry_ids": recorded if success else [],
+                               "lookups": int(summary.get("lookups", 0))}
+        if success and recorded and self.service.consolidator is not None:
+            self.service.consolidator.idle()
+            out["consolidation"] = "scheduled"
+        return out

@@ -5,6 +5,7 @@ carries ``"reset": true``, or when its ``"episode_id"`` differs from the current
 implicitly (new episode, disconnect, shutdown) ends as unsuccessful, so its pending memories are discarded:
 nothing reaches the long-term memory without a passed check. ``"episode_end": {"success": bool}`` ends it
 explicitly; that message is a control message and is answered with the episode summary instead of actions.
+``"subgoal": name`` on an observation marks it as a sub-goal transition (a client-side judge).
 """
 
 from __future__ import annotations
@@ -34,8 +35,8 @@ def _as_bool(key: str, value: Any) -> bool:
     raise ProtocolError(f"{key!r} must be a boolean, got {type(value).__name__}")
 
 
-def _parse_control(msg: dict) -> tuple[bool, str | None, bool | None]:
-    """``(reset, episode_id, episode_end_success)`` from a message's control keys."""
+def _parse_control(msg: dict) -> tuple[bool, str | None, bool | None, str | None]:
+    """``(reset, episode_id, episode_end_success, subgoal)`` from a message's control keys."""
     reset = _as_bool("reset", msg["reset"]) if "reset" in msg else False
     episode_id = None
     if "episode_id" in msg:
@@ -53,7 +54,13 @@ def _parse_control(msg: dict) -> tuple[bool, str | None, bool | None]:
         if not isinstance(raw, dict) or "success" not in raw:
             raise ProtocolError("'episode_end' must be a map {'success': bool}")
         end = _as_bool("episode_end.success", raw["success"])
-    return reset, episode_id, end
+    subgoal = None
+    if "subgoal" in msg:
+        subgoal = msg["subgoal"]
+        if not isinstance(subgoal, str) or not subgoal.strip() or len(subgoal) > _MAX_EPISODE_ID_CHARS:
+            raise ProtocolError(f"'subgoal' must be a non-empty string of at most {_MAX_EPISODE_ID_CHARS} characters")
+        subgoal = subgoal.strip()
+    return reset, episode_id, end, subgoal
 
 
 def _check_actions(actions: Any) -> np.ndarray:
@@ -114,13 +121,15 @@ class Session:
         msg = codec.unpack(raw)
         if not isinstance(msg, dict):
             raise ProtocolError(f"a message must be a msgpack map, got {type(msg).__name__}")
-        reset, client_episode_id, end_success = _parse_control(msg)
+        reset, client_episode_id, end_success, subgoal = _parse_control(msg)
         if end_success is not None:
             if self.episode_key is None:
                 raise ProtocolError("'episode_end' received but no episode is running on this connection")
             reply: dict[str, Any] = {"episode": self.end(end_success)}
         else:
             obs = self.spec.validate({k: v for k, v in msg.items() if k not in CONTROL_KEYS})
+            if subgoal is not None:
+                obs["subgoal"] = subgoal  # the client's judge marks this observation as a sub-goal transition
             prompt = obs.get("prompt", "")
             new_episode = (
                 self.episode_key is None

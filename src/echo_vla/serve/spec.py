@@ -12,7 +12,7 @@ from echo_vla.serve.codec import ProtocolError
 __all__ = ["ArraySpec", "ObservationSpec", "libero_spec", "CONTROL_KEYS"]
 
 # Keys the server reads itself; they never reach the policy.
-CONTROL_KEYS = ("reset", "episode_id", "episode_end")
+CONTROL_KEYS = ("reset", "episode_id", "episode_end", "subgoal")
 
 
 @dataclass(frozen=True)
