@@ -14,7 +14,6 @@ import torch
 from typer.testing import CliRunner
 
 from echo_vla.geometry import dist, expmap, expmap0, lorentz_centroid, lorentz_norm, project_tangent
-from echo_vla.memory import ConeTreeRetriever
 from echo_vla.viz import (
     EntryColumns,
     NodeView,
@@ -34,7 +33,7 @@ from echo_vla.viz import (
     visited_from_search_trace,
     visits_per_depth,
 )
-from echo_vla.viz.demo import demo_queries, demo_tree
+from echo_vla.viz.demo import demo_traces, demo_tree, write_demo
 from echo_vla.viz.runs import load_traces, parse_latency, parse_sweep
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -53,26 +52,7 @@ def snap(tree):
 @pytest.fixture(scope="module")
 def traces(tree):
     """A run's traces.jsonl records from real cone-tree searches: 3 episodes x 8 steps."""
-    z, ins, sg = demo_queries(24, seed=1)
-    ret = ConeTreeRetriever(tree, beam_width=3, count_hits=False)
-    out = []
-    for i in range(24):
-        res = ret.search(torch.from_numpy(z[i]), k=5)
-        out.append(
-            {
-                "episode": f"ep{i // 8}",
-                "step": i % 8,
-                "instruction": ins[i],
-                "subgoal": sg[i // 2 * 2],  # sub-goal changes every second step
-                "topk": [
-                    {"id": e.id, "instruction": e.instruction, "subgoal": e.subgoal, "score": float(s)}
-                    for e, s in zip(res.entries, res.scores, strict=True)
-                ],
-                "visited": visited_from_search_trace(res.trace),
-                "_raw": res.trace,
-            }
-        )
-    return out
+    return demo_traces(tree, 24, seed=1, with_raw=True)
 
 
 def _write_run(run: Path, traces) -> None:
@@ -406,3 +386,39 @@ def test_cli_verbs(snap, traces, tmp_path):
     assert (tmp_path / "s" / "alpha_sweep.png").read_bytes()[:8] == PNG
     res = runner.invoke(app, ["viz", str(tmp_path / "missing"), "--out", str(tmp_path / "g")])
     assert res.exit_code == 2 and "no memory bank" in res.output
+
+
+def test_load_bank_reads_a_real_memory_bank(tree, tmp_path):
+    from echo_vla.memory import ConeTreeConfig
+    from echo_vla.memory.store import MemoryBank
+    from echo_vla.viz import load_bank
+
+    entries = tree.table.entries()
+    for i, e in enumerate(entries):
+        e.episode_id = f"ep{i % 3}"
+    cfg = ConeTreeConfig(leaf_capacity=16, min_split_size=8)
+    with MemoryBank(tmp_path / "bank", dim=tree.dim, config=cfg) as bank:
+        bank.append_many(entries)
+        bank.commit("ep0")
+        bank.commit("ep1")
+        bank.discard("ep2")  # never reaches the tree, so never reaches a figure
+        bank.consolidate()
+        expected = bank.tree.stats()
+    snap = load_bank(tmp_path / "bank")
+    kept = {e.id for e in entries if e.episode_id != "ep2"}
+    assert snap.n_memories == expected["entries"] and int(snap.entries.count.sum()) == len(kept)
+    assert set(snap.entries.ids) <= kept
+    assert len(snap) == expected["nodes"] and snap.max_depth == expected["depth"]
+    assert load_bank(tmp_path / "bank").n_memories == snap.n_memories  # the bank was closed again
+    with pytest.raises(ValueError, match="no memory bank"):
+        load_bank(tmp_path / "nothing-here")
+
+
+def test_demo_writes_a_bank_and_a_run(tmp_path):
+    from echo_vla.viz import load_bank
+
+    bank, traces_path = write_demo(tmp_path, 120, n_queries=6)
+    snap = load_bank(bank)
+    traces = load_traces(traces_path)
+    assert snap.n_memories == 120 and len(traces) == 6
+    assert sum(node_visit_counts(traces, snap).values()) == sum(visits_per_depth(traces).visits)

@@ -41,7 +41,8 @@ def viz_cmd(
     latency: Path | None = typer.Option(
         None, "--latency", help=f"Benchmark rows for the latency figure [default: {DEFAULT_LATENCY} if present]."
     ),
-    max_depth: int = typer.Option(5, "--max-depth", min=0, help="Deepest band of the icicle and the disk view."),
+    max_depth: int = typer.Option(5, "--max-depth", min=0, help="Deepest band of the icicle."),
+    disk_depth: int = typer.Option(3, "--disk-depth", min=0, help="Deepest tree nodes drawn on the Poincaré disk."),
     max_points: int = typer.Option(3000, "--max-points", min=1, help="Memories drawn on the Poincaré disk."),
     chosen_alpha: float | None = typer.Option(
         None, "--chosen-alpha", help="alpha_0 to star when the sweep does not name one [default: 0.03]."
@@ -62,7 +63,7 @@ def viz_cmd(
     try:
         tree = load_bank(bank)
         summary = render_figures(
-            tree, out, run=run, latency=latency, max_depth=max_depth, max_points=max_points,
+            tree, out, run=run, latency=latency, max_depth=max_depth, disk_depth=disk_depth, max_points=max_points,
             chosen_alpha=chosen_alpha, min_recall=min_recall, top_k=top_k, seed=seed,
         )
     except ValueError as exc:

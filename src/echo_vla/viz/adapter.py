@@ -62,19 +62,17 @@ def load_bank(path: str | Path) -> TreeSnapshot:
         raise ValueError(f"no memory bank at {path}")
     if path.is_file() and path.suffix == ".json":
         return TreeSnapshot.load_json(path)
-    from echo_vla import memory  # the memory package is only needed for real banks
-
     if path.is_dir():
-        bank_cls = getattr(memory, "MemoryBank", None)
-        if bank_cls is None:
-            raise ValueError("this echo_vla.memory has no MemoryBank; pass a tree-snapshot JSON instead")
-        bank = bank_cls.open(path) if hasattr(bank_cls, "open") else bank_cls(path)
+        try:  # the memory package is only needed for real banks
+            from echo_vla.memory import MemoryBank
+        except ImportError:
+            from echo_vla.memory.store import MemoryBank
+
+        bank = MemoryBank.open(path)
         try:
             return snapshot_from_tree(bank.tree)
         finally:
-            close = getattr(bank, "close", None)
-            if callable(close):
-                close()
+            bank.close()
     raise ValueError(f"{path} is neither a memory bank directory nor a tree-snapshot JSON ({SNAPSHOT_FORMAT})")
 
 

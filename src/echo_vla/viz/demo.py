@@ -4,16 +4,21 @@ Vectors come from ``echo_vla.memory.synthetic`` (suite -> task -> sub-goal hiera
 memory gets the instruction of its task, the sub-goal text of its sub-goal and its suite as source, and
 all of them go into a real ``ConeTree``. Run ``python -m echo_vla.viz.demo OUT.json`` to save it as a
 tree-snapshot JSON that every ``echo-vla viz`` verb accepts.
+
+``python -m echo_vla.viz.demo DIR`` writes ``DIR/tree.json`` and ``DIR/run/traces.jsonl``: real cone-tree
+searches of held-out queries, in the format eval runs write (docs/viz.md).
 """
 
 from __future__ import annotations
 
+import json
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["SUITES", "demo_tree", "demo_snapshot"]
+__all__ = ["SUITES", "demo_tree", "demo_queries", "demo_traces", "demo_snapshot", "write_demo"]
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal")
 _OBJECTS = ("black bowl", "white mug", "wine bottle", "cream cheese", "ketchup", "alphabet soup")
@@ -61,9 +66,57 @@ def demo_snapshot(n: int = 300, *, seed: int = 0):
     return snapshot_from_tree(demo_tree(n, seed=seed))
 
 
-if __name__ == "__main__":  # python -m echo_vla.viz.demo OUT.json [N]
+def demo_traces(tree: Any, n_queries: int = 24, *, steps_per_episode: int = 8, k: int = 5, seed: int = 1,
+                with_raw: bool = False) -> list[dict[str, Any]]:
+    """``traces.jsonl`` records of real beam searches (beam width 3) over ``tree``: one per query, grouped
+    into episodes of ``steps_per_episode`` steps whose sub-goal changes every second step.
+    ``with_raw`` keeps the retriever's own trace under ``"_raw"`` (tests compare against it)."""
+    import torch
+
+    from echo_vla.memory import ConeTreeRetriever
+
+    from .adapter import visited_from_search_trace
+
+    z, ins, sg = demo_queries(n_queries, dim=tree.dim, seed=seed)
+    ret = ConeTreeRetriever(tree, beam_width=3, count_hits=False)
+    out = []
+    for i in range(n_queries):
+        res = ret.search(torch.from_numpy(z[i]), k=k)
+        rec: dict[str, Any] = {
+            "episode": f"ep{i // steps_per_episode}",
+            "step": i % steps_per_episode,
+            "instruction": ins[i],
+            "subgoal": sg[i // 2 * 2],
+            "topk": [
+                {"id": e.id, "instruction": e.instruction, "subgoal": e.subgoal, "score": float(s)}
+                for e, s in zip(res.entries, res.scores, strict=True)
+            ],
+            "visited": visited_from_search_trace(res.trace),
+        }
+        if with_raw:
+            rec["_raw"] = res.trace
+        out.append(rec)
+    return out
+
+
+def write_demo(out: str | Path, n: int = 300, *, seed: int = 0, n_queries: int = 24) -> tuple[Path, Path]:
+    """Write ``out/tree.json`` (a tree snapshot) and ``out/run/traces.jsonl``; returns both paths."""
+    out = Path(out)
+    (out / "run").mkdir(parents=True, exist_ok=True)
+    tree = demo_tree(n, seed=seed)
+    from .adapter import snapshot_from_tree
+
+    bank = snapshot_from_tree(tree).save_json(out / "tree.json")
+    traces = out / "run" / "traces.jsonl"
+    with traces.open("w") as fh:
+        for rec in demo_traces(tree, n_queries, seed=seed + 1):
+            fh.write(json.dumps(rec) + "\n")
+    return bank, traces
+
+
+if __name__ == "__main__":  # python -m echo_vla.viz.demo DIR [N]
     if len(sys.argv) < 2:
-        sys.exit("usage: python -m echo_vla.viz.demo OUT.json [N]")
-    snap = demo_snapshot(int(sys.argv[2]) if len(sys.argv) > 2 else 300)
-    snap.save_json(sys.argv[1])
-    print(f"{sys.argv[1]}: {snap.n_memories} memories, {len(snap)} nodes, depth {snap.max_depth}")
+        sys.exit("usage: python -m echo_vla.viz.demo DIR [N]")
+    bank_path, traces_path = write_demo(sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 300)
+    print(f"{bank_path}: {json.loads(bank_path.read_text())['entries']['ids'].__len__()} memories")
+    print(f"{traces_path}: {sum(1 for _ in traces_path.open())} search traces")

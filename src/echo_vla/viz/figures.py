@@ -106,7 +106,7 @@ def plot_depth_stats(stats: DepthStats) -> Figure:
     ax2.set_ylabel("mean subtree size (memories)")
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, loc="upper center", fontsize=8)
+    ax.legend(h1 + h2, l1 + l2, loc="best", fontsize=8)
     ax.set_title("Depth statistics")
     fig.tight_layout()
     return fig
@@ -149,8 +149,12 @@ def plot_alpha_sweep(sweep: AlphaSweep, *, chosen: float | None = None) -> Figur
     else:
         ax.axvline(chosen, color="red", linestyle="--", label=f"chosen alpha_0 = {chosen:g} (not swept)")
     positive = a[a > 0]
-    if positive.size >= 2 and positive.max() / positive.min() > 20 and (a > 0).all():
-        ax.set_xscale("log")
+    if positive.size >= 2 and positive.max() / positive.min() > 20:
+        # a wide sweep reads best on a log axis; symlog keeps an alpha_0 = 0 (no injection) point on it
+        if (a > 0).all():
+            ax.set_xscale("log")
+        else:
+            ax.set_xscale("symlog", linthresh=float(positive.min()))
     ax.set_xlabel("base injection strength alpha_0")
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.02)

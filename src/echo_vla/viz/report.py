@@ -40,6 +40,7 @@ def render_figures(
     run: str | Path | None = None,
     latency: str | Path | None = None,
     max_depth: int | None = 5,
+    disk_depth: int | None = 3,
     max_points: int = 3000,
     chosen_alpha: float | None = None,
     min_recall: float = 0.95,
@@ -66,7 +67,7 @@ def render_figures(
     elif tree.n_memories == 0:
         skipped["poincare"] = "the tree holds no memories"
     else:
-        view = poincare_view(tree, max_depth=max_depth, max_points=max_points, seed=seed)
+        view = poincare_view(tree, max_depth=disk_depth, max_points=max_points, seed=seed)
         files["poincare"] = _save(plot_poincare(tree, view), out / "poincare.png", dpi)
         data["poincare"] = {"points": int(len(view.entry_rows)), "nodes": len(view.node_ids),
                             "explained": view.projection.explained.tolist()}
