@@ -18,7 +18,7 @@ FORMAT = "echo-vla-hae"
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
-_ARCH_KEYS = ("in_dim", "latent_dim", "hidden_dim", "dropout", "c", "learn_curvature")
+_ARCH_KEYS = ("in_dim", "latent_dim", "hidden_dim", "dropout", "c", "learn_curvature", "max_radius")
 
 
 class CheckpointError(ValueError):
@@ -94,9 +94,13 @@ def read_hae_config(path: str | os.PathLike) -> dict:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{cfg_path} is not valid JSON (corrupt or truncated): {exc}") from exc
     if not isinstance(config, dict) or config.get("format") != FORMAT:
-        raise CheckpointError(f"{cfg_path} is not an {FORMAT} config (format={config.get('format') if isinstance(config, dict) else None!r})")
+        raise CheckpointError(
+            f"{cfg_path} is not an {FORMAT} config (format={config.get('format') if isinstance(config, dict) else None!r})"
+        )
     if config.get("version") != FORMAT_VERSION:
-        raise CheckpointError(f"{cfg_path} has format version {config.get('version')!r}; this echo-vla reads version {FORMAT_VERSION}")
+        raise CheckpointError(
+            f"{cfg_path} has format version {config.get('version')!r}; this echo-vla reads version {FORMAT_VERSION}"
+        )
     missing = [k for k in (*_ARCH_KEYS, "tensors", "weights_sha256") if k not in config]
     if missing:
         raise CheckpointError(f"{cfg_path} lacks {', '.join(missing)}")
@@ -125,7 +129,9 @@ def load_hae(
     config = read_hae_config(root)
     for name, want in (("in_dim", in_dim), ("latent_dim", latent_dim)):
         if want is not None and config[name] != want:
-            raise CheckpointError(f"checkpoint {root} has {name}={config[name]}, but {name}={want} was expected")
+            raise CheckpointError(
+                f"checkpoint {root} has {name}={config[name]}, but {name}={want} was expected"
+            )
     weights = root / WEIGHTS_FILE
     if not weights.is_file():
         raise CheckpointError(f"checkpoint {root} has no {WEIGHTS_FILE}")
@@ -146,7 +152,9 @@ def load_hae(
     got = {k: tuple(v.shape) for k, v in tensors.items()}
     if set(expected) != set(got):
         missing, unexpected = sorted(set(expected) - set(got)), sorted(set(got) - set(expected))
-        raise CheckpointError(f"{weights} does not fit the configured model: missing {missing}, unexpected {unexpected}")
+        raise CheckpointError(
+            f"{weights} does not fit the configured model: missing {missing}, unexpected {unexpected}"
+        )
     wrong = [f"{k}: {got[k]} != {expected[k]}" for k in expected if got[k] != expected[k]]
     if wrong:
         raise CheckpointError(f"{weights} has tensors of the wrong shape for the config: {'; '.join(wrong)}")

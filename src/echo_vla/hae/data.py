@@ -85,7 +85,12 @@ class PairDataset:
                 instr.append(ep.instruction)
             if ep.extra_states is not None:
                 x = ep.extra_states
-                if not isinstance(x, torch.Tensor) or x.ndim != 2 or x.shape[1] != dim or not x.is_floating_point():
+                if (
+                    not isinstance(x, torch.Tensor)
+                    or x.ndim != 2
+                    or x.shape[1] != dim
+                    or not x.is_floating_point()
+                ):
                     raise ValueError(f"episode {e} extra_states must be a floating-point [T, {dim}] tensor")
                 if not bool(torch.isfinite(x).all()):
                     raise ValueError(f"episode {e} extra_states contains NaN or Inf")
@@ -108,9 +113,14 @@ class PairDataset:
         return self.parents[i], self.children[i]
 
 
-def save_pairs(path: str | os.PathLike, parents: torch.Tensor, children: torch.Tensor, recon: torch.Tensor | None = None) -> Path:
+def save_pairs(
+    path: str | os.PathLike, parents: torch.Tensor, children: torch.Tensor, recon: torch.Tensor | None = None
+) -> Path:
     """Write paired hidden states to a safetensors file with tensors ``parents``, ``children`` [, ``recon``]."""
-    tensors = {"parents": parents.detach().float().contiguous(), "children": children.detach().float().contiguous()}
+    tensors = {
+        "parents": parents.detach().float().contiguous(),
+        "children": children.detach().float().contiguous(),
+    }
     if recon is not None and recon.shape[0] > 0:
         tensors["recon"] = recon.detach().float().contiguous()
     _validate_pairs(tensors, str(path))
@@ -127,7 +137,9 @@ def _validate_pairs(tensors: dict[str, torch.Tensor], source: str) -> None:
             raise ValueError(f"{source} has no {key!r} tensor (found: {sorted(tensors)})")
     p, c = tensors["parents"], tensors["children"]
     if p.ndim != 2 or p.shape != c.shape:
-        raise ValueError(f"{source}: parents and children must both be [N, in_dim], got {tuple(p.shape)} and {tuple(c.shape)}")
+        raise ValueError(
+            f"{source}: parents and children must both be [N, in_dim], got {tuple(p.shape)} and {tuple(c.shape)}"
+        )
     r = tensors.get("recon")
     if r is not None and (r.ndim != 2 or r.shape[1] != p.shape[1]):
         raise ValueError(f"{source}: recon must be [M, {p.shape[1]}], got {tuple(r.shape)}")
@@ -149,4 +161,8 @@ def load_pairs(path: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor, tor
     except (SafetensorError, OSError) as exc:
         raise ValueError(f"{p} is not a readable safetensors file: {exc}") from exc
     _validate_pairs(tensors, str(p))
-    return tensors["parents"].float(), tensors["children"].float(), tensors["recon"].float() if "recon" in tensors else None
+    return (
+        tensors["parents"].float(),
+        tensors["children"].float(),
+        tensors["recon"].float() if "recon" in tensors else None,
+    )

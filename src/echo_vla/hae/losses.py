@@ -8,7 +8,7 @@ import torch
 
 from echo_vla import geometry
 from echo_vla.hae.config import HAEConfig
-from echo_vla.hae.model import HyperbolicAutoencoder, to_unit
+from echo_vla.hae.model import HyperbolicAutoencoder
 
 LOSS_TERMS = ("recon", "dist", "entail", "norm", "total")
 
@@ -90,7 +90,9 @@ def hierarchy_metrics(
     Runs in eval mode (no dropout) and restores the model's mode.
     """
     if parents.shape != children.shape or parents.ndim != 2:
-        raise ValueError(f"parents and children must be paired [N, in_dim] tensors, got {tuple(parents.shape)} and {tuple(children.shape)}")
+        raise ValueError(
+            f"parents and children must be paired [N, in_dim] tensors, got {tuple(parents.shape)} and {tuple(children.shape)}"
+        )
     was_training = model.training
     model.eval()
     try:

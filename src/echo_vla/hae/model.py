@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+
 import torch
 from torch import nn
 
@@ -40,10 +41,23 @@ def from_unit(z1: torch.Tensor, sqrt_c: torch.Tensor) -> torch.Tensor:
     return z1 / sqrt_c
 
 
+def soft_cap(v: torch.Tensor, radius: float | torch.Tensor) -> torch.Tensor:
+    """``radius * tanh(|v| / radius) * v / |v|``: the identity near 0, norms saturate below ``radius``.
+
+    Bounds the distance of every latent from the origin, so that pairwise distances stay below
+    ``2 * radius`` and the float32 cone and distance formulas (which square cosh of them) cannot
+    overflow however large the encoder's raw output is; at the default radius 10 it shrinks a tangent
+    vector of norm 2 by 1.3%.
+    """
+    sq = (v * v).sum(dim=-1, keepdim=True)
+    norm = torch.sqrt(torch.clamp_min(sq, 1e-30 if v.dtype == torch.float64 else 1e-12))
+    return v * (radius * torch.tanh(norm / radius) / norm)
+
+
 class HyperbolicAutoencoder(nn.Module):
     """MLP autoencoder whose latent space is the Lorentz model L^n (App. A.1).
 
-    Encoder: (h - mean) / scale -> Linear -> GELU -> Dropout -> Linear -> alpha * v -> expmap0, giving a
+    Encoder: (h - mean) / scale -> Linear -> GELU -> Dropout -> Linear -> alpha * v -> soft_cap -> expmap0, giving a
     Lorentz vector of ``latent_dim + 1`` coordinates (time first). Decoder: logmap0 -> Linear -> GELU ->
     Dropout -> Linear -> * scale + mean. ``alpha`` is a learnable scale on the tangent vector (as in MERU),
     initialised to ``latent_dim ** -0.5`` so that training starts near the origin where expmap0 is close
@@ -61,6 +75,8 @@ class HyperbolicAutoencoder(nn.Module):
         c: curvature magnitude (the manifold is <x, x>_L = -1/c).
         learn_curvature: learn c (log-parametrised, clamped to ``CURVATURE_RANGE``, excluded from weight
             decay by ``train_hae``). Off by default: a memory bank stores Lorentz vectors for a fixed c.
+        max_radius: bound on ``sqrt(c) d_L(o, z)`` through a smooth cap on the tangent vector
+            (:func:`soft_cap`); keeps the float32 geometry finite for any input magnitude.
     """
 
     def __init__(
@@ -71,6 +87,7 @@ class HyperbolicAutoencoder(nn.Module):
         dropout: float = 0.1,
         c: float = 1.0,
         learn_curvature: bool = False,
+        max_radius: float = 10.0,
     ) -> None:
         super().__init__()
         for name, value in (("in_dim", in_dim), ("latent_dim", latent_dim), ("hidden_dim", hidden_dim)):
@@ -80,6 +97,8 @@ class HyperbolicAutoencoder(nn.Module):
             raise ValueError(f"dropout must be in [0, 1), got {dropout!r}")
         if not (math.isfinite(float(c)) and float(c) > 0):
             raise ValueError(f"curvature c must be a finite positive number, got {c!r}")
+        if not (math.isfinite(float(max_radius)) and float(max_radius) > 0):
+            raise ValueError(f"max_radius must be a finite positive number, got {max_radius!r}")
         lo, hi = CURVATURE_RANGE
         if learn_curvature and not lo <= float(c) <= hi:
             raise ValueError(f"learnable curvature must start inside {CURVATURE_RANGE}, got c={c!r}")
@@ -88,6 +107,7 @@ class HyperbolicAutoencoder(nn.Module):
         self.hidden_dim = hidden_dim
         self.dropout = float(dropout)
         self.learn_curvature = bool(learn_curvature)
+        self.max_radius = float(max_radius)
 
         self.encoder = nn.Sequential(
             nn.Linear(in_dim, hidden_dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden_dim, latent_dim)
@@ -150,7 +170,9 @@ class HyperbolicAutoencoder(nn.Module):
         if not isinstance(h, torch.Tensor):
             raise ValueError(f"expected a torch.Tensor of hidden states, got {type(h).__name__}")
         if h.ndim < 1 or h.shape[-1] != self.in_dim:
-            raise ValueError(f"hidden states must have last dimension in_dim={self.in_dim}, got shape {tuple(h.shape)}")
+            raise ValueError(
+                f"hidden states must have last dimension in_dim={self.in_dim}, got shape {tuple(h.shape)}"
+            )
         if not h.is_floating_point():
             raise ValueError(f"hidden states must be floating point, got {h.dtype}")
         return h
@@ -176,7 +198,7 @@ class HyperbolicAutoencoder(nn.Module):
         x = self.normalize(h)
         u = self.encoder(self._to_mlp(x, self.encoder))
         with _float32_region(u.device.type):
-            return u.float() * self.alpha()
+            return soft_cap(u.float() * self.alpha(), self.max_radius * self.curvature().rsqrt())
 
     def encode(self, h: torch.Tensor) -> torch.Tensor:
         """Map hidden states ``[..., in_dim]`` to Lorentz vectors ``[..., latent_dim + 1]`` (float32)."""
@@ -192,14 +214,18 @@ class HyperbolicAutoencoder(nn.Module):
     def decode_normalized(self, v: torch.Tensor) -> torch.Tensor:
         """The decoder MLP alone: tangent vectors -> normalised hidden states (float32)."""
         if v.shape[-1] != self.latent_dim:
-            raise ValueError(f"tangent vectors must have last dimension latent_dim={self.latent_dim}, got {tuple(v.shape)}")
+            raise ValueError(
+                f"tangent vectors must have last dimension latent_dim={self.latent_dim}, got {tuple(v.shape)}"
+            )
         return self.decoder(self._to_mlp(v, self.decoder)).float()
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Map Lorentz vectors ``[..., latent_dim + 1]`` back to hidden states ``[..., in_dim]``."""
         if not isinstance(z, torch.Tensor) or z.ndim < 1 or z.shape[-1] != self.latent_dim + 1:
             shape = tuple(z.shape) if isinstance(z, torch.Tensor) else type(z).__name__
-            raise ValueError(f"Lorentz vectors must have last dimension latent_dim+1={self.latent_dim + 1}, got {shape}")
+            raise ValueError(
+                f"Lorentz vectors must have last dimension latent_dim+1={self.latent_dim + 1}, got {shape}"
+            )
         with _float32_region(z.device.type):
             s = self.curvature().sqrt()
             v = geometry.logmap0(to_unit(z.float(), s)) / s
@@ -219,6 +245,7 @@ class HyperbolicAutoencoder(nn.Module):
             "dropout": self.dropout,
             "c": self.c,
             "learn_curvature": self.learn_curvature,
+            "max_radius": self.max_radius,
         }
 
     def extra_repr(self) -> str:

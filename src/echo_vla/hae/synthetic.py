@@ -61,7 +61,9 @@ class HierarchyGenerator:
         """Draw ``episodes_per_task`` episodes of every task: ``n_tasks * episodes_per_task * subgoals`` pairs."""
         g = torch.Generator().manual_seed(seed)
         t = torch.arange(self.n_tasks).repeat_interleave(episodes_per_task)  # one entry per episode
-        parent_src = self.prototypes[t] + self.noise * torch.randn(len(t), self.prototypes.shape[1], generator=g)
+        parent_src = self.prototypes[t] + self.noise * torch.randn(
+            len(t), self.prototypes.shape[1], generator=g
+        )
         s = self.subgoals_per_task
         child_src = (
             self.prototypes[t][:, None, :]

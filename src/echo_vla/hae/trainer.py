@@ -24,7 +24,7 @@ class TrainHistory:
     """What :func:`train_hae` did: one record per evaluation, plus the outcome.
 
     ``records[i]`` has ``step`` and the mean training terms since the previous record (``train_<term>``)
-    and, when there is a validation split, ``val_<term>``. ``best_step`` is the step whose weights the
+    and, when there is a validation split, ``val_<term>``; ``val_indices`` are the held-out pair rows. ``best_step`` is the step whose weights the
     model holds at the end (the best validation loss, or the last step without a validation split).
     """
 
@@ -35,6 +35,7 @@ class TrainHistory:
     steps: int = 0
     best_step: int = 0
     best_val_loss: float | None = None
+    val_indices: list[int] = field(default_factory=list)
     nonfinite_steps: int = 0
     stopped_early: bool = False
     seconds: float = 0.0
@@ -44,9 +45,15 @@ class TrainHistory:
 
 
 def _check_pairs(model: HyperbolicAutoencoder, parents, children, recon) -> None:
-    for name, t in (("parents", parents), ("children", children)) + ((("recon", recon),) if recon is not None else ()):
+    for name, t in (("parents", parents), ("children", children)) + (
+        (("recon", recon),) if recon is not None else ()
+    ):
         if not isinstance(t, torch.Tensor) or not t.is_floating_point() or t.ndim != 2:
-            desc = f"{t.dtype} tensor of shape {tuple(t.shape)}" if isinstance(t, torch.Tensor) else type(t).__name__
+            desc = (
+                f"{t.dtype} tensor of shape {tuple(t.shape)}"
+                if isinstance(t, torch.Tensor)
+                else type(t).__name__
+            )
             raise ValueError(f"{name} must be a floating-point [N, in_dim] tensor, got {desc}")
         if t.shape[1] != model.in_dim:
             raise ValueError(f"{name} has width {t.shape[1]} but the model's in_dim is {model.in_dim}")
@@ -95,18 +102,21 @@ class _Batches:
 
 @torch.no_grad()
 def _evaluate(model, parents, children, recon, rows, recon_rows, config) -> dict[str, float]:
+    was_training = model.training
     model.eval()
     sums = dict.fromkeys(LOSS_TERMS, 0.0)
     n = 0
     bs = config.batch_size
-    recon_chunks = torch.tensor_split(recon_rows, max(1, math.ceil(len(rows) / bs))) if recon is not None else None
+    recon_chunks = (
+        torch.tensor_split(recon_rows, max(1, math.ceil(len(rows) / bs))) if recon is not None else None
+    )
     for i, chunk in enumerate(torch.split(rows, bs)):
         extra = recon[recon_chunks[i]] if recon_chunks is not None else None
         terms = hae_loss(model, parents[chunk], children[chunk], config, extra)
         for k in LOSS_TERMS:
             sums[k] += float(terms[k]) * len(chunk)
         n += len(chunk)
-    model.train()
+    model.train(was_training)
     return {k: v / n for k, v in sums.items()}
 
 
@@ -133,7 +143,10 @@ def train_hae(
     _check_pairs(model, parents, children, recon)
     start = time.perf_counter()
     device = next(model.parameters()).device
-    parents, children = parents.to(device=device, dtype=torch.float32), children.to(device=device, dtype=torch.float32)
+    parents, children = (
+        parents.to(device=device, dtype=torch.float32),
+        children.to(device=device, dtype=torch.float32),
+    )
     if recon is not None:
         recon = recon.to(device=device, dtype=torch.float32)
 
@@ -142,18 +155,31 @@ def train_hae(
         g = torch.Generator().manual_seed(config.seed)
         train_rows, val_rows = _split(parents.shape[0], config.val_fraction, g)
         if recon is not None and recon.shape[0] > 0:
-            recon_train, recon_val = _split(recon.shape[0], config.val_fraction, g) if recon.shape[0] > 1 else (torch.arange(1), torch.arange(0))
+            recon_train, recon_val = (
+                _split(recon.shape[0], config.val_fraction, g)
+                if recon.shape[0] > 1
+                else (torch.arange(1), torch.arange(0))
+            )
         else:
             recon, recon_train, recon_val = None, None, None
         if config.fit_normalizer and not bool(model.normalizer_fitted):
-            fit_on = [parents[train_rows], children[train_rows]] + ([recon[recon_train]] if recon is not None else [])
+            fit_on = [parents[train_rows], children[train_rows]] + (
+                [recon[recon_train]] if recon is not None else []
+            )
             model.fit_normalizer(torch.cat(fit_on))
 
-        history = TrainHistory(config=config.to_dict(), n_train=len(train_rows), n_val=len(val_rows))
+        history = TrainHistory(
+            config=config.to_dict(),
+            n_train=len(train_rows),
+            n_val=len(val_rows),
+            val_indices=sorted(val_rows.tolist()),
+        )
         opt = torch.optim.AdamW(_param_groups(model, config.weight_decay), lr=config.lr)
         params = [p for p in model.parameters() if p.requires_grad]
         batches = _Batches(train_rows, config.batch_size, g)
-        recon_batches = _Batches(recon_train, config.batch_size, g) if recon is not None and len(recon_train) else None
+        recon_batches = (
+            _Batches(recon_train, config.batch_size, g) if recon is not None and len(recon_train) else None
+        )
         best_state, best_val, bad_evals, consecutive = None, math.inf, 0, 0
         window = dict.fromkeys(LOSS_TERMS, 0.0)
         window_n = 0
@@ -191,7 +217,9 @@ def train_hae(
                 bar.update(1)
                 if step % config.eval_every == 0 or step == config.max_steps:
                     record = {"step": step}
-                    record.update({f"train_{k}": (window[k] / window_n if window_n else math.nan) for k in LOSS_TERMS})
+                    record.update(
+                        {f"train_{k}": (window[k] / window_n if window_n else math.nan) for k in LOSS_TERMS}
+                    )
                     window, window_n = dict.fromkeys(LOSS_TERMS, 0.0), 0
                     if len(val_rows):
                         val = _evaluate(model, parents, children, recon, val_rows, recon_val, config)
