@@ -1,0 +1,32 @@
+"""Long-term memory: entries, the entailment-cone tree, retrievers, synthesis, consolidation, durable store
+(Sec. 3.2, 3.3, App. B, C.1). See docs/memory.md."""
+
+from .consolidation import BackgroundConsolidator
+from .entry import EntryList, EntryTable, MemoryEntry, SearchResult, StringColumn, new_entry_id
+from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, Retriever
+from .store import ConsolidationReport, MemoryBank
+from .synthesis import synthesis_rho, synthesize
+from .tree import ConeTree, ConeTreeConfig, NodeInfo, opens_new_branch, violation_ratio
+
+__all__ = [
+    "MemoryEntry",
+    "SearchResult",
+    "EntryTable",
+    "StringColumn",
+    "new_entry_id",
+    "ConeTree",
+    "ConeTreeConfig",
+    "NodeInfo",
+    "opens_new_branch",
+    "violation_ratio",
+    "ConeTreeRetriever",
+    "HyperbolicKNN",
+    "EuclideanKNN",
+    "Retriever",
+    "MemoryBank",
+    "ConsolidationReport",
+    "BackgroundConsolidator",
+    "synthesize",
+    "synthesis_rho",
+    "EntryList",
+]

@@ -1,0 +1,144 @@
+r"""NumPy fast paths of a few :mod:`echo_vla.geometry` functions, for the batch-size-1 control loop.
+
+Torch dispatch costs a few microseconds per op, which dominates a search that touches a handful of small
+matrices. These functions compute the same quantities on numpy arrays; each docstring names the geometry
+function it mirrors, and ``tests/test_memory_geometry_np.py`` checks that they agree. They take the
+Minkowski inner products precomputed by one matrix product against the *time-flipped* query
+``q' = (-q_0, q_1, ..., q_n)``, because ``z @ q' = <z, q>_L`` for every row ``z`` at once (Eq. 1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "flip_time",
+    "minkowski_rows",
+    "dist_from_inner",
+    "dist_rows",
+    "half_aperture_np",
+    "exterior_angle_from_inner",
+    "centroid_from_sum",
+    "two_means_np",
+]
+
+_ANGLE_EPS = 1e-6
+
+
+def flip_time(q: np.ndarray) -> np.ndarray:
+    """``q' = (-q_0, q_1..q_n)``: the vector whose Euclidean dot product with ``z`` is ``<z, q>_L``."""
+    out = np.array(q, dtype=np.float32, copy=True)
+    out[..., 0] = -out[..., 0]
+    return out
+
+
+def minkowski_rows(z: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``<z_i, q>_L`` for every row of ``z`` (mirrors ``geometry.inner``)."""
+    return z @ flip_time(q)
+
+
+def dist_from_inner(ip: np.ndarray, c: float = 1.0) -> np.ndarray:
+    """``d_L = acosh(-c <x, y>_L) / sqrt(c)`` from the inner product (mirrors ``geometry.dist``).
+
+    Loses precision for near-identical points; rankings use it, reported scores use :func:`dist_rows`.
+    """
+    zz = np.maximum(-c * np.asarray(ip, dtype=np.float64), 1.0)
+    return np.arccosh(zz) / np.sqrt(c)
+
+
+def dist_rows(x: np.ndarray, y: np.ndarray, c: float = 1.0) -> np.ndarray:
+    r"""``d_L(x_i, y)`` in float64 through the squared chord (mirrors ``geometry.dist``).
+
+    ``L = ||x_s - y_s||^2 - (x_0 - y_0)^2`` with the time difference ``(x_s - y_s).(x_s + y_s)/(x_0 + y_0)``
+    free of cancellation, then ``d = 2/sqrt(c) asinh(sqrt(c L)/2)``; time coordinates are recomputed from the
+    space parts, as the geometry module does.
+    """
+    xs = np.asarray(x, dtype=np.float64)[..., 1:]
+    ys = np.asarray(y, dtype=np.float64)[..., 1:]
+    x0 = np.sqrt(1.0 / c + (xs * xs).sum(-1))
+    y0 = np.sqrt(1.0 / c + (ys * ys).sum(-1))
+    ds = xs - ys
+    dt = (ds * (xs + ys)).sum(-1) / (x0 + y0)
+    L = np.maximum((ds * ds).sum(-1) - dt * dt, 0.0)
+    return (2.0 / np.sqrt(c)) * np.arcsinh(np.sqrt(c * L) / 2.0)
+
+
+def half_aperture_np(space_norm: np.ndarray, K: float = 0.1, c: float = 1.0) -> np.ndarray:
+    """``omega = asin(2K / (sqrt(c) ||x_space||))``, clamped to ~pi/2 near the apex (App. B.2).
+
+    Mirrors ``geometry.half_aperture``; takes the space norms so that callers can cache them.
+    """
+    r = np.maximum(np.asarray(space_norm, dtype=np.float64), 1e-6)
+    ratio = 2.0 * K / (np.sqrt(c) * r)
+    return np.arcsin(np.minimum(ratio, 1.0 - _ANGLE_EPS))
+
+
+def exterior_angle_from_inner(
+    ip: np.ndarray, apex0: np.ndarray, apex_snorm: np.ndarray, x0: float | np.ndarray, c: float = 1.0
+) -> np.ndarray:
+    r"""Exterior angle ``phi(apex, x)`` from ``<apex, x>_L`` (mirrors ``geometry.exterior_angle``).
+
+    ``cos(phi) = (x_0 + c<apex, x>_L apex_0) / (||apex_s|| sqrt((c<apex, x>_L)^2 - 1))`` (MERU's oxy angle,
+    App. B.2 / DESIGN.md): 0 when ``x`` lies straight on from ``apex`` away from the origin.
+    """
+    cip = c * np.asarray(ip, dtype=np.float64)
+    numer = x0 + cip * apex0
+    denom = np.maximum(apex_snorm, 1e-12) * np.sqrt(np.maximum(cip * cip - 1.0, 1e-12))
+    return np.arccos(np.clip(numer / denom, -1.0 + _ANGLE_EPS, 1.0 - _ANGLE_EPS))
+
+
+def centroid_from_sum(s: np.ndarray, c: float = 1.0) -> np.ndarray:
+    r"""Lorentzian centroid from a (weighted) sum of points: ``s / (sqrt(c) |<s, s>_L|^{1/2})``.
+
+    Mirrors ``geometry.lorentz_centroid`` (Law et al., 2019), which minimises the weighted squared Lorentzian
+    distance; the time coordinate is recomputed from the space part so that the result lies on L^n.
+    Works on one sum ``[n+1]`` or rows ``[M, n+1]``.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    sq = -(s[..., 0] ** 2) + (s[..., 1:] ** 2).sum(-1)
+    scale = 1.0 / (np.sqrt(c) * np.sqrt(np.maximum(-sq, 1e-30)))
+    xs = s[..., 1:] * scale[..., None]
+    x0 = np.sqrt(1.0 / c + (xs * xs).sum(-1, keepdims=True))
+    return np.concatenate([x0, xs], axis=-1)
+
+
+def two_means_np(
+    x: np.ndarray, weights: np.ndarray | None = None, *, iters: int = 10, seed: int = 0, c: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    r"""Lorentzian 2-means on numpy (mirrors ``geometry.lorentz_kmeans(x, 2, ...)``, App. B.1).
+
+    k-means++ seeding (second centre drawn with probability proportional to the squared geodesic distance
+    to the first), assignment to the nearer centroid -- the larger Minkowski inner product, since
+    ``d_L = acosh(-c<x, mu>_L)/sqrt(c)`` is decreasing in it -- and the closed-form weighted centroid update
+    (:func:`centroid_from_sum`). The tree splits thousands of nodes while it is built, where the torch
+    version's per-call validation dominates. ``x [N, n+1]`` -> ``(labels [N] int64, centroids [2, n+1])``.
+    """
+    x = np.asarray(x, dtype=np.float32)
+    n = x.shape[0]
+    if n < 2:
+        raise ValueError(f"two_means_np needs at least 2 points, got {n}")
+    w = np.ones(n, np.float64) if weights is None else np.asarray(weights, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    first = int(rng.integers(n))
+    d2 = dist_from_inner(x @ flip_time(x[first]), c) ** 2
+    total = float(d2.sum())
+    second = int(rng.choice(n, p=d2 / total)) if total > 0 else int(rng.integers(n))
+    cents = np.stack([x[first], x[second]]).astype(np.float64)
+    labels = np.full(n, -1, np.int64)
+    w32 = w.astype(np.float32)
+    total_sum = (w32 @ x).astype(np.float64)
+    for _ in range(iters):
+        cf = cents.astype(np.float32)
+        cf[:, 0] = -cf[:, 0]
+        ip = x @ cf.T
+        new = (ip[:, 1] > ip[:, 0]).astype(np.int64)
+        if new.min() == new.max():  # keep both clusters non-empty: move the worst-fitting point
+            far = int(np.argmin(ip[np.arange(n), new]))
+            new[far] = 1 - new[far]
+        changed = int((new != labels).sum())
+        labels = new
+        if changed == 0:
+            break
+        s1 = ((w32 * labels) @ x).astype(np.float64)
+        cents = centroid_from_sum(np.stack([total_sum - s1, s1]), c)
+    return labels, cents.astype(np.float32)

@@ -1,0 +1,276 @@
+r"""Retrievers over the long-term memory, all with ``search(query, k) -> SearchResult`` (Sec. 3.3, App. C.1).
+
+* :class:`ConeTreeRetriever` -- hierarchical beam search over the cone tree (ECHO).
+* :class:`HyperbolicKNN` -- exact Lorentz kNN over the same entries (the "Hyperbolic Memory" ablation).
+* :class:`EuclideanKNN` -- exact Euclidean kNN on vectors the caller supplies (the "Flat Memory" ablation).
+
+Scores are similarities in (0, 1]: ``exp(-d_L)`` for the Lorentz retrievers (``geometry.similarity``),
+``exp(-||q - x||_2)`` for the Euclidean one. Batch size 1 runs on numpy (see :mod:`.lorentz_np`); a batch
+``[B, n+1]`` returns every field with a leading batch dimension.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .entry import EntryList, EntryTable, SearchResult
+from .lorentz_np import dist_rows, exterior_angle_from_inner
+from .tree import ConeTree
+
+__all__ = ["Retriever", "ConeTreeRetriever", "HyperbolicKNN", "EuclideanKNN"]
+
+
+class Retriever(Protocol):
+    def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult: ...
+
+
+def _as_query(query: Tensor | np.ndarray, dim: int) -> tuple[np.ndarray, bool]:
+    if isinstance(query, Tensor):
+        q = query.detach().to("cpu", torch.float32).numpy()
+    else:
+        q = np.asarray(query, dtype=np.float32)
+    if q.ndim not in (1, 2) or q.shape[-1] != dim:
+        raise ValueError(f"query must be [{dim}] or [B, {dim}], got shape {tuple(q.shape)}")
+    if not np.isfinite(q).all():
+        raise ValueError("query contains NaN or Inf")
+    return (q[None] if q.ndim == 1 else q), q.ndim == 1
+
+
+def _check_k(k: int) -> int:
+    k = int(k)
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    return k
+
+
+def _resolve_tree(source: Any) -> ConeTree:
+    if isinstance(source, ConeTree):
+        return source
+    tree = getattr(source, "tree", None)  # a MemoryBank: read the current version at every search
+    if isinstance(tree, ConeTree):
+        return tree
+    raise ValueError(f"expected a ConeTree or a MemoryBank, got {type(source).__name__}")
+
+
+def _finish(table: EntryTable, rows_list: list[np.ndarray], scores_list: list[np.ndarray],
+            traces: list[dict], single: bool, count_hits: bool) -> SearchResult:
+    """Assemble one SearchResult (single query or batch) from per-query rows and scores."""
+    entries = [EntryList(table, rows) for rows in rows_list]
+    vecs = [torch.from_numpy(table.z[rows]) for rows in rows_list]
+    scs = [torch.from_numpy(s.astype(np.float32)) for s in scores_list]
+    if count_hits:
+        for rows in rows_list:
+            table.hits[rows] += 1
+    if single:
+        return SearchResult(entries[0], scs[0], traces[0], vecs[0])
+    same = len({len(r) for r in rows_list}) <= 1
+    scores = torch.stack(scs) if same and scs else scs
+    vectors = torch.stack(vecs) if same and vecs else vecs
+    return SearchResult(entries, scores, {"per_query": traces}, vectors)
+
+
+def _exact_rows(z: np.ndarray, qf: np.ndarray, k: int) -> np.ndarray:
+    """Rows of the ``k`` largest ``<z, q>_L`` (= smallest ``d_L``), unsorted."""
+    ip = z @ qf
+    if k >= ip.shape[0]:
+        return np.arange(ip.shape[0])
+    return np.argpartition(-ip, k - 1)[:k]
+
+
+def _rank_by_distance(z: np.ndarray, rows: np.ndarray, q: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    d = dist_rows(z[rows], q, c)
+    order = np.argsort(d, kind="stable")
+    return rows[order], np.exp(-d[order])
+
+
+class ConeTreeRetriever:
+    r"""Hierarchical beam search over a :class:`ConeTree` (Sec. 3.3, App. C.1).
+
+    From the root, the children of every node in the beam are ranked -- those whose cone contains the query
+    (``phi(z_mu, q) <= omega(z_mu)``) first, then by ``phi`` -- and the best ``beam_width`` are kept;
+    leaves that enter the beam are collected. The collected leaves' entries are re-ranked by exact Lorentz
+    distance. ``source`` is a tree or a :class:`~echo_vla.memory.store.MemoryBank` (whose current tree is
+    read at each search, so a consolidation swap is picked up without locks). When the collected leaves
+    hold fewer than ``k`` entries the search falls back to an exact scan (``trace["fallback"]``).
+    """
+
+    def __init__(self, source: ConeTree | Any, beam_width: int = 3, *, count_hits: bool = True,
+                 trace: bool = True) -> None:
+        if int(beam_width) < 1:
+            raise ValueError(f"beam_width must be >= 1, got {beam_width}")
+        _resolve_tree(source)
+        self.source = source
+        self.beam_width = int(beam_width)
+        self.count_hits = count_hits
+        self.trace = trace
+
+    @property
+    def tree(self) -> ConeTree:
+        return _resolve_tree(self.source)
+
+    def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult:
+        tree = self.tree  # one read: the whole search sees one version
+        k = _check_k(k)
+        qs, single = _as_query(query, tree.dim)
+        rows_list, scores_list, traces = [], [], []
+        for q in qs:
+            rows, scores, tr = self._search_one(tree, q, k)
+            rows_list.append(rows)
+            scores_list.append(scores)
+            traces.append(tr)
+        return _finish(tree.table, rows_list, scores_list, traces, single, self.count_hits)
+
+    def _search_one(self, tree: ConeTree, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict]:
+        c = tree.c
+        qf = q.copy()
+        q0 = float(np.sqrt(1.0 / c + float(q[1:] @ q[1:])))
+        qf[0] = -q0
+        want_trace = self.trace
+        depths: list[dict] = []
+        if len(tree) == 0:
+            return np.zeros(0, np.int64), np.zeros(0), {"depths": depths, "leaves": [], "candidates": 0,
+                                                        "beam_width": self.beam_width, "fallback": False}
+        leaves: list[int] = []
+        beam = [0]
+        cs, cc, is_leaf = tree.child_start, tree.child_count, tree.is_leaf
+        depth = 0
+        while beam:
+            expand = []
+            for node in beam:
+                if is_leaf[node]:
+                    leaves.append(node)
+                else:
+                    expand.append(node)
+            if not expand:
+                break
+            if len(expand) == 1:
+                a = int(cs[expand[0]])
+                idx = np.arange(a, a + int(cc[expand[0]]))
+            else:
+                idx = np.concatenate([np.arange(int(cs[n]), int(cs[n] + cc[n])) for n in expand])
+            ip = tree.centroid[idx] @ qf
+            phi = exterior_angle_from_inner(ip, tree.c0[idx], tree.snorm[idx], q0, c)
+            omega = tree.omega[idx]
+            inside = phi <= omega
+            key = np.where(inside, phi, phi + 10.0)  # contained first, then by phi (phi < pi < 10)
+            if idx.size > self.beam_width:
+                sel = np.argpartition(key, self.beam_width - 1)[: self.beam_width]
+                sel = sel[np.argsort(key[sel], kind="stable")]
+            else:
+                sel = np.argsort(key, kind="stable")
+            beam = idx[sel].tolist()
+            depth += 1
+            if want_trace:
+                selected = np.zeros(idx.size, dtype=bool)
+                selected[sel] = True
+                depths.append({"depth": depth, "nodes": idx.tolist(), "phi": phi.tolist(),
+                               "omega": omega.tolist(), "inside": inside.tolist(), "selected": selected.tolist()})
+        z = tree.table.z
+        parts = [np.arange(int(tree.entry_start[n]), int(tree.entry_start[n] + tree.entry_count[n])) for n in leaves]
+        cand = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+        fallback = cand.size < min(k, len(tree))
+        if fallback:
+            rows = _exact_rows(z, qf, k)
+        elif len(leaves) == 1:
+            a = int(tree.entry_start[leaves[0]])
+            rows = a + _exact_rows(z[a: a + int(tree.entry_count[leaves[0]])], qf, k)
+        else:
+            rows = cand[_exact_rows(z[cand], qf, k)]
+        rows, scores = _rank_by_distance(z, rows, q, c)
+        tr = {"depths": depths, "leaves": leaves, "candidates": int(cand.size), "beam_width": self.beam_width,
+              "fallback": bool(fallback)}
+        return rows, scores, tr
+
+
+class HyperbolicKNN:
+    """Exact Lorentz kNN over the tree's entries (the "Hyperbolic Memory" ablation).
+
+    ``source``: a :class:`ConeTree`, a :class:`MemoryBank`, or an :class:`EntryTable`. Exact Lorentz kNN is
+    a maximum-inner-product search with the query's time coordinate negated, ``q' = (-q_0, q_1..q_n)``.
+    """
+
+    def __init__(self, source: ConeTree | EntryTable | Any, *, c: float | None = None, count_hits: bool = True) -> None:
+        if not isinstance(source, EntryTable):
+            _resolve_tree(source)
+        self.source = source
+        self._c = c
+        self.count_hits = count_hits
+
+    def _table_c(self) -> tuple[EntryTable, float]:
+        if isinstance(self.source, EntryTable):
+            return self.source, float(self._c or 1.0)
+        tree = _resolve_tree(self.source)
+        return tree.table, float(self._c or tree.c)
+
+    def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult:
+        table, c = self._table_c()
+        k = _check_k(k)
+        qs, single = _as_query(query, table.dim)
+        q0 = np.sqrt(1.0 / c + (qs[:, 1:] ** 2).sum(1))
+        qf = qs.copy()
+        qf[:, 0] = -q0
+        z = table.z
+        kk = min(k, len(table))
+        if len(table) == 0:
+            top = np.zeros((len(qs), 0), np.int64)
+        elif len(qs) == 1:
+            top = _exact_rows(z, qf[0], kk)[None]
+        else:  # one matrix product for the batch, in chunks that keep [B, N] small
+            zt = torch.from_numpy(z)
+            tops = []
+            for s in range(0, len(qs), 64):
+                ip = zt @ torch.from_numpy(qf[s: s + 64]).T
+                tops.append(torch.topk(ip, kk, dim=0).indices.T.numpy())
+            top = np.concatenate(tops)
+        rows_list, scores_list = [], []
+        for q, rows in zip(qs, top, strict=True):
+            r, s = _rank_by_distance(z, rows, q, c)
+            rows_list.append(r)
+            scores_list.append(s)
+        traces = [{"candidates": len(table)} for _ in qs]
+        return _finish(table, rows_list, scores_list, traces, single, self.count_hits)
+
+
+class EuclideanKNN:
+    """Exact Euclidean kNN on caller-supplied vectors ``[N, D]`` (the "Flat Memory" ablation).
+
+    ``table`` gives the entries (row ``i`` of ``vectors`` belongs to row ``i`` of the table); scores are
+    ``exp(-||q - x||_2)`` in (0, 1]; ``SearchResult.vectors`` holds the hits' stored Lorentz ``z``.
+    """
+
+    def __init__(self, vectors: Tensor | np.ndarray, table: EntryTable | ConeTree | Any, *,
+                 count_hits: bool = True) -> None:
+        v = vectors.detach().cpu().numpy() if isinstance(vectors, Tensor) else np.asarray(vectors)
+        v = np.ascontiguousarray(v, dtype=np.float32)
+        self.table = table if isinstance(table, EntryTable) else _resolve_tree(table).table
+        if v.ndim != 2 or v.shape[0] != len(self.table):
+            raise ValueError(f"vectors must be [N={len(self.table)}, D], got shape {v.shape}")
+        if not np.isfinite(v).all():
+            raise ValueError("vectors contain NaN or Inf")
+        self.vectors = v
+        self.sq = (v.astype(np.float64) ** 2).sum(1)
+        self.count_hits = count_hits
+
+    def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult:
+        k = _check_k(k)
+        qs, single = _as_query(query, self.vectors.shape[1])
+        kk = min(k, len(self.table))
+        rows_list, scores_list = [], []
+        for q in qs:
+            d2 = self.sq - 2.0 * (self.vectors @ q) + float(q.astype(np.float64) @ q)
+            if kk == 0:
+                rows = np.zeros(0, np.int64)
+            elif kk >= d2.size:
+                rows = np.arange(d2.size)
+            else:
+                rows = np.argpartition(d2, kk - 1)[:kk]
+            exact = np.sqrt(((self.vectors[rows].astype(np.float64) - q) ** 2).sum(1))
+            order = np.argsort(exact, kind="stable")
+            rows_list.append(rows[order])
+            scores_list.append(np.exp(-exact[order]))
+        traces = [{"candidates": len(self.table)} for _ in qs]
+        return _finish(self.table, rows_list, scores_list, traces, single, self.count_hits)

@@ -1,0 +1,64 @@
+"""The numpy fast paths in echo_vla.memory.lorentz_np agree with echo_vla.geometry."""
+
+import numpy as np
+import pytest
+import torch
+
+from echo_vla import geometry as G
+from echo_vla.memory import lorentz_np as L
+
+
+def _points(n, dim=17, scale=1.5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return G.expmap0(scale * torch.randn(n, dim - 1, generator=g) / (dim - 1) ** 0.5 * 2)
+
+
+@pytest.mark.parametrize("c", [1.0, 0.5])
+def test_distance_and_inner_agree(c):
+    x = _points(64, seed=1)
+    x = G.project(x, c=c)
+    q = x[3] * 0.0 + G.project(_points(1, seed=2), c=c)[0]
+    ref = G.dist(x, q.expand_as(x), c=c).double().numpy()
+    np.testing.assert_allclose(L.dist_rows(x.numpy(), q.numpy(), c), ref, rtol=1e-5, atol=1e-5)
+    ip = L.minkowski_rows(x.numpy(), q.numpy())
+    np.testing.assert_allclose(ip, G.inner(x, q.expand_as(x)).numpy(), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(L.dist_from_inner(ip, c), ref, rtol=1e-3, atol=2e-3)
+
+
+def test_time_flip_turns_lorentz_knn_into_mips():
+    x = _points(500, seed=3)
+    q = _points(1, seed=4)[0]
+    by_ip = np.argsort(-(x.numpy() @ L.flip_time(q.numpy())))[:10]
+    by_dist = np.argsort(G.dist(x, q.expand_as(x)).numpy())[:10]
+    assert by_ip.tolist() == by_dist.tolist()
+
+
+def test_cone_quantities_agree():
+    apex = _points(40, seed=5)
+    x = _points(40, seed=6, scale=3.0)
+    snorm = np.linalg.norm(apex.numpy()[:, 1:].astype(np.float64), axis=1)
+    np.testing.assert_allclose(L.half_aperture_np(snorm, 0.1), G.half_aperture(apex, K=0.1).numpy(), atol=1e-5)
+    ip = (apex.numpy().astype(np.float64) * L.flip_time(x.numpy()).astype(np.float64)).sum(1)
+    phi = L.exterior_angle_from_inner(ip, apex.numpy()[:, 0].astype(np.float64), snorm,
+                                      x.numpy()[:, 0].astype(np.float64))
+    np.testing.assert_allclose(phi, G.exterior_angle(apex, x).numpy(), atol=1e-4)
+
+
+def test_centroid_agrees():
+    x = _points(30, seed=7)
+    w = torch.rand(30, generator=torch.Generator().manual_seed(0)) + 0.1
+    s = (w.double()[:, None] * x.double()).sum(0).numpy()
+    np.testing.assert_allclose(L.centroid_from_sum(s), G.lorentz_centroid(x, w).numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_two_means_finds_the_same_partition_as_geometry_kmeans():
+    a = G.expmap0(torch.tensor([2.0] + [0.0] * 15) + 0.05 * torch.randn(40, 16, generator=torch.Generator().manual_seed(1)))
+    b = G.expmap0(torch.tensor([0.0, 2.0] + [0.0] * 14) + 0.05 * torch.randn(25, 16, generator=torch.Generator().manual_seed(2)))
+    x = torch.cat([a, b])
+    truth = np.array([0] * 40 + [1] * 25)
+    lab_np, cent_np = L.two_means_np(x.numpy(), seed=3)
+    lab_t, cent_t = G.lorentz_kmeans(x, 2, seed=3)
+    for lab in (lab_np, lab_t.numpy()):
+        assert (lab == truth).all() or (lab == 1 - truth).all()
+    order = [0, 1] if lab_np[0] == lab_t.numpy()[0] else [1, 0]
+    np.testing.assert_allclose(cent_np[order], cent_t.numpy(), rtol=1e-4, atol=1e-4)
