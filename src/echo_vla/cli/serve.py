@@ -13,16 +13,25 @@ def register(app: typer.Typer) -> None:
     app.command(name="serve")(serve)
 
 
-def _load_service(policy: str, memory: Path | None, variant: str, seed: int):
+def _load_service(policy: str, memory: Path | None, hae: Path | None, echo: Path | None, variant: str, judge: str,
+                  seed: int):
     if policy == "linear":
-        if memory is not None:
-            raise typer.BadParameter("the linear reference policy keeps no memory bank; drop --memory", param_hint="--memory")
+        for flag, value in (("--memory", memory), ("--hae", hae), ("--echo", echo)):
+            if value is not None:
+                raise typer.BadParameter("the linear reference policy keeps no memory; drop it", param_hint=flag)
         from echo_vla.serve.reference import LinearPolicyService
 
         return LinearPolicyService(seed=seed)
+    from echo_vla.fusion import VARIANTS
     from echo_vla.serve.echo import EchoPolicyService
 
-    return EchoPolicyService.from_paths(policy, memory=memory, variant=variant, seed=seed)
+    if variant not in VARIANTS:
+        raise typer.BadParameter(f"choose one of {', '.join(VARIANTS)}", param_hint="--variant")
+    try:
+        return EchoPolicyService.from_paths(policy, memory=memory, hae=hae, echo=echo, variant=variant, judge=judge,
+                                            seed=seed)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
 
 
 def serve(
@@ -30,9 +39,17 @@ def serve(
         ..., "--policy", help="A TinyPi0 checkpoint folder (config.json + model.safetensors), or 'linear' for "
         "the deterministic NumPy reference policy (wiring checks, no weights)."),
     memory: Path | None = typer.Option(
-        None, "--memory", help="Memory bank folder (echo-vla memory build); successful episodes are committed to it."),
+        None, "--memory", help="Memory bank folder (created if missing); successful episodes are committed to it."),
+    hae: Path | None = typer.Option(None, "--hae", help="HyperbolicAutoencoder checkpoint (echo-vla train-hae); "
+                                    "needed by every variant except vanilla."),
+    echo: Path | None = typer.Option(None, "--echo", help="Trained ECHO pathway folder (echo.json + "
+                                     "echo.safetensors). Omitted: a fresh one, whose zero-initialised proj leaves "
+                                     "the actions unchanged while it still records memories."),
     variant: str = typer.Option("echo", "--variant", help="ECHO variant: vanilla | short_term | flat_knn | "
                                 "hyperbolic_knn | cone_tree | echo."),
+    judge: str = typer.Option("gripper", "--judge", help="Sub-goal transitions: 'gripper' (grasp/release from the "
+                              "LIBERO or Meta-World state, plus client marks) or 'client' (only observations the "
+                              "client sends with \"subgoal\": name)."),
     host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind. Loopback by default; "
                              "use 0.0.0.0 only on a trusted network, with an API key."),
     port: int = typer.Option(8000, "--port", help="TCP port (0 picks a free one; the chosen port is printed)."),
@@ -70,7 +87,9 @@ def serve(
         import torch
 
         torch.set_num_threads(torch_threads)
-    service = _load_service(policy, memory, variant, seed)
+    if judge not in ("gripper", "client"):
+        raise typer.BadParameter("choose 'gripper' or 'client'", param_hint="--judge")
+    service = _load_service(policy, memory, hae, echo, variant, judge, seed)
     config = ServerConfig(host=host, port=port, api_key=api_key, max_message_bytes=int(max_message_mb * 2**20),
                           workers=workers)
     server = PolicyServer(service, config)
