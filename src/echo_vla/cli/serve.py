@@ -13,10 +13,10 @@ def register(app: typer.Typer) -> None:
     app.command(name="serve")(serve)
 
 
-def _load_service(policy: str, memory: Path | None, hae: Path | None, echo: Path | None, variant: str, judge: str,
-                  seed: int):
+def _load_service(policy: str, memory: Path | None, hae: Path | None, pathway: Path | None, variant: str,
+                  judge: str, seed: int):
     if policy == "linear":
-        for flag, value in (("--memory", memory), ("--hae", hae), ("--echo", echo)):
+        for flag, value in (("--memory", memory), ("--hae", hae), ("--pathway", pathway)):
             if value is not None:
                 raise typer.BadParameter("the linear reference policy keeps no memory; drop it", param_hint=flag)
         from echo_vla.serve.reference import LinearPolicyService
@@ -28,7 +28,7 @@ def _load_service(policy: str, memory: Path | None, hae: Path | None, echo: Path
     if variant not in VARIANTS:
         raise typer.BadParameter(f"choose one of {', '.join(VARIANTS)}", param_hint="--variant")
     try:
-        return EchoPolicyService.from_paths(policy, memory=memory, hae=hae, echo=echo, variant=variant, judge=judge,
+        return EchoPolicyService.from_paths(policy, memory=memory, hae=hae, echo=pathway, variant=variant, judge=judge,
                                             seed=seed)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
@@ -42,7 +42,7 @@ def serve(
         None, "--memory", help="Memory bank folder (created if missing); successful episodes are committed to it."),
     hae: Path | None = typer.Option(None, "--hae", help="HyperbolicAutoencoder checkpoint (echo-vla train-hae); "
                                     "needed by every variant except vanilla."),
-    echo: Path | None = typer.Option(None, "--echo", help="Trained ECHO pathway folder (echo.json + "
+    pathway: Path | None = typer.Option(None, "--pathway", help="Trained ECHO pathway folder (echo.json + "
                                      "echo.safetensors). Omitted: a fresh one, whose zero-initialised proj leaves "
                                      "the actions unchanged while it still records memories."),
     variant: str = typer.Option("echo", "--variant", help="ECHO variant: vanilla | short_term | flat_knn | "
@@ -89,7 +89,7 @@ def serve(
         torch.set_num_threads(torch_threads)
     if judge not in ("gripper", "client"):
         raise typer.BadParameter("choose 'gripper' or 'client'", param_hint="--judge")
-    service = _load_service(policy, memory, hae, echo, variant, judge, seed)
+    service = _load_service(policy, memory, hae, pathway, variant, judge, seed)
     config = ServerConfig(host=host, port=port, api_key=api_key, max_message_bytes=int(max_message_mb * 2**20),
                           workers=workers)
     server = PolicyServer(service, config)

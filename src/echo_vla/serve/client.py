@@ -10,6 +10,7 @@ discard the episode's memories. ``echo-vla eval --policy ws://host:port`` builds
 
 from __future__ import annotations
 
+import inspect
 import time
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
@@ -20,7 +21,11 @@ from websockets.sync.client import ClientConnection, connect
 from echo_vla.envs.base import resize_with_pad
 from echo_vla.serve import codec
 
-__all__ = ["ServerError", "PolicyClient", "RemotePolicy", "is_remote_policy", "remote_policy_from_url"]
+__all__ = ["ServerError", "PolicyClient", "RemotePolicy", "is_remote_policy", "remote_policy_from_url", "remote_rollout"]
+
+
+# websockets >= 17 warns unless a directly held connection opts in with legacy=True; older ones lack the flag.
+_CONNECT_KW = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
 
 
 class ServerError(RuntimeError):
@@ -46,7 +51,8 @@ class PolicyClient:
         while True:
             try:
                 self._ws: ClientConnection = connect(
-                    url, compression=None, max_size=None, additional_headers=headers, open_timeout=open_timeout
+                    url, compression=None, max_size=None, additional_headers=headers, open_timeout=open_timeout,
+                    **_CONNECT_KW,
                 )
                 break
             except (ConnectionRefusedError, OSError):
@@ -165,3 +171,22 @@ def remote_policy_from_url(url: str, **kwargs: Any) -> RemotePolicy:
         kwargs.setdefault("api_key", os.environ.get(query["api_key_env"]))
     kwargs.setdefault("api_key", os.environ.get("ECHO_VLA_API_KEY"))
     return RemotePolicy(base, **kwargs)
+
+
+def remote_rollout(env: Any, policy: RemotePolicy, *, seed: int, max_steps: int | None = None,
+                   policy_name: str = "remote", **kwargs: Any) -> Any:
+    """One episode of ``env`` driven by a served policy, then the outcome reported to the server.
+
+    ``envs.rollout.rollout`` runs the episode (unprivileged: the policy never sees the simulator's success or
+    sub-goal flags); the episode's success (and its judge's consistency check, when it ran one) is then sent
+    as ``episode_end``, so the server commits the episode's memories only for a verified success. The
+    server's summary lands in ``episode.meta["server"]``.
+    """
+    from echo_vla.envs.rollout import rollout
+
+    episode = rollout(env, policy, seed=seed, max_steps=max_steps, policy_name=policy_name, privileged=False,
+                      **kwargs)
+    verified = getattr(episode, "verified", None)
+    passed = bool(episode.success) and verified is not False
+    episode.meta["server"] = policy.end_episode(passed)
+    return episode
