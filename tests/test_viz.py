@@ -35,6 +35,7 @@ from echo_vla.viz import (
 )
 from echo_vla.viz.demo import demo_traces, demo_tree, write_demo
 from echo_vla.viz.runs import load_traces, parse_latency, parse_sweep
+from echo_vla.viz.tables import default_episode
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -422,3 +423,44 @@ def test_demo_writes_a_bank_and_a_run(tmp_path):
     traces = load_traces(traces_path)
     assert snap.n_memories == 120 and len(traces) == 6
     assert sum(node_visit_counts(traces, snap).values()) == sum(visits_per_depth(traces).visits)
+
+
+def test_trace_table_without_subgoals_uses_retrieval_keyframes_and_the_first_success(traces):
+    bare = [{k: v for k, v in t.items() if k not in ("subgoal", "_raw")} for t in traces]
+    for t in bare:
+        t["success"] = t["episode"] == "ep1"
+    assert default_episode(bare) == "ep1"
+    rows = trace_table(bare, episode="ep1")
+    ep1 = [t for t in bare if t["episode"] == "ep1"]
+    top1 = [max(t["topk"], key=lambda h: h["score"])["subgoal"] for t in ep1]
+    changes = [i for i in range(len(top1)) if i == 0 or top1[i] != top1[i - 1]]
+    assert [r.step for r in rows] == [ep1[i]["step"] for i in changes]
+    assert [r.keyframe for r in rows] == [top1[i] for i in changes]
+    empty = [dict(t, topk=[]) for t in bare]
+    assert trace_table(empty) == []
+
+
+def test_figures_from_the_eval_trace_writer(tree, snap, tmp_path):
+    """The eval package's traces.jsonl writer (echo_vla.eval.traces) feeds these loaders unchanged."""
+    traces_mod = pytest.importorskip("echo_vla.eval.traces")
+    from echo_vla.memory import ConeTreeRetriever
+    from echo_vla.viz.demo import demo_queries
+    from echo_vla.viz.report import render_figures
+
+    z, _, ins, _ = demo_queries(6, seed=4)
+    ret = ConeTreeRetriever(tree, count_hits=False)
+    raw = []
+    for i in range(6):
+        res = ret.search(torch.from_numpy(z[i]), k=3)
+        raw.append({"episode": f"e{i // 3}", "step": i % 3, "instruction": ins[i], "success": i >= 3,
+                    "ids": [e.id for e in res.entries], "scores": res.scores.tolist(), "retrieval": res.trace})
+    run = tmp_path / "run"
+    run.mkdir()
+    traces_mod.write_traces(run / "traces.jsonl", raw, tree)
+    summary = render_figures(snap, tmp_path / "out", run=run, max_points=100)
+    assert "visits" in summary["files"] and summary["data"]["visits"]["n_queries"] == 6
+    assert summary["data"]["trace_table"]["episode"] == "e1"  # the first successful episode
+    hidden = [dict(r, retrieval={"candidates": 300}) for r in raw]  # a flat retriever: no tree visits
+    traces_mod.write_traces(run / "traces.jsonl", hidden, tree)
+    summary = render_figures(snap, tmp_path / "out2", run=run, max_points=100)
+    assert "visits" in summary["skipped"] and "trace_table_md" in summary["files"]

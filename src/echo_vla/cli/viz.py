@@ -51,6 +51,9 @@ def viz_cmd(
         0.95, "--min-recall", min=0.0, max=1.0, help="Latency figure: fastest setting with at least this recall@10."
     ),
     top_k: int = typer.Option(3, "--top-k", min=1, help="Memories per keyframe in the trace table."),
+    episode: str | None = typer.Option(
+        None, "--episode", help="Episode of the trace table ('all' for every one) [default: first successful]."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the disk view's sample of memories."),
 ) -> None:
     """Write the memory figures (icicle, depth statistics, Poincaré disk) and, with --run / --latency, the
@@ -64,7 +67,7 @@ def viz_cmd(
         tree = load_bank(bank)
         summary = render_figures(
             tree, out, run=run, latency=latency, max_depth=max_depth, disk_depth=disk_depth, max_points=max_points,
-            chosen_alpha=chosen_alpha, min_recall=min_recall, top_k=top_k, seed=seed,
+            chosen_alpha=chosen_alpha, min_recall=min_recall, top_k=top_k, trace_episode=episode, seed=seed,
         )
     except ValueError as exc:
         _fail(str(exc))

@@ -49,14 +49,15 @@ def demo_tree(n: int = 300, *, dim: int = 17, seed: int = 0, leaf_capacity: int 
     return ConeTree.build(table, tree_cfg)
 
 
-def demo_queries(n: int, *, dim: int = 17, seed: int = 1) -> tuple[np.ndarray, list[str], list[str]]:
-    """Held-out query vectors from the same hierarchy, with their instruction and sub-goal texts."""
+def demo_queries(n: int, *, dim: int = 17, seed: int = 1) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
+    """Held-out query vectors from the same hierarchy: ``z``, their (suite, task, sub-goal, ...) paths, and
+    their instruction and sub-goal texts."""
     from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
 
     cfg = SyntheticConfig(dim=dim, branching=(3, 4, 4), spread=(1.0, 0.5, 0.3))
     z, path = synthetic_memories(n, cfg, seed=seed)
     ins, sg, _ = _texts(path)
-    return z, ins, sg
+    return z, path, ins, sg
 
 
 def demo_snapshot(n: int = 300, *, seed: int = 0):
@@ -69,7 +70,7 @@ def demo_snapshot(n: int = 300, *, seed: int = 0):
 def demo_traces(tree: Any, n_queries: int = 24, *, steps_per_episode: int = 8, k: int = 5, seed: int = 1,
                 with_raw: bool = False) -> list[dict[str, Any]]:
     """``traces.jsonl`` records of real beam searches (beam width 3) over ``tree``: one per query, grouped
-    into episodes of ``steps_per_episode`` steps whose sub-goal changes every second step.
+    into episodes of ``steps_per_episode`` steps, each on one task, whose sub-goal changes every second step.
     ``with_raw`` keeps the retriever's own trace under ``"_raw"`` (tests compare against it)."""
     import torch
 
@@ -77,16 +78,30 @@ def demo_traces(tree: Any, n_queries: int = 24, *, steps_per_episode: int = 8, k
 
     from .adapter import visited_from_search_trace
 
-    z, ins, sg = demo_queries(n_queries, dim=tree.dim, seed=seed)
+    # Each episode runs one task through its sub-goals (one sub-goal per two steps), like a rollout would.
+    z, path, ins, sg = demo_queries(max(2000, 40 * n_queries), dim=tree.dim, seed=seed)
+    rng = np.random.default_rng(seed)
+    tasks = [tuple(t) for t in np.unique(path[:, :2], axis=0).tolist()]
+    pick: list[int] = []
+    used: set[int] = set()
+    for i in range(n_queries):
+        if i % steps_per_episode == 0:
+            task = tasks[int(rng.integers(len(tasks)))]
+        goal = (i % steps_per_episode) // 2 % 4
+        match = np.flatnonzero((path[:, 0] == task[0]) & (path[:, 1] == task[1]) & (path[:, 2] == goal))
+        free = [int(j) for j in match if int(j) not in used]
+        j = free[0] if free else int(match[0])
+        used.add(j)
+        pick.append(j)
     ret = ConeTreeRetriever(tree, beam_width=3, count_hits=False)
     out = []
-    for i in range(n_queries):
-        res = ret.search(torch.from_numpy(z[i]), k=k)
+    for i, j in enumerate(pick):
+        res = ret.search(torch.from_numpy(z[j]), k=k)
         rec: dict[str, Any] = {
             "episode": f"ep{i // steps_per_episode}",
             "step": i % steps_per_episode,
-            "instruction": ins[i],
-            "subgoal": sg[i // 2 * 2],
+            "instruction": ins[j],
+            "subgoal": sg[j],
             "topk": [
                 {"id": e.id, "instruction": e.instruction, "subgoal": e.subgoal, "score": float(s)}
                 for e, s in zip(res.entries, res.scores, strict=True)

@@ -21,7 +21,7 @@ from .figures import (
 )
 from .runs import latency_curves, load_latency, load_sweep, load_traces
 from .stats import depth_statistics, icicle_layout, node_visit_counts, visits_per_depth
-from .tables import trace_table, trace_table_csv, trace_table_markdown
+from .tables import default_episode, trace_table, trace_table_csv, trace_table_markdown
 from .tree import TreeSnapshot
 
 __all__ = ["render_figures"]
@@ -45,11 +45,15 @@ def render_figures(
     chosen_alpha: float | None = None,
     min_recall: float = 0.95,
     top_k: int = 3,
+    trace_episode: str | None = None,
     seed: int = 0,
     dpi: int = 150,
 ) -> dict[str, Any]:
     """Write the PNGs (and the trace table) into ``out``; returns (and writes as ``figures.json``) a summary:
-    the files written, the data behind each figure, and the figures skipped with the reason."""
+    the files written, the data behind each figure, and the figures skipped with the reason.
+
+    The trace table shows one episode, ``trace_episode`` (default: the first successful one, as App. D.3
+    does), or every episode with ``trace_episode="all"``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, str] = {}
@@ -79,14 +83,22 @@ def render_figures(
     if traces_path is not None and traces_path.is_file():
         traces = load_traces(traces_path)
         visits = visits_per_depth(traces)
-        files["visits"] = _save(plot_visits(visits), out / "visits.png", dpi)
-        data["visits"] = visits.as_dict()
-        data["node_visits"] = node_visit_counts(traces, tree)
-        rows = trace_table(traces, k=top_k)
-        (out / "retrieval_trace.md").write_text(trace_table_markdown(rows, k=top_k))
-        (out / "retrieval_trace.csv").write_text(trace_table_csv(rows, k=top_k))
-        files["trace_table_md"] = "retrieval_trace.md"
-        files["trace_table_csv"] = "retrieval_trace.csv"
+        if sum(visits.visits):
+            files["visits"] = _save(plot_visits(visits), out / "visits.png", dpi)
+            data["visits"] = visits.as_dict()
+            data["node_visits"] = node_visit_counts(traces, tree)
+        else:
+            skipped["visits"] = "the traces list no visited tree nodes (not a cone-tree retriever?)"
+        episode = default_episode(traces) if trace_episode is None else trace_episode
+        rows = trace_table(traces, k=top_k, episode=None if episode == "all" else episode) if traces else []
+        if rows:
+            (out / "retrieval_trace.md").write_text(trace_table_markdown(rows, k=top_k))
+            (out / "retrieval_trace.csv").write_text(trace_table_csv(rows, k=top_k))
+            files["trace_table_md"] = "retrieval_trace.md"
+            files["trace_table_csv"] = "retrieval_trace.csv"
+            data["trace_table"] = {"episode": episode, "rows": len(rows)}
+        else:
+            skipped["trace_table"] = "the traces hold no retrievals"
     else:
         skipped["visits"] = skipped["trace_table"] = (
             "no --run given" if run_dir is None else f"{run_dir} has no traces.jsonl"

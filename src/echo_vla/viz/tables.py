@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["TraceRow", "trace_table", "trace_table_markdown", "trace_table_csv"]
+__all__ = ["TraceRow", "trace_table", "trace_table_markdown", "trace_table_csv", "default_episode"]
 
 
 @dataclass
@@ -21,8 +21,10 @@ class TraceRow:
 
 
 def _keyframe_records(traces: Sequence[Mapping[str, Any]]) -> list[tuple[Mapping[str, Any], str]]:
-    """Which steps are semantic keyframes: those a run marks with ``keyframe``; else the first step of every
-    run of the same ``subgoal`` within an episode (a sub-goal transition); else every step."""
+    """Which steps are semantic keyframes, in order of preference: those a run marks with ``keyframe``;
+    else the first step of every run of the same ``subgoal`` (the sub-goal being executed) within an
+    episode; else, for runs that record neither, the steps where the top-1 retrieved memory's sub-goal
+    changes (the retrieval moved to another branch). Steps without hits are never keyframes."""
     ordered = sorted(traces, key=lambda t: (str(t["episode"]), int(t["step"])))
     if any("keyframe" in t for t in ordered):
         out = []
@@ -31,15 +33,29 @@ def _keyframe_records(traces: Sequence[Mapping[str, Any]]) -> list[tuple[Mapping
             if kf:
                 out.append((t, kf if isinstance(kf, str) else str(t.get("subgoal", ""))))
         return out
-    if any("subgoal" in t for t in ordered):
-        out, prev = [], None
-        for t in ordered:
-            key = (str(t["episode"]), t.get("subgoal"))
-            if key != prev:
-                out.append((t, str(t.get("subgoal") or "")))
-            prev = key
-        return out
-    return [(t, "") for t in ordered]
+    field = "subgoal" if any("subgoal" in t for t in ordered) else None
+    out, prev = [], None
+    for t in ordered:
+        if not t["topk"] and field is None:
+            continue
+        if field is not None:
+            label = str(t.get(field) or "")
+        else:
+            label = str(max(t["topk"], key=lambda h: float(h["score"])).get("subgoal", ""))
+        key = (str(t["episode"]), label)
+        if key != prev:
+            out.append((t, label))
+        prev = key
+    return out
+
+
+def default_episode(traces: Sequence[Mapping[str, Any]]) -> str | None:
+    """The episode App. D.3 would show: the first (in file order) whose records say ``success``, else the
+    first one; None for no traces."""
+    for t in traces:
+        if t.get("success") is True:
+            return str(t["episode"])
+    return str(traces[0]["episode"]) if traces else None
 
 
 def trace_table(traces: Sequence[Mapping[str, Any]], *, k: int = 3, episode: str | None = None) -> list[TraceRow]:
