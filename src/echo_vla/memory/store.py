@@ -154,7 +154,9 @@ class MemoryBank:
                 raise ValueError("creating a memory bank needs its vector dimension (dim = n+1)")
             if int(dim) < 2:
                 raise ValueError(f"dim must be >= 2 (time coordinate + space), got {dim}")
-            if self.path.exists() and any(self.path.iterdir()):
+            # leftovers of a creation that crashed before bank.json landed are not a foreign directory
+            leftovers = {".lock", "bank.json.tmp"}
+            if self.path.exists() and any(p.name not in leftovers for p in self.path.iterdir()):
                 raise ValueError(f"{self.path} exists, is not empty and holds no memory bank")
             self.path.mkdir(parents=True, exist_ok=True)
             cfg = config or ConeTreeConfig(c=c)

@@ -1,0 +1,137 @@
+"""Retrievers: beam search vs exact Lorentz kNN, scores, traces, batches, Euclidean baseline."""
+
+import numpy as np
+import pytest
+import torch
+
+from echo_vla import geometry as G
+from echo_vla.memory import (
+    ConeTree,
+    ConeTreeConfig,
+    ConeTreeRetriever,
+    EntryTable,
+    EuclideanKNN,
+    HyperbolicKNN,
+)
+from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+
+CFG = SyntheticConfig(dim=129)
+
+
+@pytest.fixture(scope="module")
+def tree():
+    z, path = synthetic_memories(4000, CFG, seed=0)
+    table = EntryTable.from_arrays(z, subgoal=[f"sg{p}" for p in path[:, 2]])
+    return ConeTree.build(table, ConeTreeConfig(leaf_capacity=256, min_split_size=32))
+
+
+@pytest.fixture(scope="module")
+def queries():
+    return torch.from_numpy(synthetic_memories(40, CFG, seed=1)[0])
+
+
+def test_exact_knn_matches_brute_force_geometry(tree, queries):
+    knn = HyperbolicKNN(tree, count_hits=False)
+    z = torch.from_numpy(tree.z)
+    for q in queries[:5]:
+        res = knn.search(q, 10)
+        d = G.dist(z, q.expand_as(z))
+        ref = torch.argsort(d)[:10]
+        assert res.entries.ids == [tree.table.ids[int(i)] for i in ref]
+        torch.testing.assert_close(res.scores, torch.exp(-d[ref]), atol=1e-5, rtol=1e-4)
+
+
+def test_beam_search_recall_on_hierarchical_data(tree, queries):
+    exact = HyperbolicKNN(tree, count_hits=False)
+    beam = ConeTreeRetriever(tree, beam_width=3, count_hits=False)
+    recalls = []
+    for q in queries:
+        truth = set(exact.search(q, 10).entries.ids)
+        recalls.append(len(truth & set(beam.search(q, 10).entries.ids)) / 10)
+    assert np.mean(recalls) >= 0.9
+
+
+def test_wide_beam_equals_exact(tree, queries):
+    exact = HyperbolicKNN(tree, count_hits=False)
+    wide = ConeTreeRetriever(tree, beam_width=tree.num_nodes, count_hits=False)
+    for q in queries[:5]:
+        a, b = exact.search(q, 10), wide.search(q, 10)
+        assert a.entries.ids == b.entries.ids
+        torch.testing.assert_close(a.scores, b.scores)
+
+
+def test_scores_vectors_and_trace_are_consistent(tree, queries):
+    r = ConeTreeRetriever(tree, beam_width=3, count_hits=False)
+    q = queries[0]
+    res = r.search(q, 5)
+    assert res.scores.shape == (5,) and res.vectors.shape == (5, tree.dim)
+    assert bool((res.scores > 0).all() and (res.scores <= 1).all())
+    assert bool((res.scores[:-1] >= res.scores[1:]).all())  # best first
+    torch.testing.assert_close(res.scores, G.similarity(q.expand(5, -1), res.vectors), atol=1e-5, rtol=1e-4)
+    for e, v in zip(res.entries, res.vectors, strict=True):
+        assert torch.equal(e.z, v)
+    entries, scores, trace = res[:3]
+    assert trace["depths"] and len(trace["depths"][0]["selected"]) == tree.child_count[0]
+    first = trace["depths"][0]
+    nodes = torch.from_numpy(tree.centroid[first["nodes"]].copy())
+    phi = G.exterior_angle(nodes, q.expand_as(nodes))
+    np.testing.assert_allclose(first["phi"], phi.numpy(), atol=1e-3)
+    np.testing.assert_allclose(first["omega"], G.half_aperture(nodes).numpy(), atol=1e-5)
+    # the selected children are the contained ones first, then the smallest phi
+    key = [(not ins, p) for ins, p in zip(first["inside"], first["phi"], strict=True)]
+    chosen = sorted(k for k, s in zip(key, first["selected"], strict=True) if s)
+    rest = sorted(k for k, s in zip(key, first["selected"], strict=True) if not s)
+    assert not rest or chosen[-1] <= rest[0]
+    assert sum(first["selected"]) == min(3, len(key))
+
+
+def test_batched_search_matches_single(tree, queries):
+    r = ConeTreeRetriever(tree, beam_width=3, count_hits=False)
+    batch = r.search(queries[:4], 6)
+    assert batch.scores.shape == (4, 6) and batch.vectors.shape == (4, 6, tree.dim)
+    for i in range(4):
+        one = r.search(queries[i], 6)
+        assert batch.entries[i].ids == one.entries.ids
+    knn = HyperbolicKNN(tree, count_hits=False)
+    kb = knn.search(queries[:3], 4)
+    assert [kb.entries[i].ids for i in range(3)] == [knn.search(queries[i], 4).entries.ids for i in range(3)]
+
+
+def test_hits_are_counted(tree, queries):
+    before = tree.table.hits.copy()
+    res = ConeTreeRetriever(tree, beam_width=3).search(queries[0], 3)
+    rows = [tree.table.index_of(i) for i in res.entries.ids]
+    assert (tree.table.hits[rows] == before[rows] + 1).all()
+    tree.table.hits[:] = before
+
+
+def test_euclidean_knn(tree, queries):
+    v = G.logmap0(torch.from_numpy(tree.z))
+    knn = EuclideanKNN(v, tree, count_hits=False)
+    q = G.logmap0(queries[0])
+    res = knn.search(q, 7)
+    d = torch.linalg.norm(v - q, dim=1)
+    ref = torch.argsort(d)[:7]
+    assert res.entries.ids == [tree.table.ids[int(i)] for i in ref]
+    torch.testing.assert_close(res.scores, torch.exp(-d[ref]), atol=1e-5, rtol=1e-4)
+    assert res.vectors.shape == (7, tree.dim)
+
+
+def test_bad_queries_are_rejected(tree):
+    r = ConeTreeRetriever(tree)
+    with pytest.raises(ValueError, match="query must be"):
+        r.search(torch.zeros(5), 3)
+    with pytest.raises(ValueError, match="NaN"):
+        r.search(torch.full((tree.dim,), float("nan")), 3)
+    with pytest.raises(ValueError, match="k must be"):
+        r.search(torch.zeros(tree.dim), 0)
+    with pytest.raises(ValueError, match="beam_width"):
+        ConeTreeRetriever(tree, beam_width=0)
+
+
+def test_small_tree_falls_back_to_exact_when_leaves_hold_too_few():
+    z, _ = synthetic_memories(30, CFG, seed=2)
+    t = ConeTree.build(z, ConeTreeConfig(leaf_capacity=4, min_split_size=2))
+    res = ConeTreeRetriever(t, beam_width=1, count_hits=False).search(torch.from_numpy(z[0]), 20)
+    assert len(res.entries) == 20 and res.trace["fallback"]
+    assert res.entries.ids == HyperbolicKNN(t, count_hits=False).search(torch.from_numpy(z[0]), 20).entries.ids

@@ -1,0 +1,199 @@
+"""MemoryBank: pool / commit / discard semantics, durability, on-disk format checks."""
+
+import json
+import sqlite3
+
+import numpy as np
+import pytest
+import torch
+
+from echo_vla import geometry as G
+from echo_vla.memory import ConeTreeConfig, MemoryBank, MemoryEntry
+from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+
+DIM = 33
+CFG = ConeTreeConfig(leaf_capacity=32, min_split_size=8)
+Z, PATH = synthetic_memories(400, SyntheticConfig(dim=DIM), seed=0)
+
+
+def entry(i, ep, **kw):
+    return MemoryEntry(z=torch.from_numpy(Z[i]), instruction=f"task {PATH[i, 1]}", subgoal=f"sg {PATH[i, 2]}",
+                       actions=torch.full((4, 7), float(i)), episode_id=ep, step=i, source="synthetic/x",
+                       id=f"id{i}", **kw)
+
+
+def test_commit_and_discard_semantics(tmp_path):
+    bank = MemoryBank(tmp_path / "b", dim=DIM, config=CFG)
+    bank.append_many([entry(i, "good") for i in range(0, 20)])
+    bank.append_many([entry(i, "bad") for i in range(20, 30)])
+    bank.append_many([entry(i, "open") for i in range(30, 35)])
+    assert bank.counts() == {"pool": 35, "committed": 0, "tree": 0}
+    assert bank.consolidate().drained == 0 and len(bank.tree) == 0  # nothing committed yet
+    assert bank.commit("good") == 20
+    assert bank.discard("bad") == 10
+    assert bank.counts() == {"pool": 5, "committed": 20, "tree": 0}
+    with pytest.raises(ValueError, match="already committed"):
+        bank.discard("good")
+    rep = bank.consolidate()
+    assert rep.drained == 20 and rep.version == 1
+    ids = set(bank.tree.table.ids.to_list())
+    assert ids == {f"id{i}" for i in range(20)}
+    assert bank.get("id25") is None  # discarded entries are gone for good
+    assert bank.get("id31").episode_id == "open"  # still in the pool
+    got = bank.get("id3")
+    assert torch.equal(got.actions, torch.full((4, 7), 3.0)) and got.subgoal == f"sg {PATH[3, 2]}"
+    bank.close()
+
+
+def test_everything_survives_reopening(tmp_path):
+    with MemoryBank(tmp_path / "b", dim=DIM, config=CFG) as bank:
+        bank.append_many([entry(i, f"ep{i // 10}") for i in range(100)])
+        for e in range(5):
+            bank.commit(f"ep{e}")
+        bank.consolidate()
+        bank.commit("ep5")
+        r = bank.retriever("cone_tree").search(torch.from_numpy(Z[0]), 3)
+        assert r.entries[0].id == "id0"
+        bank.save()  # persists the hit counts
+    with MemoryBank.open(tmp_path / "b") as bank:
+        assert bank.counts() == {"pool": 40, "committed": 10, "tree": 50}
+        assert bank.get("id0").hits == 1
+        bank.tree.check()
+        bank.consolidate()
+        assert sorted(bank.tree.table.ids.to_list()) == sorted(f"id{i}" for i in range(60))
+
+
+def test_save_copies_the_bank(tmp_path):
+    with MemoryBank(tmp_path / "b", dim=DIM, config=CFG) as bank:
+        bank.append_many([entry(i, "a") for i in range(30)])
+        bank.commit("a")
+        bank.consolidate()
+        bank.append(entry(30, "b"))
+        bank.save(tmp_path / "copy")
+    with MemoryBank.open(tmp_path / "copy") as c:
+        assert c.counts() == {"pool": 1, "committed": 0, "tree": 30}
+        c.tree.check()
+
+
+def test_invalid_entries_are_refused_and_store_nothing(tmp_path):
+    bank = MemoryBank(tmp_path / "b", dim=DIM, config=CFG)
+    bank.append(entry(0, "a"))
+    with pytest.raises(ValueError, match="shape"):
+        bank.append(MemoryEntry(z=torch.zeros(5), episode_id="a"))
+    off = Z[1].copy()
+    off[0] *= 2.0
+    with pytest.raises(ValueError, match="manifold"):
+        bank.append(MemoryEntry(z=torch.from_numpy(off), episode_id="a"))
+    bad = Z[2].copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        bank.append(MemoryEntry(z=torch.from_numpy(bad), episode_id="a"))
+    with pytest.raises(ValueError, match="already stored"):
+        bank.append(entry(0, "a"))
+    with pytest.raises(ValueError, match="episode_id"):
+        bank.append(MemoryEntry(z=torch.from_numpy(Z[3])))
+    with pytest.raises(ValueError, match="duplicate"):
+        bank.append_many([entry(5, "a"), entry(5, "a")])
+    assert bank.counts()["pool"] == 1
+    bank.commit("a")
+    bank.consolidate()
+    with pytest.raises(ValueError, match="already in the memory tree"):
+        bank.append(entry(0, "a"))
+    bank.close()
+
+
+def test_second_process_open_is_refused(tmp_path):
+    bank = MemoryBank(tmp_path / "b", dim=DIM)
+    with pytest.raises(ValueError, match="open in another"):
+        MemoryBank.open(tmp_path / "b")
+    bank.close()
+    MemoryBank.open(tmp_path / "b").close()
+
+
+def _bank_with_tree(path):
+    with MemoryBank(path, dim=DIM, config=CFG) as bank:
+        bank.append_many([entry(i, "a") for i in range(40)])
+        bank.commit("a")
+        bank.consolidate()
+        bank.append(entry(50, "b"))
+    return path
+
+
+def test_corrupt_tree_file_is_refused_and_kept(tmp_path):
+    p = _bank_with_tree(tmp_path / "b")
+    arr = p / "tree-000001" / "tree.safetensors"
+    raw = bytearray(arr.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    arr.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="corrupt"):
+        MemoryBank.open(p)
+    assert arr.read_bytes() == bytes(raw)  # nothing was deleted or rewritten
+    arr.write_bytes(bytes(raw[:-10]))
+    with pytest.raises(ValueError, match="wrong size"):
+        MemoryBank.open(p)
+
+
+def test_foreign_and_future_files_are_refused(tmp_path):
+    p = _bank_with_tree(tmp_path / "b")
+    meta = json.loads((p / "bank.json").read_text())
+    (p / "bank.json").write_text(json.dumps({**meta, "format_version": 99}))
+    with pytest.raises(ValueError, match="format_version"):
+        MemoryBank.open(p)
+    (p / "bank.json").write_text(json.dumps({**meta, "format": "something-else"}))
+    with pytest.raises(ValueError, match="not an echo-vla memory bank"):
+        MemoryBank.open(p)
+    (p / "bank.json").write_text(json.dumps(meta))
+    tj = p / "tree-000001" / "tree.json"
+    tj.write_text(tj.read_text().replace('"echo-vla-memory-tree"', '"other"'))
+    with pytest.raises(ValueError, match="checksum|not an echo-vla memory tree"):
+        MemoryBank.open(p)
+    q = _bank_with_tree(tmp_path / "c")
+    (q / "pool.sqlite").unlink()
+    for extra in ("pool.sqlite-wal", "pool.sqlite-shm"):
+        (q / extra).unlink(missing_ok=True)
+    db = sqlite3.connect(q / "pool.sqlite")
+    db.execute("CREATE TABLE t (x)")
+    db.commit()
+    db.close()
+    with pytest.raises(ValueError, match="not an echo-vla memory pool"):
+        MemoryBank.open(q)
+    (q / "pool.sqlite").write_bytes(b"garbage" * 100)
+    with pytest.raises(ValueError, match="SQLite"):
+        MemoryBank.open(q)
+    with pytest.raises(ValueError, match="no memory bank"):
+        MemoryBank.open(tmp_path / "nothing")
+
+
+def test_crash_between_swap_and_pool_cleanup_is_finished_on_open(tmp_path, monkeypatch):
+    bank = MemoryBank(tmp_path / "b", dim=DIM, config=CFG)
+    bank.append_many([entry(i, "a") for i in range(30)])
+    bank.commit("a")
+
+    def boom(*a, **k):
+        raise RuntimeError("simulated crash after CURRENT moved")
+
+    monkeypatch.setattr(bank, "_meta_set", boom)
+    with pytest.raises(RuntimeError):
+        bank.consolidate()
+    bank.close()
+    monkeypatch.undo()
+    with MemoryBank.open(tmp_path / "b") as b2:
+        assert b2.counts() == {"pool": 0, "committed": 0, "tree": 30}
+        assert sorted(b2.tree.table.ids.to_list()) == sorted(f"id{i}" for i in range(30))
+
+
+def test_retrievers_follow_the_current_version(tmp_path):
+    with MemoryBank(tmp_path / "b", dim=DIM, config=CFG) as bank:
+        r = bank.retriever("cone_tree", beam_width=2)
+        knn = bank.retriever("hyperbolic_knn")
+        assert len(r.search(torch.from_numpy(Z[0]), 3).entries) == 0
+        bank.append_many([entry(i, "a") for i in range(50)])
+        bank.commit("a")
+        bank.consolidate()
+        q = torch.from_numpy(Z[7])
+        assert r.search(q, 3).entries[0].id == "id7"
+        assert knn.search(q, 3).entries[0].id == "id7"
+        flat = bank.retriever("flat_knn")
+        assert flat.search(G.logmap0(q), 1).entries[0].id == "id7"
+        with pytest.raises(ValueError, match="unknown retriever"):
+            bank.retriever("nope")
