@@ -464,3 +464,29 @@ def test_figures_from_the_eval_trace_writer(tree, snap, tmp_path):
     traces_mod.write_traces(run / "traces.jsonl", hidden, tree)
     summary = render_figures(snap, tmp_path / "out2", run=run, max_points=100)
     assert "visits" in summary["skipped"] and "trace_table_md" in summary["files"]
+
+
+def test_sweep_alpha_calls_the_eval_engine_and_plots(tmp_path, monkeypatch):
+    import echo_vla.eval as eval_pkg
+    from echo_vla.cli import app
+
+    calls = []
+
+    def fake_engine(alphas, **kw):  # stands in for the eval engine; the verb's wiring is what is tested
+        calls.append((alphas, kw))
+        return [{"alpha_0": a, "success_rate": 0.5 + a, "std": 0.01, "episodes": kw["episodes"] * 2} for a in alphas]
+
+    monkeypatch.setattr(eval_pkg, "run_alpha_sweep", fake_engine, raising=False)
+    res = CliRunner().invoke(app, ["sweep-alpha", "--out", str(tmp_path), "--alphas", "0.1,0,0.03",
+                                   "--tasks", "metaworld:reach-v3", "--policy", "p", "--episodes", "4",
+                                   "--seeds", "0,1"])
+    assert res.exit_code == 0, res.output
+    (alphas, kw), = calls
+    assert alphas == [0.0, 0.03, 0.1] and kw["tasks"] == ["metaworld:reach-v3"] and kw["seeds"] == [0, 1]
+    assert kw["out"] == tmp_path and kw["variant"] == "echo"
+    saved = json.loads((tmp_path / "sweep_alpha.json").read_text())
+    assert saved["chosen"] == 0.03 and [p["episodes"] for p in saved["points"]] == [8, 8, 8]
+    assert "alpha_0 0.03     success 0.530" in res.output
+    res = CliRunner().invoke(app, ["sweep-alpha", "--out", str(tmp_path), "--alphas", "0.1,0.1",
+                                   "--tasks", "x", "--policy", "p"])
+    assert res.exit_code != 0 and "distinct" in res.output

@@ -107,35 +107,51 @@ def explore_cmd(
 def sweep_alpha_cmd(
     out: Path = typer.Option(..., "--out", help="Run folder: sweep_alpha.json and alpha_sweep.png go here."),
     alphas: str = typer.Option("0,0.01,0.03,0.05,0.1,0.3", "--alphas", help="Comma-separated alpha_0 values."),
-    config: Path | None = typer.Option(None, "--config", help="Eval configuration (JSON) passed to the eval engine."),
-    episodes: int = typer.Option(20, "--episodes", min=1, help="Episodes per alpha_0 value."),
+    tasks: str | None = typer.Option(None, "--tasks", help="Comma-separated env specs (as for `echo-vla eval`)."),
+    policy: Path | None = typer.Option(None, "--policy", help="Policy checkpoint folder (as for `echo-vla eval`)."),
+    hae: Path | None = typer.Option(None, "--hae", help="HAE checkpoint folder."),
+    memory: Path | None = typer.Option(None, "--memory", help="Memory bank folder."),
+    pathway: Path | None = typer.Option(None, "--pathway", help="Trained ECHO pathway folder."),
+    variant: str = typer.Option("echo", "--variant", help="ECHO variant evaluated at every alpha_0."),
+    episodes: int = typer.Option(10, "--episodes", min=1, help="Trials per task and seed at every alpha_0."),
+    seeds: str = typer.Option("0,1,2", "--seeds", help="Evaluation seeds (the std is over seeds)."),
+    max_steps: int | None = typer.Option(None, "--max-steps", help="Step limit (default: the suite's official)."),
     chosen_alpha: float = typer.Option(0.03, "--chosen-alpha", help="alpha_0 to mark with the red star."),
     from_json: Path | None = typer.Option(
         None, "--from-json", help="Plot an existing sweep JSON instead of running the eval."
     ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the eval episodes."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
 ) -> None:
-    """Run the eval at several alpha_0 values (echo_vla.eval.run_alpha_sweep) and plot success vs alpha_0."""
+    """Evaluate at several alpha_0 values (echo_vla.eval.run_alpha_sweep) and plot success vs alpha_0
+    (App. D.1a); or, with --from-json, plot a sweep that is already on disk."""
     from echo_vla.viz.figures import plot_alpha_sweep
     from echo_vla.viz.runs import load_sweep, parse_sweep
 
-    out.mkdir(parents=True, exist_ok=True)
     try:
         if from_json is not None:
             sweep = load_sweep(from_json)
         else:
+            if tasks is None or policy is None:
+                raise typer.BadParameter("running the sweep needs --tasks and --policy (or plot one with --from-json)")
             try:
                 from echo_vla.eval import run_alpha_sweep  # type: ignore[attr-defined]
             except ImportError:
-                _fail("the eval engine (echo_vla.eval.run_alpha_sweep) is not installed; use --from-json")
+                _fail("this echo-vla has no eval engine for sweeps (echo_vla.eval.run_alpha_sweep); "
+                      "evaluate with `echo-vla eval --alpha-0 A` per value and plot with --from-json")
+            out.mkdir(parents=True, exist_ok=True)
             points = run_alpha_sweep(
-                alphas=_parse_alphas(alphas), episodes=episodes, seed=seed, config=config, out=out
+                _parse_alphas(alphas),
+                tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+                policy=policy, hae=hae, memory=memory, pathway=pathway, variant=variant, episodes=episodes,
+                seeds=[int(v) for v in seeds.split(",") if v.strip()], max_steps=max_steps, out=out,
+                progress=not quiet,
             )
             sweep = parse_sweep(points, "run_alpha_sweep result")
         if sweep.chosen is None:
             sweep.chosen = chosen_alpha
     except ValueError as exc:
         _fail(str(exc))
+    out.mkdir(parents=True, exist_ok=True)
     payload = {"points": [p.__dict__ for p in sweep.points], "chosen": sweep.chosen}
     (out / "sweep_alpha.json").write_text(json.dumps(payload, indent=1))
     fig = plot_alpha_sweep(sweep)
