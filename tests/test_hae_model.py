@@ -47,6 +47,7 @@ def test_encode_decode_shapes_any_leading_dims():
 
 
 @pytest.mark.parametrize("c", [0.5, 2.0])
+@torch.no_grad()
 def test_points_lie_on_the_manifold_of_curvature_c(c):
     torch.manual_seed(1)
     model = HyperbolicAutoencoder(16, latent_dim=8, hidden_dim=32, c=c).eval()
@@ -94,6 +95,7 @@ def test_learnable_curvature_gets_gradient_and_stays_clamped():
     assert "log_c" not in dict(fixed.named_parameters())
 
 
+@torch.no_grad()
 def test_geometry_runs_in_float32_under_bf16_autocast():
     torch.manual_seed(3)
     model = HyperbolicAutoencoder(32, latent_dim=16, hidden_dim=64).eval()
@@ -124,11 +126,12 @@ def test_loss_under_autocast_is_float32_finite_and_close_to_float32():
         terms = hae_loss(model, hp, hc)
     for name, value in terms.items():
         assert value.dtype == torch.float32 and torch.isfinite(value), name
-        assert float(value) == pytest.approx(float(ref[name]), rel=0.05, abs=1e-3), name
+        assert float(value.detach()) == pytest.approx(float(ref[name].detach()), rel=0.05, abs=1e-3), name
     terms["total"].backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
+@torch.no_grad()
 def test_bf16_weights_still_give_float32_points():
     model = HyperbolicAutoencoder(16, latent_dim=8, hidden_dim=32).eval().to(torch.bfloat16)
     z = model.encode(torch.randn(8, 16))
@@ -136,6 +139,7 @@ def test_bf16_weights_still_give_float32_points():
     assert model.decode(z).dtype == torch.float32
 
 
+@torch.no_grad()
 def test_hae_loss_terms_match_their_definitions():
     torch.manual_seed(5)
     model = HyperbolicAutoencoder(16, latent_dim=8, hidden_dim=32).eval()
@@ -157,6 +161,7 @@ def test_hae_loss_terms_match_their_definitions():
     assert float(terms["norm"]) > 0  # initial radii are below norm_min_radius=0.3
 
 
+@torch.no_grad()
 def test_latent_norm_loss_is_a_band_hinge():
     r = torch.tensor([0.1, 0.5, 1.0, 3.0])
     assert float(latent_norm_loss(r, 0.0, 2.0)) == pytest.approx(1.0 / 4)

@@ -65,6 +65,11 @@ def train_hae_cmd(
         1.0, "--gamma-entail", help="Weight of the entailment-cone penalty (gamma, Eq. 2)."
     ),
     norm_weight: float = typer.Option(0.1, "--norm-weight", help="Weight of the latent-norm regulariser."),
+    norm_min_radius: float = typer.Option(
+        0.0,
+        "--norm-min-radius",
+        help="Lower edge of the latent-norm band (0: off); e.g. 0.5 keeps parents out of the cone apex region.",
+    ),
     val_fraction: float = typer.Option(
         0.1, "--val-fraction", help="Fraction of pairs held out for validation and early stopping."
     ),
@@ -127,7 +132,8 @@ def train_hae_cmd(
 
     try:
         config = HAEConfig(
-            lambda_dist=lambda_dist, gamma_entail=gamma_entail, norm_weight=norm_weight, lr=lr,
+            lambda_dist=lambda_dist, gamma_entail=gamma_entail, norm_weight=norm_weight,
+            norm_min_radius=norm_min_radius, lr=lr,
             weight_decay=weight_decay, batch_size=batch_size, max_steps=steps, val_fraction=val_fraction,
             eval_every=eval_every, patience=patience, seed=seed, progress=not quiet,
         )  # fmt: skip
