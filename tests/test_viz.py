@@ -328,6 +328,11 @@ def test_explorer_payload_and_escaping(snap):
         total = sum(int(c) for t, c in zip(snap.entries.instruction, snap.entries.count, strict=True) if t == ins[code])
         assert sum(cnt for _, cnt in where) == total
         assert all(nodes[i]["e"] or snap.nodes[nodes[i]["id"]].entries for i, _ in where)
+    capped = explorer_payload(snap, max_entries_total=40)
+    holders = [n for n in capped["nodes"] if snap.nodes[n["id"]].entries]
+    per = max(1, 40 // len(holders))
+    assert all(len(n["e"]) == min(per, len(snap.nodes[n["id"]].entries)) for n in holders)
+    assert len(capped["entries"]["id"]) <= max(40, len(holders))
     evil = TreeSnapshot([NodeView("r", None, entries=[0])], EntryColumns(
         ids=["x"], instruction=["</script><img src=x onerror=alert(1)>"], subgoal=["s & t"], source=[""],
         count=np.ones(1, np.int64)))

@@ -87,6 +87,9 @@ def explore_cmd(
     max_entries: int = typer.Option(
         500, "--max-entries-per-node", min=1, help="Entries a leaf lists in the page (sizes and search count all)."
     ),
+    max_total: int = typer.Option(
+        50_000, "--max-entries", min=1, help="Entries the whole page lists at most (keeps big banks openable)."
+    ),
     title: str = typer.Option("ECHO memory tree", "--title", help="Page title."),
 ) -> None:
     """Write a self-contained HTML explorer of the tree: zoomable icicle, node entries, instruction search."""
@@ -98,7 +101,8 @@ def explore_cmd(
     try:
         tree = load_bank(bank)
         visits = node_visit_counts(load_traces(run), tree) if run is not None else None
-        path = write_explorer(tree, out, title=title, max_entries_per_node=max_entries, visits=visits)
+        path = write_explorer(tree, out, title=title, max_entries_per_node=max_entries,
+                              max_entries_total=max_total, visits=visits)
     except ValueError as exc:
         _fail(str(exc))
     typer.echo(f"{path}: {tree.n_memories} memories, {len(tree)} nodes ({path.stat().st_size / 1024:.0f} KiB)")

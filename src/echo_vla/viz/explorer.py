@@ -29,17 +29,22 @@ def explorer_payload(
     *,
     title: str = "ECHO memory tree",
     max_entries_per_node: int = 500,
+    max_entries_total: int = 50_000,
     max_nodes_per_instruction: int = 50,
     visits: Mapping[str, int] | None = None,
 ) -> dict[str, Any]:
     """The page's data: nodes in preorder with icicle positions, entries as columns over string tables,
     and for every distinct instruction the nodes that hold it (what the search box reads).
 
-    Leaves list at most ``max_entries_per_node`` of their entries (``truncated`` marks the cut); sizes and
-    the search index always count every entry.
+    Leaves list at most ``max_entries_per_node`` of their entries, and fewer where the page would otherwise
+    list more than ``max_entries_total`` (an equal share per entry-holding node; ``truncated`` marks a
+    cut), so a million-memory bank still gives a page a browser opens. Sizes and the search index always
+    count every entry.
     """
-    if max_entries_per_node < 1:
-        raise ValueError("max_entries_per_node must be >= 1")
+    if max_entries_per_node < 1 or max_entries_total < 1:
+        raise ValueError("max_entries_per_node and max_entries_total must be >= 1")
+    holders = sum(1 for n in tree.nodes.values() if n.entries)
+    per_node = max(1, min(max_entries_per_node, max_entries_total // max(1, holders)))
     e = tree.entries
     ins_vocab, ins = _codes(list(e.instruction))
     sg_vocab, sg = _codes(list(e.subgoal))
@@ -70,7 +75,7 @@ def explorer_payload(
             held[index[nid]] = held.get(index[nid], 0) + int(e.count[r])
     for nid in order:
         node = tree.nodes[nid]
-        shown = node.entries[:max_entries_per_node]
+        shown = node.entries[:per_node]
         local = []
         for r in shown:
             local.append(len(kept_rows))
