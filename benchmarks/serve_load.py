@@ -6,8 +6,16 @@ state, a prompt) on a fixed ``--hz`` schedule for ``--seconds``, ending an episo
 steps (alternately successful and failed, so commits and discards are exercised). Latency is the client-side
 round trip of each request. Loopback only, bounded in clients and time.
 
-    .venv/bin/python benchmarks/serve_load.py --policy linear                       # quick wiring run
-    .venv/bin/python benchmarks/serve_load.py --policy runs/policy --memory runs/bank  # TinyPi0 + ECHO
+    .venv/bin/python benchmarks/serve_load.py --policy linear                  # wiring run, no model
+    .venv/bin/python benchmarks/serve_load.py --prepare /tmp/serve-bench      # TinyPi0 + full ECHO
+    .venv/bin/python benchmarks/serve_load.py --policy P --hae H --pathway E --memory B   # your checkpoints
+
+``--prepare DIR`` writes untrained stand-ins of the LIBERO-shaped stack (TinyPi0 at its default sizes with an
+8-d state and 7-d actions, an HAE 128 -> L^512, a fresh pathway) and a memory bank of ``--bank-entries``
+synthetic hierarchical memories, consolidated into a cone tree. Untrained weights cost exactly what trained
+ones cost, so the latencies are the serving cost of TinyPi0 + ECHO, not a statement about task success.
+Clients mark a sub-goal every ``--mark-every`` steps, so the run includes memory writes (durable SQLite
+appends), commits and background consolidation.
 """
 
 from __future__ import annotations
@@ -33,13 +41,47 @@ ROOT = Path(__file__).resolve().parents[1]
 MAX_CLIENTS, MAX_SECONDS = 32, 300  # this is a loopback benchmark, not a stress tool
 
 
+def prepare(root: Path, entries: int, seed: int) -> dict[str, Path]:
+    """Untrained LIBERO-shaped TinyPi0 + HAE and a synthetic, consolidated memory bank under ``root``."""
+    import torch
+
+    from echo_vla.hae import save_hae
+    from echo_vla.hae.model import HyperbolicAutoencoder
+    from echo_vla.memory import MemoryEntry
+    from echo_vla.memory.store import MemoryBank
+    from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+    from echo_vla.policies.tiny_pi0 import TinyPi0, TinyPi0Config
+
+    paths = {"policy": root / "policy", "hae": root / "hae", "memory": root / "bank"}
+    if all((p / n).exists() for p, n in ((paths["policy"], "config.json"), (paths["hae"], "config.json"),
+                                          (paths["memory"], "bank.json"))):
+        return paths
+    torch.manual_seed(seed)
+    policy = TinyPi0(TinyPi0Config(state_dim=8, action_dim=7))
+    policy.save(paths["policy"])
+    save_hae(HyperbolicAutoencoder(in_dim=policy.config.width, latent_dim=512), paths["hae"])
+    z, path = synthetic_memories(entries, SyntheticConfig(dim=513), seed=seed)
+    rng = np.random.default_rng(seed)
+    with MemoryBank(paths["memory"], dim=513) as bank:
+        batch = [MemoryEntry(z=torch.from_numpy(z[i]), instruction=f"task {path[i, 1]}", subgoal=f"sub-goal {path[i, 2]}",
+                             actions=torch.from_numpy(rng.standard_normal((10, 7)).astype(np.float32)),
+                             episode_id=f"synthetic-{i // 8}", step=i % 8, source="synthetic")
+                 for i in range(entries)]
+        bank.append_many(batch)
+        for e in sorted({b.episode_id for b in batch}):
+            bank.commit(e)
+        bank.consolidate()
+    return paths
+
+
 def start_server(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-c", "from echo_vla.cli import main; main()", "serve", "--policy", args.policy, "--port", "0",
            "--host", "127.0.0.1", "--seed", str(args.seed), "--workers", str(args.workers), "--log-level", "warning"]
-    if args.memory:
-        cmd += ["--memory", args.memory]
-    if args.variant:
-        cmd += ["--variant", args.variant]
+    for flag in ("memory", "hae", "pathway", "variant"):
+        if getattr(args, flag):
+            cmd += [f"--{flag}", str(getattr(args, flag))]
+    if args.policy != "linear":
+        cmd += ["--judge", "client"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 180
     assert proc.stdout is not None
@@ -64,7 +106,7 @@ def make_obs(rng: np.random.Generator, prompt: str, state_dim: int) -> dict:
     }
 
 
-def run_client(url: str, index: int, hz: float, seconds: float, episode_steps: int, seed: int,
+def run_client(url: str, index: int, hz: float, seconds: float, episode_steps: int, mark_every: int, seed: int,
                start_at: float, out: dict) -> None:
     lat, infer, errors, kinds = [], [], 0, {}
     rng = np.random.default_rng(seed + index)
@@ -85,9 +127,10 @@ def run_client(url: str, index: int, hz: float, seconds: float, episode_steps: i
             time.sleep(next_at - now)
         next_at += period
         obs["observation/state"] = rng.standard_normal(state_dim).astype(np.float32)
+        msg = dict(obs, subgoal=f"mark {step}") if mark_every and step % mark_every == mark_every - 1 else obs
         t0 = time.perf_counter()
         try:
-            reply = client.infer(obs)
+            reply = client.infer(msg)
             lat.append(1e3 * (time.perf_counter() - t0))
             infer.append(float(reply["server_timing"]["infer_ms"]))
         except (ServerError, OSError, Exception) as exc:  # counted, not fatal: the benchmark reports errors
@@ -109,10 +152,10 @@ def run_client(url: str, index: int, hz: float, seconds: float, episode_steps: i
     out[index] = {"latency_ms": lat, "infer_ms": infer, "errors": errors, "error_kinds": kinds, "episodes": episode}
 
 
-def phase(url: str, clients: int, hz: float, seconds: float, episode_steps: int, seed: int) -> dict:
+def phase(url: str, clients: int, hz: float, seconds: float, episode_steps: int, mark_every: int, seed: int) -> dict:
     results: dict = {}
     start_at = time.perf_counter() + 1.0 + 0.1 * clients
-    threads = [threading.Thread(target=run_client, args=(url, i, hz, seconds, episode_steps, seed, start_at, results))
+    threads = [threading.Thread(target=run_client, args=(url, i, hz, seconds, episode_steps, mark_every, seed, start_at, results))
                for i in range(clients)]
     for t in threads:
         t.start()
@@ -144,7 +187,12 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default="linear", help="TinyPi0 checkpoint folder, or 'linear'")
     p.add_argument("--memory", default=None, help="memory bank folder (ECHO)")
+    p.add_argument("--hae", default=None)
+    p.add_argument("--pathway", default=None)
     p.add_argument("--variant", default=None)
+    p.add_argument("--prepare", type=Path, default=None, help="write untrained TinyPi0 + HAE + synthetic bank here")
+    p.add_argument("--bank-entries", type=int, default=2000)
+    p.add_argument("--mark-every", type=int, default=25, help="sub-goal mark every n steps (0: none)")
     p.add_argument("--clients", type=int, default=8)
     p.add_argument("--hz", type=float, default=15.0)
     p.add_argument("--seconds", type=float, default=60.0)
@@ -157,13 +205,19 @@ def main() -> None:
     if not 1 <= args.clients <= MAX_CLIENTS or not 0 < args.seconds <= MAX_SECONDS or not 0 < args.hz <= 100:
         p.error(f"clients must be 1..{MAX_CLIENTS}, seconds 0..{MAX_SECONDS}, hz 0..100")
 
+    if args.prepare is not None:
+        paths = prepare(args.prepare, args.bank_entries, args.seed)
+        args.policy, args.hae, args.memory = str(paths["policy"]), str(paths["hae"]), str(paths["memory"])
+        args.variant = args.variant or "echo"
+    if args.policy == "linear":
+        args.mark_every = 0
     load_before = os.getloadavg()
     proc, url = start_server(args)
     try:
-        single = phase(url, 1, args.hz, args.single_seconds, args.episode_steps, args.seed)
+        single = phase(url, 1, args.hz, args.single_seconds, args.episode_steps, args.mark_every, args.seed)
         print(f"single client: p50 {single['p50_ms']} ms, p99 {single['p99_ms']} ms, errors {single['errors']}",
               file=sys.stderr)
-        load = phase(url, args.clients, args.hz, args.seconds, args.episode_steps, args.seed)
+        load = phase(url, args.clients, args.hz, args.seconds, args.episode_steps, args.mark_every, args.seed)
         print(f"{args.clients} clients: p50 {load['p50_ms']} ms, p99 {load['p99_ms']} ms, errors {load['errors']}",
               file=sys.stderr)
     finally:
@@ -182,7 +236,9 @@ def main() -> None:
         "load": load,
         "single_client": single,
         "server_exit_code": proc.returncode,
-        "policy": args.policy, "memory": args.memory, "variant": args.variant, "workers": args.workers,
+        "policy": args.policy, "memory": args.memory, "hae": args.hae, "pathway": args.pathway,
+        "variant": args.variant, "workers": args.workers, "mark_every": args.mark_every,
+        "bank_entries": args.bank_entries if args.prepare else None, "untrained_stand_ins": args.prepare is not None,
         "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
                     "processor": platform.processor(),
                     # the machine is shared: 1-minute load averages before and after tell how busy it was

@@ -174,7 +174,7 @@ def test_concurrent_clients_get_their_own_episode_actions():
 
 
 # ------------------------------------------------------------------------------------ ECHO memory
-def echo_parts(tmp_path, variant: str = "echo", proj_scale: float = 0.0, seed: int = 0):
+def echo_parts(tmp_path, variant: str = "echo", proj_scale: float = 0.0, seed: int = 0, prefill: int = 0):
     from echo_vla.fusion import EchoConfig, EchoMemory
     from echo_vla.hae.model import HyperbolicAutoencoder
     from echo_vla.memory.store import MemoryBank
@@ -183,6 +183,16 @@ def echo_parts(tmp_path, variant: str = "echo", proj_scale: float = 0.0, seed: i
     policy = tiny_policy(seed)
     hae = HyperbolicAutoencoder(in_dim=32, latent_dim=16, hidden_dim=32, dropout=0.0).eval()
     bank = MemoryBank(tmp_path / "bank", dim=17)
+    if prefill:  # memories near the states the policy produces, consolidated into the tree
+        from echo_vla.memory import MemoryEntry
+
+        with torch.no_grad():
+            z = hae.encode(torch.randn(prefill, 32))
+        bank.append_many([MemoryEntry(z=z[i], instruction="earlier task", subgoal=f"sg{i % 3}", actions=torch.zeros(10, 7),
+                                      episode_id=f"old{i // 4}", step=i % 4) for i in range(prefill)])
+        for e in {f"old{i // 4}" for i in range(prefill)}:
+            bank.commit(e)
+        bank.consolidate()
     echo = EchoMemory(hae, 32, memory=bank, config=EchoConfig(variant=variant, latent_dim=16, heads=8, k_ret=2))
     if proj_scale:
         with torch.no_grad():  # a "trained" pathway: the residual is no longer zero
@@ -215,10 +225,11 @@ def test_fresh_pathway_leaves_actions_unchanged(tmp_path):
     assert service.closed and bank._closed
 
 
-def test_each_robot_gets_its_own_memory_state_in_a_batch(tmp_path):
+@pytest.mark.parametrize("variant", ["short_term", "echo"])
+def test_each_robot_gets_its_own_memory_state_in_a_batch(tmp_path, variant):
     import threading
 
-    policy, echo, bank = echo_parts(tmp_path, variant="short_term", proj_scale=0.5)
+    policy, echo, bank = echo_parts(tmp_path, variant=variant, proj_scale=0.5, prefill=24)
     prompts = ["put the bowl on the plate", "open the top drawer", "turn on the stove"]
     seqs = {p: [wire(k + 3 * i, p)["observation/state"] for k in range(4)] for i, p in enumerate(prompts)}
     want = {p: local_echo_episode(policy, echo, seqs[p], p, 0) for p in prompts}
@@ -242,6 +253,10 @@ def test_each_robot_gets_its_own_memory_state_in_a_batch(tmp_path):
         for t in threads:
             t.join(60)
     assert service.batcher.rows > service.batcher.batches  # some batches held several robots
+    sessions_traces = [t for t in service.router.sessions if getattr(t, "echo", None) is not None]
+    assert sessions_traces and all(len(s.echo.traces) == 4 for s in sessions_traces)
+    if variant == "echo":
+        assert all(len(s.echo.traces[-1]["ids"]) == 2 for s in sessions_traces)  # k_ret memories retrieved
     for p in prompts:
         for g, w in zip(got[p], want[p], strict=True):
             np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)

@@ -25,6 +25,7 @@ import copy
 import logging
 import queue
 import threading
+import time
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
@@ -133,24 +134,56 @@ class Batcher:
 
 
 class _RowRouter:
-    """The adapter's ``ResidualSource`` for a batch of robots: row i asks robot i's ``EchoMemory``.
+    """The adapter's ``ResidualSource`` for a batch of robots: row i carries robot i's ECHO state.
 
-    It also keeps ``h_last`` of every row, the state a memory entry is made of.
+    Per robot it does what ``EchoMemory.residual`` does for one (push the state into that robot's short-term
+    buffer, search the memory for it, log a trace), but runs the encoder and the fusion (alignment, gate,
+    decoder, injector: the same shared modules for every robot) once for the whole batch, which on a CPU
+    costs about what one row costs. It also keeps every row's ``h_last``, the state memory entries are made of.
     """
 
-    def __init__(self) -> None:
-        self.sessions: list[EchoSession] = []
+    def __init__(self, proto: Any | None = None) -> None:
+        self.proto = proto
+        self.sessions: list[Any] = []
         self.h_last: torch.Tensor | None = None
 
     def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
         self.h_last = BackboneAdapter.pick_last(h, h_mask).detach()
-        rows = []
-        for i, s in enumerate(self.sessions):
-            if s.echo is None:
-                rows.append(torch.zeros(1, 1, suffix.shape[-1], dtype=suffix.dtype))
-            else:
-                rows.append(s.echo.residual(h[i : i + 1], h_mask[i : i + 1], suffix[i : i + 1]).reshape(1, 1, -1))
-        return torch.cat(rows).to(suffix.dtype)
+        echos = [s.echo for s in self.sessions]
+        B, width = h.shape[0], suffix.shape[-1]
+        proto = self.proto
+        if proto is None or proto.variant == "vanilla" or any(e is None for e in echos):
+            rows = [torch.zeros(1, 1, width) if e is None else e.residual(h[i:i + 1], h_mask[i:i + 1], suffix[i:i + 1])
+                    for i, e in enumerate(echos)]
+            return torch.cat([r.reshape(1, 1, -1) for r in rows]).to(suffix.dtype)
+        t0 = time.perf_counter()
+        h_last, z = proto.encode_state(h, h_mask)
+        z_short = []
+        for i, e in enumerate(echos):
+            e.buffer.push(z[i:i + 1])
+            z_short.append(e.buffer.mean())
+        t1 = time.perf_counter()
+        mem_z = mem_valid = None
+        found = []
+        if proto.config.uses_retrieval:
+            found = [e.retrieve(z[i:i + 1]) for i, e in enumerate(echos)]  # each robot excludes its own episode
+            mem_z = torch.cat([f.z for f in found])
+            mem_valid = torch.cat([f.valid for f in found])
+        t2 = time.perf_counter()
+        out = proto.fuse(h_last, z, torch.cat(z_short), mem_z, mem_valid)
+        t3 = time.perf_counter()
+        ms = {"encode": 1e3 * (t1 - t0) / B, "retrieve": 1e3 * (t2 - t1) / B, "fuse": 1e3 * (t3 - t2) / B}
+        for i, e in enumerate(echos):
+            trace: dict[str, Any] = {"lookup": e._lookups, "variant": e.variant, "batch": B}
+            e._lookups += 1
+            if found:
+                trace.update(ids=found[i].ids[0], scores=found[i].scores[0].tolist(), retrieval=found[i].traces[0])
+            trace.update(s_t=float(out.s_t[i]), alpha_t=float(out.alpha_t[i]), beta=float(out.beta[i]),
+                         buffer=len(e.buffer), ms=ms)
+            if out.attention is not None:
+                trace["attention"] = out.attention[i].detach().tolist()
+            e.traces.append(trace)
+        return out.residual.reshape(B, 1, -1).to(dtype=suffix.dtype)
 
 
 def _session_echo(proto: Any) -> Any:
@@ -216,7 +249,7 @@ class EchoPolicyService:
             text=("prompt",),
             optional=frozenset(IMAGE_KEYS),
         )
-        self.router = _RowRouter()
+        self.router = _RowRouter(self.echo)
         self.adapter = TinyPi0Adapter().attach(self.policy, self.router) if echo is not None else None
         self.consolidator = None
         if bank is not None and echo is not None and echo.config.consolidates:
