@@ -14,7 +14,7 @@ matplotlib.use("Agg")  # figures are files; never open a window (must precede py
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.collections import LineCollection, PatchCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
@@ -64,21 +64,26 @@ def plot_icicle(tree: TreeSnapshot, cells: Sequence[IcicleCell], *, title: str |
     total = max(c.width for c in cells if c.depth == 0) or 1.0
     fig, ax = plt.subplots(figsize=(12, 0.9 * depth + 1.6))
     colours = _branch_colours(tree, cells)
+    # One collection for the plain cells (add_patch per cell costs ~2 ms each on big trees); the few
+    # truncated ones are added singly because a collection cannot hatch per patch.
+    plain, plain_col = [], []
     for cell in cells:
         if cell.width <= 0:
             continue
         y = depth - 1 - cell.depth
-        ax.add_patch(
-            Rectangle(
-                (cell.x0, y), cell.width, 0.94, facecolor=colours[cell.node_id], edgecolor="white", linewidth=0.6,
-                hatch="///" if cell.truncated else None,
-            )
-        )
+        rect = Rectangle((cell.x0, y), cell.width, 0.94)
+        if cell.truncated:
+            rect.set(facecolor=colours[cell.node_id], edgecolor="white", linewidth=0.6, hatch="///")
+            ax.add_patch(rect)
+        else:
+            plain.append(rect)
+            plain_col.append(colours[cell.node_id])
         frac = cell.width / total
         if frac > 0.035 and cell.label:
             n_chars = max(3, int(frac * 140))
             text = cell.label if len(cell.label) <= n_chars else cell.label[: n_chars - 1] + "…"
             ax.text(cell.x0 + cell.width / 2, y + 0.47, text, ha="center", va="center", fontsize=7, clip_on=True)
+    ax.add_collection(PatchCollection(plain, facecolors=plain_col, edgecolors="white", linewidths=0.6))
     ax.set_xlim(0, total)
     ax.set_ylim(0, depth)
     ax.set_yticks([depth - 1 - d + 0.47 for d in range(depth)], [f"depth {d}" for d in range(depth)])
@@ -245,16 +250,16 @@ def poincare_view(
     cents = _node_centroids(tree, node_ids, z)
     index = {nid: i for i, nid in enumerate(node_ids)}
     node_xy = proj.transform(cents)
-    edges = []
-    rho = torch.linspace(0.0, 1.0, arc_samples, dtype=torch.float64)[:, None]
-    for nid in node_ids:
-        parent = tree.nodes[nid].parent
-        if parent is None:
-            continue
-        a = torch.as_tensor(cents[index[parent]]).expand(arc_samples, -1)
-        b = torch.as_tensor(cents[index[nid]]).expand(arc_samples, -1)
-        pts = geodesic(a, b, rho[:, 0], c=tree.c).numpy()
-        edges.append(proj.transform(pts))
+    # All parent -> child geodesics in one batch: sampled in the full space, then projected.
+    pairs = [(index[tree.nodes[n].parent], index[n]) for n in node_ids if tree.nodes[n].parent is not None]
+    edges: list[np.ndarray] = []
+    if pairs:
+        pa, ch = (np.array(v, dtype=np.int64) for v in zip(*pairs, strict=True))
+        rho = torch.linspace(0.0, 1.0, arc_samples, dtype=torch.float64).repeat(len(pairs))
+        a = torch.as_tensor(cents[np.repeat(pa, arc_samples)])
+        b = torch.as_tensor(cents[np.repeat(ch, arc_samples)])
+        arcs = proj.transform(geodesic(a, b, rho, c=tree.c).numpy()).reshape(len(pairs), arc_samples, 2)
+        edges = list(arcs)
     # Each entry links to the deepest drawn node on its path (its leaf unless the view is truncated).
     parent_xy = np.zeros((rows.size, 2))
     for j, r in enumerate(rows):
