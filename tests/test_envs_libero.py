@@ -46,6 +46,7 @@ def test_suites_have_ten_tasks_and_official_max_steps():
     assert list_tasks("libero_10")[0] == "put both the alphabet soup and the tomato sauce in the basket"
 
 
+@pytest.mark.slow
 def test_scripted_controller_completes_libero10_predicates_as_subgoal_events():
     env = make_env("libero:libero_10:0")  # physics only
     try:
@@ -69,6 +70,7 @@ def test_scripted_controller_completes_libero10_predicates_as_subgoal_events():
         env.close()
 
 
+@pytest.mark.slow
 def test_rendered_observations_have_the_documented_shapes_and_orientation():
     env = make_env("libero:libero_object:0", render=True)
     try:

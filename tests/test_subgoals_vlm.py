@@ -39,7 +39,7 @@ class FakeVLM:
                     self.wfile.write(b"internal error")
                     return
                 if fake.mode == "timeout":
-                    time.sleep(1.0)
+                    time.sleep(0.6)
                 content = {
                     "valid": lambda: json.dumps(fake.answer),
                     "timeout": lambda: json.dumps(fake.answer),
@@ -75,7 +75,7 @@ def vlm():
 
 
 def _judge(fake: FakeVLM, retries: int = 2) -> VLMJudge:
-    return VLMJudge(VLMConfig(base_url=fake.url, model="qwen2-vl-test", timeout=0.3, retries=retries, backoff=0.01))
+    return VLMJudge(VLMConfig(base_url=fake.url, model="qwen2-vl-test", timeout=0.2, retries=retries, backoff=0.01))
 
 
 def _episode(t: int = 8) -> Episode:
