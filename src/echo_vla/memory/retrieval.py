@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from .entry import EntryList, EntryTable, SearchResult
-from .lorentz_np import dist_rows, exterior_angle_from_inner
+from .lorentz_np import dist_rows
 from .tree import ConeTree
 
 __all__ = ["Retriever", "ConeTreeRetriever", "HyperbolicKNN", "EuclideanKNN"]
@@ -130,13 +130,15 @@ class ConeTreeRetriever:
         q0 = float(np.sqrt(1.0 / c + float(q[1:] @ q[1:])))
         qf[0] = -q0
         want_trace = self.trace
+        bw = self.beam_width
         depths: list[dict] = []
         if len(tree) == 0:
             return np.zeros(0, np.int64), np.zeros(0), {"depths": depths, "leaves": [], "candidates": 0,
-                                                        "beam_width": self.beam_width, "fallback": False}
+                                                        "beam_width": bw, "fallback": False}
         leaves: list[int] = []
         beam = [0]
         cs, cc, is_leaf = tree.child_start, tree.child_count, tree.is_leaf
+        c_c0, snorm, cos_omega = tree._c_c0, tree.snorm, tree._cos_omega
         depth = 0
         while beam:
             expand = []
@@ -149,16 +151,21 @@ class ConeTreeRetriever:
                 break
             if len(expand) == 1:
                 a = int(cs[expand[0]])
-                idx = np.arange(a, a + int(cc[expand[0]]))
+                b = a + int(cc[expand[0]])
+                idx = np.arange(a, b)
+                ip = tree.centroid[a:b] @ qf
+                sl: slice | np.ndarray = slice(a, b)
             else:
                 idx = np.concatenate([np.arange(int(cs[n]), int(cs[n] + cc[n])) for n in expand])
-            ip = tree.centroid[idx] @ qf
-            phi = exterior_angle_from_inner(ip, tree.c0[idx], tree.snorm[idx], q0, c)
-            omega = tree.omega[idx]
-            inside = phi <= omega
-            key = np.where(inside, phi, phi + 10.0)  # contained first, then by phi (phi < pi < 10)
-            if idx.size > self.beam_width:
-                sel = np.argpartition(key, self.beam_width - 1)[: self.beam_width]
+                ip = tree.centroid[idx] @ qf
+                sl = idx
+            # cos(phi) of App. B.2 (see lorentz_np.exterior_angle_from_inner); phi <= omega <=> cos phi >= cos omega
+            cip = c * ip.astype(np.float64)
+            cos_phi = (q0 + cip * c_c0[sl]) / (snorm[sl] * np.sqrt(np.maximum(cip * cip - 1.0, 1e-12)))
+            inside = cos_phi >= cos_omega[sl]
+            key = np.where(inside, -cos_phi, 10.0 - cos_phi)  # contained first, then by phi
+            if idx.size > bw:
+                sel = np.argpartition(key, bw - 1)[:bw]
                 sel = sel[np.argsort(key[sel], kind="stable")]
             else:
                 sel = np.argsort(key, kind="stable")
@@ -167,22 +174,27 @@ class ConeTreeRetriever:
             if want_trace:
                 selected = np.zeros(idx.size, dtype=bool)
                 selected[sel] = True
+                phi = np.arccos(np.clip(cos_phi, -1.0 + 1e-6, 1.0 - 1e-6))
                 depths.append({"depth": depth, "nodes": idx.tolist(), "phi": phi.tolist(),
-                               "omega": omega.tolist(), "inside": inside.tolist(), "selected": selected.tolist()})
+                               "omega": tree.omega[sl].tolist(), "inside": inside.tolist(),
+                               "selected": selected.tolist()})
         z = tree.table.z
-        parts = [np.arange(int(tree.entry_start[n]), int(tree.entry_start[n] + tree.entry_count[n])) for n in leaves]
-        cand = np.concatenate(parts) if parts else np.zeros(0, np.int64)
-        fallback = cand.size < min(k, len(tree))
+        starts = tree.entry_start[leaves]
+        counts = tree.entry_count[leaves]
+        total = int(counts.sum())
+        fallback = total < min(k, len(tree))
         if fallback:
             rows = _exact_rows(z, qf, k)
-        elif len(leaves) == 1:
-            a = int(tree.entry_start[leaves[0]])
-            rows = a + _exact_rows(z[a: a + int(tree.entry_count[leaves[0]])], qf, k)
         else:
-            rows = cand[_exact_rows(z[cand], qf, k)]
+            # every leaf is a contiguous slice of z: one matrix-vector product per leaf, no gather
+            ips = [z[int(a): int(a + n)] @ qf for a, n in zip(starts, counts, strict=True)]
+            ip = ips[0] if len(ips) == 1 else np.concatenate(ips)
+            pos = np.argpartition(-ip, k - 1)[:k] if k < ip.size else np.arange(ip.size)
+            ends = np.cumsum(counts)
+            leaf = np.searchsorted(ends, pos, side="right")
+            rows = starts[leaf] + pos - (ends[leaf] - counts[leaf])
         rows, scores = _rank_by_distance(z, rows, q, c)
-        tr = {"depths": depths, "leaves": leaves, "candidates": int(cand.size), "beam_width": self.beam_width,
-              "fallback": bool(fallback)}
+        tr = {"depths": depths, "leaves": leaves, "candidates": total, "beam_width": bw, "fallback": bool(fallback)}
         return rows, scores, tr
 
 

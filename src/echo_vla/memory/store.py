@@ -207,6 +207,17 @@ class MemoryBank:
             raise ValueError(f"a memory bank already exists at {path}")
         return cls(path, dim, c=c, config=config)
 
+    @classmethod
+    def from_tree(cls, path: str | os.PathLike, tree: ConeTree) -> MemoryBank:
+        """Create a bank at ``path`` whose first version is the prebuilt ``tree`` (offline builds)."""
+        bank = cls.create(path, tree.dim, c=tree.c, config=tree.config)
+        with bank._consolidate_lock:
+            bank._write_snapshot(tree, 1, [])
+            bank._swap(tree, 1, [])
+            with bank._db_lock:
+                bank._meta_set("applied_version", "1")
+        return bank
+
     def _lock_file(self) -> None:
         self._lockf = open(self.path / ".lock", "a+")  # noqa: SIM115 - held for the bank's lifetime
         try:

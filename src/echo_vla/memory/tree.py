@@ -175,6 +175,8 @@ class ConeTree:
         self.snorm = np.linalg.norm(c64[:, 1:], axis=1)
         self.c0 = c64[:, 0]
         self.omega = half_aperture_np(self.snorm, config.K, self.c)
+        self._c_c0 = self.c * self.c0  # search hot path: cos(phi) needs c * apex_0 and cos(omega)
+        self._cos_omega = np.cos(self.omega)
         self.is_leaf = self.child_count == 0
         self.is_leaf[0] = m == 1 and len(table) > 0  # the root is a leaf only in a one-node tree
 
@@ -328,7 +330,7 @@ class ConeTree:
         b = _Builder(table, config)
         if len(table):
             leaf = b.new_leaf(b.root, np.arange(len(table), dtype=np.int64))
-            b.split_recursive(leaf)
+            b.split_recursive(leaf, block=table.z)
             b.compact(b.root)
         return b.freeze()
 
@@ -382,9 +384,12 @@ class _Builder:
 
     # ------------------------------------------------------------------ helpers
     def weighted_sum(self, rows: np.ndarray) -> np.ndarray:
-        z = self.table.z[rows].astype(np.float64)
-        z[:, 0] = np.sqrt(1.0 / self.cfg.c + (z[:, 1:] ** 2).sum(-1))  # fresh time coordinates
-        return self.count[rows] @ z
+        """``sum_i count_i z_i`` over ``rows`` (float32 products in chunks, accumulated in float64)."""
+        acc = np.zeros(self.dim, np.float64)
+        for a in range(0, rows.size, 65536):
+            r = rows[a: a + 65536]
+            acc += (self.count[r].astype(np.float32) @ self.table.z[r]).astype(np.float64)
+        return acc
 
     def new_leaf(self, parent: _Node, rows: np.ndarray) -> _Node:
         leaf = _Node(parent, rows, self.dim)
@@ -493,10 +498,11 @@ class _Builder:
             return None
         return mask
 
-    def split_recursive(self, leaf: _Node, first_new: int = 0) -> None:
+    def split_recursive(self, leaf: _Node, first_new: int = 0, block: np.ndarray | None = None) -> None:
         """Split ``leaf`` and then its children while :meth:`should_split` says so (Eq. 5, App. B.1);
-        the leaves that stay are de-duplicated (rows ``>= first_new`` may be dropped)."""
-        stack = [(leaf, self.depth_of(leaf), None)]
+        the leaves that stay are de-duplicated (rows ``>= first_new`` may be dropped). ``block`` may pass
+        ``z[leaf.rows]`` when the caller has it (avoids one copy of the whole matrix in a bulk build)."""
+        stack = [(leaf, self.depth_of(leaf), block)]
         while stack:
             node, depth, block = stack.pop()
             if not self.should_split(node, depth, block):

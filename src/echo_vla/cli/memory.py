@@ -1,0 +1,187 @@
+"""`echo-vla memory build|consolidate|inspect|search`: work with a memory bank directory (docs/memory.md)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import typer
+
+memory_app = typer.Typer(help="Build, consolidate, inspect and search an ECHO memory bank.", no_args_is_help=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(memory_app, name="memory")
+
+
+def _load_vectors(path: Path):
+    import numpy as np
+
+    if path.suffix == ".npy":
+        z = np.load(path, allow_pickle=False)
+        extra: dict = {}
+    elif path.suffix == ".safetensors":
+        from safetensors.numpy import load_file
+
+        arrays = load_file(str(path))
+        if "z" not in arrays:
+            raise typer.BadParameter(f"{path} has no tensor named 'z'")
+        z = arrays["z"]
+        extra = {}
+    else:
+        raise typer.BadParameter(f"--vectors must be a .npy or .safetensors file, got {path.name}")
+    side = path.with_suffix(".json")
+    if side.exists():  # optional per-row text: {"subgoal": [...], "instruction": [...], "source": [...]}
+        extra = json.loads(side.read_text())
+    return np.asarray(z, dtype=np.float32), extra
+
+
+@memory_app.command("build")
+def build(
+    bank_dir: Path = typer.Argument(..., help="Bank directory (created if missing)."),
+    synthetic: int = typer.Option(0, help="Add this many hierarchical synthetic memories."),
+    vectors: Path | None = typer.Option(None, help="Add Lorentz vectors [N, n+1] from a .npy/.safetensors "
+                                           "file ('z'); a sibling .json may hold subgoal/instruction/source lists."),
+    dim: int = typer.Option(513, help="Vector dimension n+1 for a new bank (synthetic data)."),
+    leaf_capacity: int = typer.Option(512, help="Leaf capacity of the tree (new banks)."),
+    min_split_size: int = typer.Option(64, help="Leaves smaller than this never split (new banks)."),
+    seed: int = typer.Option(0, help="Seed of the synthetic memories and of the tree's 2-means splits."),
+) -> None:
+    """Create or extend a bank and consolidate the memories straight into its tree."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from echo_vla.memory import ConeTreeConfig, EntryTable, MemoryBank
+    from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+
+    if (synthetic > 0) == (vectors is not None):
+        raise typer.BadParameter("give exactly one of --synthetic N or --vectors FILE")
+    if vectors is not None:
+        z, extra = _load_vectors(vectors)
+        dim = int(z.shape[1]) if z.ndim == 2 else dim
+        table = EntryTable.from_arrays(z, subgoal=extra.get("subgoal"), instruction=extra.get("instruction"),
+                                       source=extra.get("source"))
+    else:
+        cfg = SyntheticConfig(dim=dim)
+        parts, paths = [], []
+        chunk = 50_000
+        for a in tqdm(range(0, synthetic, chunk), desc="synthetic memories", unit="chunk"):
+            zz, pp = synthetic_memories(min(chunk, synthetic - a), cfg, seed=seed * 1000 + a // chunk)
+            parts.append(zz)
+            paths.append(pp)
+        z, path = np.concatenate(parts), np.concatenate(paths)
+        table = EntryTable.from_arrays(
+            z, subgoal=[f"suite{p[0]}/task{p[1]}/subgoal{p[2]}" for p in path],
+            instruction=[f"suite{p[0]} task{p[1]}" for p in path], source=[f"synthetic/suite{p[0]}" for p in path])
+    config = ConeTreeConfig(leaf_capacity=leaf_capacity, min_split_size=min_split_size, seed=seed)
+    try:
+        bank = MemoryBank(bank_dir, dim=dim, config=config)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    with bank:
+        typer.echo(f"consolidating {len(table)} memories into {bank_dir} ...")
+        rep = bank.add_to_tree(table)
+        out = {"bank": str(bank_dir), "version": rep.version, "added": rep.drained, "entries": rep.entries_after,
+               "nodes": rep.nodes, "depth": rep.depth, "seconds": round(rep.seconds, 2)}
+    typer.echo(json.dumps(out))
+
+
+@memory_app.command("consolidate")
+def consolidate(bank_dir: Path = typer.Argument(..., help="Bank directory.")) -> None:
+    """Drain committed pool entries into a new tree version (App. B.3)."""
+    from echo_vla.memory import MemoryBank
+
+    try:
+        bank = MemoryBank.open(bank_dir)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    with bank:
+        before = bank.counts()
+        rep = bank.consolidate()
+        out = {"version": rep.version, "drained": rep.drained, "entries_before": rep.entries_before,
+               "entries_after": rep.entries_after, "nodes": rep.nodes, "depth": rep.depth,
+               "seconds": round(rep.seconds, 3), "pool_before": before, "pool_after": bank.counts()}
+    typer.echo(json.dumps(out))
+
+
+@memory_app.command("inspect")
+def inspect(
+    bank_dir: Path = typer.Argument(..., help="Bank directory."),
+    depth: int = typer.Option(1, help="Print the tree down to this depth."),
+    as_json: bool = typer.Option(False, "--json", help="Print the whole tree as JSON (tree.to_dict())."),
+) -> None:
+    """Print a bank's counts, tree statistics and its top levels with their sub-goal labels."""
+    from echo_vla.memory import MemoryBank
+
+    t0 = time.perf_counter()
+    try:
+        bank = MemoryBank.open(bank_dir)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    opened = time.perf_counter() - t0
+    with bank:
+        tree = bank.tree
+        if as_json:
+            typer.echo(json.dumps({"version": bank.version, "counts": bank.counts(), "tree": tree.to_dict()}))
+            return
+        typer.echo(f"bank {bank_dir}: version {bank.version}, dim {bank.dim}, c {bank.c}, opened in {opened:.2f} s")
+        typer.echo(f"counts: {json.dumps(bank.counts())}")
+        typer.echo(f"tree: {json.dumps(tree.stats())}")
+        stack = [0]
+        while stack:
+            i = stack.pop()
+            info = tree.node(i)
+            if info.depth > depth:
+                continue
+            kind = "leaf" if info.is_leaf else f"{len(info.children)} children"
+            typer.echo(f"{'  ' * info.depth}node {i}: {info.size} entries, {kind}, omega {info.omega:.3f}, "
+                       f"label {info.label!r}")
+            stack.extend(reversed(info.children))
+
+
+@memory_app.command("search")
+def search(
+    bank_dir: Path = typer.Argument(..., help="Bank directory."),
+    like: str | None = typer.Option(None, help="Use the stored vector of this entry id as the query."),
+    synthetic: bool = typer.Option(False, help="Draw a fresh synthetic query (same hierarchy as `build`)."),
+    k: int = typer.Option(10, help="Number of memories to return."),
+    beam_width: int = typer.Option(3, help="Beam width of the cone-tree search (App. C.1: 3)."),
+    method: str = typer.Option("cone_tree", help="cone_tree | hyperbolic_knn"),
+    seed: int = typer.Option(0, help="Seed of the synthetic query."),
+) -> None:
+    """Search a bank and print the hits with their similarity and the beam's path."""
+    import torch
+
+    from echo_vla.memory import MemoryBank
+    from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+
+    if (like is None) == (not synthetic):
+        raise typer.BadParameter("give exactly one of --like ID or --synthetic")
+    try:
+        bank = MemoryBank.open(bank_dir)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    with bank:
+        if like is not None:
+            e = bank.get(like)
+            if e is None:
+                raise typer.BadParameter(f"no entry with id {like!r} in {bank_dir}")
+            q = e.z
+        else:
+            q = torch.from_numpy(synthetic_memories(1, SyntheticConfig(dim=bank.dim), seed=10_000 + seed)[0][0])
+        if method == "cone_tree":
+            r = bank.retriever("cone_tree", beam_width=beam_width)
+        elif method == "hyperbolic_knn":
+            r = bank.retriever("hyperbolic_knn")
+        else:
+            raise typer.BadParameter(f"unknown method {method!r}")
+        t0 = time.perf_counter()
+        res = r.search(q, k)
+        ms = (time.perf_counter() - t0) * 1e3
+        typer.echo(f"{method}: {len(res.entries)} hits in {ms:.2f} ms, {res.trace.get('candidates')} candidates scanned")
+        for depth_rec in res.trace.get("depths", []):
+            chosen = [n for n, s in zip(depth_rec["nodes"], depth_rec["selected"], strict=True) if s]
+            typer.echo(f"  depth {depth_rec['depth']}: {len(depth_rec['nodes'])} children ranked, beam {chosen}")
+        for rank, (e, s) in enumerate(zip(res.entries, res.scores.tolist(), strict=True), 1):
+            typer.echo(f"{rank:3d}  {s:.4f}  {e.id}  {e.subgoal!r}")

@@ -1,0 +1,42 @@
+"""`echo-vla memory build|consolidate|inspect|search`."""
+
+import json
+
+from typer.testing import CliRunner
+
+from echo_vla.cli import app
+from echo_vla.memory import MemoryBank
+
+runner = CliRunner()
+
+
+def test_build_inspect_search_consolidate(tmp_path):
+    bank = tmp_path / "bank"
+    res = runner.invoke(app, ["memory", "build", str(bank), "--synthetic", "400", "--dim", "33",
+                              "--leaf-capacity", "32", "--min-split-size", "8", "--seed", "1"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.output.strip().splitlines()[-1])
+    assert summary["entries"] == 400 and summary["version"] == 1
+    res = runner.invoke(app, ["memory", "inspect", str(bank), "--depth", "1"])
+    assert res.exit_code == 0, res.output
+    assert "counts:" in res.output and "node 0: 400 entries" in res.output
+    res = runner.invoke(app, ["memory", "inspect", str(bank), "--json"])
+    tree = json.loads(res.output)["tree"]
+    assert tree["num_entries"] == 400
+    with MemoryBank.open(bank) as b:
+        some_id = b.tree.table.ids[5]
+    res = runner.invoke(app, ["memory", "search", str(bank), "--like", some_id, "--k", "3"])
+    assert res.exit_code == 0, res.output
+    hits = [ln for ln in res.output.splitlines() if ln.strip().startswith("1 ")]
+    assert hits and some_id in hits[0] and "1.0000" in hits[0]  # the entry finds itself first
+    res = runner.invoke(app, ["memory", "search", str(bank), "--synthetic", "--method", "hyperbolic_knn"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["memory", "consolidate", str(bank)])
+    assert res.exit_code == 0 and json.loads(res.output)["drained"] == 0
+
+
+def test_bad_arguments_give_clear_errors(tmp_path):
+    res = runner.invoke(app, ["memory", "inspect", str(tmp_path / "missing")])
+    assert res.exit_code != 0 and "no memory bank" in res.output
+    res = runner.invoke(app, ["memory", "build", str(tmp_path / "b")])
+    assert res.exit_code != 0 and "exactly one" in res.output
