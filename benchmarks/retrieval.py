@@ -100,7 +100,6 @@ def run_size(n: int, args, rows: list) -> None:
     log(f"N={n}: generating data")
     z, _ = synthetic_memories(n, cfg, seed=0)
     q, _ = synthetic_memories(args.queries, cfg, seed=1)
-    qf = flip(q)
     gt = ground_truth(z, q)
     slow_q = q[: min(len(q), args.slow_queries)] if n >= 1_000_000 else q
     slow_gt = gt[: len(slow_q)]
@@ -113,7 +112,7 @@ def run_size(n: int, args, rows: list) -> None:
 
     # exact flat scan, torch matmul
     zt = torch.from_numpy(z)
-    add("flat", "torch matmul", measure(lambda x: torch.topk(torch.mv(zt, torch.from_numpy(flip(x))), K).indices.numpy(),
+    add("flat", "torch matmul", measure(lambda x, zt=zt: torch.topk(torch.mv(zt, torch.from_numpy(flip(x))), K).indices.numpy(),
                                         slow_q, slow_gt))
 
     # ECHO cone tree
@@ -154,7 +153,7 @@ def run_size(n: int, args, rows: list) -> None:
     faiss.omp_set_num_threads(1)
     index = faiss.IndexFlatIP(args.dim)
     index.add(z)
-    add("faiss_flat_ip", "IndexFlatIP", measure(lambda x: index.search(flip(x)[None], K)[1][0], slow_q, slow_gt))
+    add("faiss_flat_ip", "IndexFlatIP", measure(lambda x, index=index: index.search(flip(x)[None], K)[1][0], slow_q, slow_gt))
     del index
 
     nlist = int(min(args.nlist_max, max(16, round(math.sqrt(n)))))
@@ -172,7 +171,7 @@ def run_size(n: int, args, rows: list) -> None:
         if nprobe > nlist:
             break
         ivf.nprobe = nprobe
-        add("faiss_ivf", f"nlist={nlist},nprobe={nprobe}", measure(lambda x: ivf.search(flip(x)[None], K)[1][0], q, gt),
+        add("faiss_ivf", f"nlist={nlist},nprobe={nprobe}", measure(lambda x, ivf=ivf: ivf.search(flip(x)[None], K)[1][0], q, gt),
             build_s, nlist=nlist, nprobe=nprobe)
     del ivf, quant, train
     gc.collect()
@@ -187,7 +186,7 @@ def run_size(n: int, args, rows: list) -> None:
         build_s = time.perf_counter() - t0
         for ef in (16, 64, 256):
             h.set_ef(ef)
-            add("hnswlib_ip", f"M=16,ef={ef}", measure(lambda x: h.knn_query(flip(x)[None], k=K, num_threads=1)[0][0], q, gt),
+            add("hnswlib_ip", f"M=16,ef={ef}", measure(lambda x, h=h: h.knn_query(flip(x)[None], k=K, num_threads=1)[0][0], q, gt),
                 build_s, ef=ef)
         del h
 
@@ -199,7 +198,7 @@ def run_size(n: int, args, rows: list) -> None:
         build_s = time.perf_counter() - t0
         for ef in (16, 64, 256):
             u.expansion_search = ef
-            add("usearch_ip", f"M=16,ef={ef}", measure(lambda x: u.search(flip(x), K, threads=1).keys, q, gt), build_s, ef=ef)
+            add("usearch_ip", f"M=16,ef={ef}", measure(lambda x, u=u: u.search(flip(x), K, threads=1).keys, q, gt), build_s, ef=ef)
         del u
 
         t0 = time.perf_counter()
@@ -210,7 +209,7 @@ def run_size(n: int, args, rows: list) -> None:
         faiss.omp_set_num_threads(1)
         for ef in (16, 64, 256):
             fh.hnsw.efSearch = ef
-            add("faiss_hnsw_ip", f"M=16,ef={ef}", measure(lambda x: fh.search(flip(x)[None], K)[1][0], q, gt), build_s, ef=ef)
+            add("faiss_hnsw_ip", f"M=16,ef={ef}", measure(lambda x, fh=fh: fh.search(flip(x)[None], K)[1][0], q, gt), build_s, ef=ef)
         del fh
         gc.collect()
 
@@ -224,7 +223,7 @@ def run_size(n: int, args, rows: list) -> None:
         build_s = time.perf_counter() - t0
         for ef in (16, 32, 64, 128):
             u.expansion_search = ef
-            add("usearch_lorentz", f"M=16,ef={ef}", measure(lambda x: u.search(x, K, threads=1).keys, q, gt), build_s, ef=ef)
+            add("usearch_lorentz", f"M=16,ef={ef}", measure(lambda x, u=u: u.search(x, K, threads=1).keys, q, gt), build_s, ef=ef)
         del u
         gc.collect()
     del z, zt
