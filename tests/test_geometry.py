@@ -163,6 +163,15 @@ def test_exterior_angle_extremes_and_half_aperture():
     assert float(G.half_aperture(x, K=0.2)) > float(G.half_aperture(x, K=0.1))
 
 
+def test_exterior_angle_stays_finite_for_points_50_apart_in_float32():
+    apex = G.expmap0(torch.tensor([[30.0, 0.0, 0.0]]))
+    far = G.expmap0(torch.tensor([[0.0, -30.0, 0.0]]))
+    phi = G.exterior_angle(apex, far)
+    assert torch.isfinite(phi).all() and 0.0 <= float(phi) <= math.pi
+    ref = G.exterior_angle(apex.double(), far.double())
+    assert float(phi) == pytest.approx(float(ref), abs=2e-3)  # acos is kept 1e-6 inside [-1, 1]
+
+
 def test_entailment_loss_is_zero_inside_and_positive_outside():
     parent = G.expmap0(torch.tensor([[1.0, 0.0]], dtype=torch.float64))
     inside = G.expmap0(torch.tensor([[2.0, 0.01]], dtype=torch.float64))

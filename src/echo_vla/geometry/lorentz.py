@@ -416,7 +416,8 @@ def exterior_angle(apex: Tensor, x: Tensor, *, c: float = 1.0) -> Tensor:
     apex0 = time_from_space(apex[..., 1:], c=c)
     # x_0 - z apex_0 = (x_0 - apex_0) - (z - 1) apex_0
     numer = -_time_diff(apex, x, c) - zm1 * apex0
-    sinh_term = torch.sqrt(torch.clamp_min(zm1 * (zm1 + 2.0), eps))  # sqrt(z^2 - 1)
+    # sqrt(z^2 - 1) = sqrt(z - 1) sqrt(z + 1): the product form would overflow float32 beyond d ~ 44
+    sinh_term = torch.sqrt(torch.clamp_min(zm1, eps)) * torch.sqrt(zm1 + 2.0)
     denom = _safe_norm(apex[..., 1:]) * sinh_term
     cos_phi = numer / denom
     a = _angle_eps(apex.dtype)
