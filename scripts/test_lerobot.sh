@@ -7,7 +7,10 @@
 # run never loads (Triton, the CUDA Python bindings, NVRTC, cuSOLVER, NVTX) is left out: pip resolves the
 # whole set once in a dry run, and the resolved list minus those is installed with --no-deps.
 #
-# Environment: LEROBOT_PYTHON (an interpreter to use), LEROBOT_VENV (default .venv-lerobot).
+# The venv is rebuilt when the requirements below or echo-vla's dependencies (pyproject.toml) change.
+# Environment: LEROBOT_PYTHON (an interpreter to use), LEROBOT_VENV (default .venv-lerobot),
+# LEROBOT_OPTIONAL=1 (for CI: when there is no Python >= 3.12 or under LEROBOT_MIN_FREE_GB (default 8) of
+# free disk for a venv that still has to be built, say so and exit 0 instead of failing).
 # Arguments are passed on to pytest, e.g. `bash scripts/test_lerobot.sh -k smolvla -x`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -45,23 +48,36 @@ pip_() {
     "$VENV/bin/python" -m pip "$@" 2> >(grep -v -e "is ignored: it is neither a file nor a directory" >&2)
 }
 
+# What the venv is built from: a change of these (or of echo-vla's own dependencies) rebuilds it.
 fingerprint() {
-    cat "$0" pyproject.toml | sha256sum | cut -d' ' -f1
+    { printf '%s\n' "${REQUIREMENTS[@]}" "$SKIP"; sed -n '/^dependencies = \[/,/^\]/p' pyproject.toml; } |
+        sha256sum | cut -d' ' -f1
+}
+
+cannot() {
+    if [[ "${LEROBOT_OPTIONAL:-0}" == 1 ]]; then
+        echo "test-lerobot skipped (LEROBOT_OPTIONAL=1): $1"
+        exit 0
+    fi
+    echo "error: $1" >&2
+    exit 2
 }
 
 install() {
-    local python
+    local python free_gb min_gb=${LEROBOT_MIN_FREE_GB:-8}
     if ! python=$(find_python); then
-        echo "error: make test-lerobot needs Python >= 3.12 (LeRobot 0.6.1 requires it) and found none." >&2
-        echo "       Install one (e.g. 'pyenv install 3.12') or point LEROBOT_PYTHON at an interpreter." >&2
-        exit 2
+        cannot "make test-lerobot needs Python >= 3.12 (LeRobot 0.6.1 requires it) and found none. Install one (e.g. 'pyenv install 3.12') or point LEROBOT_PYTHON at an interpreter."
+    fi
+    free_gb=$(($(df -Pk . | awk 'NR == 2 {print $4}') / 1048576))
+    if ((free_gb < min_gb)); then
+        cannot "building $VENV needs about ${min_gb} GB of free disk (4.2 GB installed, plus downloads); ${free_gb} GB free"
     fi
     echo "== creating $VENV with $python ($("$python" --version 2>&1))"
     rm -rf "$VENV"
     "$python" -m venv "$VENV"
     pip_ install -q --upgrade pip
     echo "== resolving ${REQUIREMENTS[*]} echo-vla"
-    pip_ install -q --dry-run --ignore-installed --report "$VENV/resolve.json" \
+    pip_ install -qq --dry-run --ignore-installed --report "$VENV/resolve.json" \
         "${REQUIREMENTS[@]}" .
     SKIP="$SKIP" "$VENV/bin/python" - "$VENV/resolve.json" "$VENV/requirements.lock.txt" <<'EOF'
 import json, os, re, sys
@@ -78,7 +94,7 @@ print(f"   {len(pins)} packages; left out: {sorted(skip - {'echo-vla'})}")
 EOF
     echo "== installing (torch's CUDA libraries are a large download)"
     pip_ install -q --no-deps -r "$VENV/requirements.lock.txt"
-    pip_ install -q --no-deps --no-build-isolation -e .
+    pip_ install -qq --no-deps --no-build-isolation -e .
     "$VENV/bin/python" -c 'import torch, lerobot, transformers; print("   torch", torch.__version__, "| lerobot", lerobot.__version__, "| transformers", transformers.__version__)'
     fingerprint >"$STAMP"
 }

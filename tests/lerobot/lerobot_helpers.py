@@ -36,14 +36,10 @@ class ProjSource(torch.nn.Module):
 
 
 def widths(policy) -> tuple[int, int]:
-    """(D, D_expert): the VLM width h has and the action expert's suffix width."""
-    core = policy.model
-    if policy.config.type == "smolvla":
-        return core.vlm_with_expert.config.text_config.hidden_size, core.vlm_with_expert.expert_hidden_size
-    return (
-        core.paligemma_with_expert.paligemma.config.text_config.hidden_size,
-        core.action_in_proj.out_features,
-    )
+    """(D, D_expert) of a LeRobot policy."""
+    from echo_vla.policies.lerobot import policy_widths
+
+    return policy_widths(policy)
 
 
 def chunk(policy, batch, seed: int = 123) -> torch.Tensor:

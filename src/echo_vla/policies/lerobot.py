@@ -183,6 +183,25 @@ class SmolVLAAdapter(LeRobotAdapter):
         )
 
 
+def policy_widths(policy: Any) -> tuple[int, int]:
+    """``(D, D_expert)``: the width of ``h`` (the HAE's ``in_dim``) and of the suffix embeddings (the
+    ``expert_dim`` of ``EchoMemory``) for a LeRobot pi0 / pi0.5 / SmolVLA policy."""
+    kind = getattr(getattr(policy, "config", None), "type", None)
+    core = policy.model
+    if kind == "smolvla":
+        return int(core.vlm_with_expert.config.text_config.hidden_size), int(
+            core.vlm_with_expert.expert_hidden_size
+        )
+    if kind in ("pi0", "pi05"):
+        return (
+            int(core.paligemma_with_expert.paligemma.config.text_config.hidden_size),
+            int(core.action_in_proj.out_features),
+        )
+    raise ValueError(
+        f"no ECHO adapter for LeRobot policy type {kind!r}; supported: {', '.join(SUPPORTED_TYPES)}"
+    )
+
+
 ADAPTERS: dict[str, type[LeRobotAdapter]] = {
     "pi0": PI0Adapter,
     "pi05": PI05Adapter,
