@@ -180,8 +180,9 @@ def test_padded_positions_do_not_reach_the_residual(tiny, source):
     assert not torch.allclose(h1[~m1], h2[~m2])  # padded positions do hold different values...
     torch.testing.assert_close(h1[m1], h2[m2], rtol=1e-5, atol=1e-5)  # ...valid ones do not
     torch.testing.assert_close(BackboneAdapter.pick_last(h1, m1), BackboneAdapter.pick_last(h2, m2))
-    torch.testing.assert_close(source.proj(BackboneAdapter.pick_last(h1, m1)),
-                               source.proj(BackboneAdapter.pick_last(h2, m2)))
+    torch.testing.assert_close(
+        source.proj(BackboneAdapter.pick_last(h1, m1)), source.proj(BackboneAdapter.pick_last(h2, m2))
+    )
 
 
 @pytest.mark.parametrize("kind", ["pi0", "smolvla"])

@@ -26,16 +26,21 @@ def _echo_for(tiny) -> EchoMemory:
     torch.manual_seed(0)
     hae = HyperbolicAutoencoder(width, latent_dim=16, hidden_dim=32, dropout=0.0).eval()
     config = EchoConfig(variant="cone_tree", latent_dim=16, heads=2, gate_hidden=16, k_ret=2)
-    recorder = EchoMemory(hae, expert_width, config=EchoConfig(variant="short_term", latent_dim=16, heads=2,
-                                                               gate_hidden=16))
+    recorder = EchoMemory(
+        hae, expert_width, config=EchoConfig(variant="short_term", latent_dim=16, heads=2, gate_hidden=16)
+    )
     recorder.reset(INSTRUCTION)
     probe = ProjSource(width, expert_width)
     with attach_echo(tiny.policy, probe) as adapter:
         for seed in range(4):
             actions = chunk(tiny.policy, tiny_batch(tiny, seed=seed))
             for row in range(2):
-                recorder.record_transition(adapter.last_hidden[row : row + 1], f"subgoal {seed}",
-                                           actions[row].numpy(), h_mask=adapter.last_mask[row : row + 1])
+                recorder.record_transition(
+                    adapter.last_hidden[row : row + 1],
+                    f"subgoal {seed}",
+                    actions[row].numpy(),
+                    h_mask=adapter.last_mask[row : row + 1],
+                )
     tree = ConeTree.build(EntryTable.from_entries(recorder.pending))
     echo = EchoMemory(hae, expert_width, memory=tree, config=config)
     echo.reset(INSTRUCTION)

@@ -39,8 +39,10 @@ def test_roundtrip_gives_the_same_policy(kind, tiny, tmp_path):
     assert torch.equal(chunk(loaded.policy, batch), chunk(tiny.policy, batch))
 
     # env observation -> LeRobot observation -> processors -> action, with ECHO attached and detached
-    obs = {"state": np.array([0.2, 0.0, -0.1], dtype=np.float32),
-           "image": np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8)}
+    obs = {
+        "state": np.array([0.2, 0.0, -0.1], dtype=np.float32),
+        "image": np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8),
+    }
     raw = loaded.to_observation(obs, "open the drawer")
     assert raw["observation.images.front"].shape == (3, 32, 32) and raw["observation.images.front"].max() <= 1
     loaded.reset()
