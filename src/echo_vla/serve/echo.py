@@ -290,7 +290,7 @@ class EchoPolicyService:
                     heads = 8 if autoencoder.latent_dim % 8 == 0 else 1
                     config = EchoConfig(variant=variant, latent_dim=autoencoder.latent_dim, heads=heads)
                     echo_memory = EchoMemory(autoencoder, model.config.expert_width, memory=bank, config=config)
-                    log.warning("no --echo pathway given: serving a fresh one (zero residual; it records memories)")
+                    log.warning("no --pathway given: serving a fresh ECHO pathway (zero residual until trained; it records memories)")
             except Exception:
                 if bank is not None:
                     bank.close()
