@@ -124,7 +124,7 @@ def run_size(n: int, args, rows: list) -> None:
     for bw in args.beams:
         r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False)
         add("cone_tree", f"beam_width={bw}", measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries.ids], q, gt),
-            build_s, beam_width=bw, tree=stats)
+            build_s, beam_width=bw, backend=r.backend, tree=stats, config=tree.config.to_dict())
 
     if n <= args.bank_max_n:
         d = Path(tempfile.mkdtemp(prefix="echo-bench-bank-", dir=args.tmp))
@@ -255,6 +255,7 @@ def main() -> None:
     ap.add_argument("--build-threads", type=int, default=2)
     ap.add_argument("--tmp", default=None, help="directory for the temporary bank")
     ap.add_argument("--out", default="benchmarks/results/retrieval.json")
+    ap.add_argument("--merge", action="store_true", help="keep the rows of other sizes already in --out")
     args = ap.parse_args()
     torch.set_num_threads(1)
     try:
@@ -263,12 +264,15 @@ def main() -> None:
         threadpool_limits(1)
     except ImportError:
         pass
+    kept: list = []
+    if args.merge and Path(args.out).exists():
+        kept = [r for r in json.loads(Path(args.out).read_text()) if r["n"] not in args.sizes]
     rows: list = []
     t_all = time.perf_counter()
     for n in args.sizes:
         run_size(n, args, rows)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(rows, indent=1))
+        Path(args.out).write_text(json.dumps(sorted(kept + rows, key=lambda r: r["n"]), indent=1))
     cpu = platform.processor()
     try:
         for line in open("/proc/cpuinfo"):
@@ -280,7 +284,7 @@ def main() -> None:
     meta = {"cpu": cpu, "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d"),
             "seconds": round(time.perf_counter() - t_all, 1)}
     log(f"done in {meta['seconds']} s on {cpu} ({os.cpu_count()} cores)")
-    print(markdown(rows))
+    print(markdown(sorted(kept + rows, key=lambda r: r["n"])))
     print(json.dumps(meta))
 
 

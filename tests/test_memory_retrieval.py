@@ -135,3 +135,16 @@ def test_small_tree_falls_back_to_exact_when_leaves_hold_too_few():
     res = ConeTreeRetriever(t, beam_width=1, count_hits=False).search(torch.from_numpy(z[0]), 20)
     assert len(res.entries) == 20 and res.trace["fallback"]
     assert res.entries.ids == HyperbolicKNN(t, count_hits=False).search(torch.from_numpy(z[0]), 20).entries.ids
+
+
+def test_numba_and_numpy_backends_agree(tree, queries):
+    pytest.importorskip("numba")
+    fast = ConeTreeRetriever(tree, beam_width=3, count_hits=False, backend="numba")
+    ref = ConeTreeRetriever(tree, beam_width=3, count_hits=False, backend="numpy")
+    same = 0
+    for q in queries:
+        a, b = fast.search(q, 10), ref.search(q, 10)
+        same += a.entries.ids == b.entries.ids
+        assert a.trace["depths"][0]["nodes"] == b.trace["depths"][0]["nodes"]
+        np.testing.assert_allclose(a.trace["depths"][0]["phi"], b.trace["depths"][0]["phi"], atol=1e-4)
+    assert same >= len(queries) - 1  # float32 summation order may flip one near-tie

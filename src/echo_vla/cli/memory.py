@@ -44,8 +44,8 @@ def build(
     vectors: Path | None = typer.Option(None, help="Add Lorentz vectors [N, n+1] from a .npy/.safetensors "
                                            "file ('z'); a sibling .json may hold subgoal/instruction/source lists."),
     dim: int = typer.Option(513, help="Vector dimension n+1 for a new bank (synthetic data)."),
-    leaf_capacity: int = typer.Option(512, help="Leaf capacity of the tree (new banks)."),
-    min_split_size: int = typer.Option(64, help="Leaves smaller than this never split (new banks)."),
+    leaf_capacity: int = typer.Option(1024, help="Leaf capacity of the tree (new banks)."),
+    min_split_size: int = typer.Option(256, help="Leaves smaller than this never split (new banks)."),
     seed: int = typer.Option(0, help="Seed of the synthetic memories and of the tree's 2-means splits."),
 ) -> None:
     """Create or extend a bank and consolidate the memories straight into its tree."""

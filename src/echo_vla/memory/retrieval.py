@@ -87,6 +87,20 @@ def _rank_by_distance(z: np.ndarray, rows: np.ndarray, q: np.ndarray, c: float) 
     return rows[order], np.exp(-d[order])
 
 
+_KERNEL: list = []
+
+
+def _numba_kernel():
+    """The compiled beam search of :mod:`._beam_nb`, or None when numba is not installed."""
+    if not _KERNEL:
+        try:
+            from ._beam_nb import beam_search
+        except ImportError:
+            beam_search = None
+        _KERNEL.append(beam_search)
+    return _KERNEL[0]
+
+
 class ConeTreeRetriever:
     r"""Hierarchical beam search over a :class:`ConeTree` (Sec. 3.3, App. C.1).
 
@@ -96,12 +110,21 @@ class ConeTreeRetriever:
     distance. ``source`` is a tree or a :class:`~echo_vla.memory.store.MemoryBank` (whose current tree is
     read at each search, so a consolidation swap is picked up without locks). When the collected leaves
     hold fewer than ``k`` entries the search falls back to an exact scan (``trace["fallback"]``).
+    ``backend``: ``"numba"`` runs the whole search in one compiled kernel (needs numba, the ``bench`` extra),
+    ``"numpy"`` in numpy; ``"auto"`` picks numba when it is installed. Both return the same hits.
     """
 
     def __init__(self, source: ConeTree | Any, beam_width: int = 3, *, count_hits: bool = True,
-                 trace: bool = True) -> None:
+                 trace: bool = True, backend: str = "auto") -> None:
         if int(beam_width) < 1:
             raise ValueError(f"beam_width must be >= 1, got {beam_width}")
+        if backend not in ("auto", "numpy", "numba"):
+            raise ValueError(f"backend must be auto, numpy or numba, got {backend!r}")
+        kernel = _numba_kernel() if backend in ("auto", "numba") else None
+        if backend == "numba" and kernel is None:
+            raise ValueError("backend='numba' needs numba (pip install echo-vla[bench])")
+        self._kernel = kernel
+        self.backend = "numba" if kernel is not None else "numpy"
         _resolve_tree(source)
         self.source = source
         self.beam_width = int(beam_width)
@@ -125,6 +148,37 @@ class ConeTreeRetriever:
         return _finish(tree.table, rows_list, scores_list, traces, single, self.count_hits)
 
     def _search_one(self, tree: ConeTree, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict]:
+        if self._kernel is None or len(tree) == 0:
+            return self._search_numpy(tree, q, k)
+        c = tree.c
+        qf = q.copy()
+        q0 = float(np.sqrt(1.0 / c + float(q[1:] @ q[1:])))
+        qf[0] = -q0
+        cc = tree.child_count
+        rows, dist, leaves, t_nodes, t_cos, t_sel, depth_end, total, fallback = self._kernel(
+            tree.centroid, tree._c_c0, tree.snorm, tree._cos_omega, tree.child_start, cc, tree.is_leaf,
+            tree.entry_start, tree.entry_count, tree.table.z, qf, q0, c, self.beam_width, k,
+            tree._max_children, tree.max_depth)
+        if fallback:
+            rows, scores = _rank_by_distance(tree.table.z, _exact_rows(tree.table.z, qf, k), q, c)
+        else:
+            scores = np.exp(-dist)
+        depths: list[dict] = []
+        if self.trace and t_nodes.size:
+            phi = np.arccos(np.clip(t_cos, -1.0 + 1e-6, 1.0 - 1e-6))
+            inside = t_cos >= tree._cos_omega[t_nodes]
+            a = 0
+            for d, b in enumerate(depth_end.tolist(), 1):
+                nodes = t_nodes[a:b]
+                depths.append({"depth": d, "nodes": nodes.tolist(), "phi": phi[a:b].tolist(),
+                               "omega": tree.omega[nodes].tolist(), "inside": inside[a:b].tolist(),
+                               "selected": t_sel[a:b].tolist()})
+                a = b
+        tr = {"depths": depths, "leaves": leaves.tolist(), "candidates": int(total), "beam_width": self.beam_width,
+              "fallback": bool(fallback)}
+        return rows, scores, tr
+
+    def _search_numpy(self, tree: ConeTree, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict]:
         c = tree.c
         qf = q.copy()
         q0 = float(np.sqrt(1.0 / c + float(q[1:] @ q[1:])))

@@ -53,9 +53,9 @@ class ConeTreeConfig:
     K: float = 0.1
     c: float = 1.0
     tau_split: float = 0.3
-    leaf_capacity: int = 512
-    min_split_size: int = 64
-    max_children: int = 16
+    leaf_capacity: int = 1024
+    min_split_size: int = 256
+    max_children: int = 32
     max_depth: int = 32
     kmeans_iters: int = 6
     kmeans_sample: int = 2048
@@ -177,6 +177,7 @@ class ConeTree:
         self.omega = half_aperture_np(self.snorm, config.K, self.c)
         self._c_c0 = self.c * self.c0  # search hot path: cos(phi) needs c * apex_0 and cos(omega)
         self._cos_omega = np.cos(self.omega)
+        self._max_children = int(self.child_count.max()) if m else 0
         self.is_leaf = self.child_count == 0
         self.is_leaf[0] = m == 1 and len(table) > 0  # the root is a leaf only in a one-node tree
 

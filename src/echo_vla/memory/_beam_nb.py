@@ -1,0 +1,121 @@
+r"""Optional numba kernel of the cone-tree beam search (App. C.1), used when numba is installed.
+
+It runs exactly the algorithm of ``ConeTreeRetriever._search_numpy`` (children ranked contained-first, then
+by ``phi`` -- through ``cos(phi)`` of ``lorentz_np.exterior_angle_from_inner`` --, beam of ``beam_width``,
+leaves scanned by the time-flipped inner product) in one compiled call, so a batch-size-1 search costs tens of
+microseconds instead of a few hundred numpy dispatches. ``tests/test_memory_retrieval.py`` checks that both
+paths return the same hits and traces. Import fails cleanly without numba; callers fall back to numpy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+# reassociation lets LLVM vectorise the dot products; no "nnan"/"ninf" (the code compares with sentinels)
+@njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf, entry_start, entry_count,
+                z, qf, q0, c, bw, k, max_children, max_depth):
+    """Returns (rows [<=k] nearest first, their distances, leaves, trace_nodes, trace_cos, trace_sel, depth_end,
+    candidates, fallback); with ``fallback`` (the leaves hold fewer than k entries) rows/distances are unset."""
+    dim = qf.shape[0]
+    cap = bw * max_children
+    beam = np.empty(bw, np.int64)
+    beam[0] = 0
+    nb = 1
+    leaves = np.empty(bw * (max_depth + 2), np.int64)
+    nl = 0
+    cand = np.empty(cap, np.int64)
+    keys = np.empty(cap, np.float64)
+    coss = np.empty(cap, np.float64)
+    t_nodes = np.empty(cap * (max_depth + 1), np.int64)
+    t_cos = np.empty(cap * (max_depth + 1), np.float64)
+    t_sel = np.zeros(cap * (max_depth + 1), np.bool_)
+    depth_end = np.empty(max_depth + 2, np.int64)
+    tpos = 0
+    nd = 0
+    while nb > 0:
+        m = 0
+        for b in range(nb):
+            node = beam[b]
+            if is_leaf[node]:
+                leaves[nl] = node
+                nl += 1
+                continue
+            a = child_start[node]
+            for j in range(a, a + child_count[node]):
+                ipc = np.float32(0.0)
+                for t in range(dim):
+                    ipc += centroid[j, t] * qf[t]
+                cip = c * np.float64(ipc)
+                den = cip * cip - 1.0
+                if den < 1e-12:
+                    den = 1e-12
+                cosphi = (q0 + cip * c_c0[j]) / (snorm[j] * math.sqrt(den))
+                cand[m] = j
+                coss[m] = cosphi
+                keys[m] = -cosphi if cosphi >= cos_omega[j] else 10.0 - cosphi
+                m += 1
+        if m == 0:
+            break
+        order = np.argsort(keys[:m], kind="mergesort")
+        nb = min(bw, m)
+        for i in range(m):
+            t_nodes[tpos + i] = cand[i]
+            t_cos[tpos + i] = coss[i]
+        for i in range(nb):
+            beam[i] = cand[order[i]]
+            t_sel[tpos + order[i]] = True
+        tpos += m
+        depth_end[nd] = tpos
+        nd += 1
+    total = 0
+    for i in range(nl):
+        total += entry_count[leaves[i]]
+    kk = min(k, total)
+    top_ip = np.full(max(kk, 1), -3.0e38, np.float32)
+    top_row = np.full(max(kk, 1), -1, np.int64)
+    fallback = total < k
+    if not fallback:
+        worst = 0
+        for i in range(nl):
+            a = entry_start[leaves[i]]
+            for r in range(a, a + entry_count[leaves[i]]):
+                ip = np.float32(0.0)
+                for t in range(dim):
+                    ip += z[r, t] * qf[t]
+                if ip > top_ip[worst]:
+                    top_ip[worst] = ip
+                    top_row[worst] = r
+                    for s in range(kk):  # k is small: find the new worst by a scan
+                        if top_ip[s] < top_ip[worst]:
+                            worst = s
+    # exact distances of the hits in float64 through the squared chord (as lorentz_np.dist_rows)
+    dist = np.zeros(kk, np.float64)
+    if not fallback:
+        sy = 0.0
+        for t in range(1, dim):
+            sy += np.float64(qf[t]) * np.float64(qf[t])
+        y0 = math.sqrt(1.0 / c + sy)
+        for s in range(kk):
+            r = top_row[s]
+            sx = 0.0
+            dot = 0.0
+            for t in range(1, dim):
+                xv = np.float64(z[r, t])
+                sx += xv * xv
+                dot += xv * np.float64(qf[t])
+            x0 = math.sqrt(1.0 / c + sx)
+            dt = (sx - sy) / (x0 + y0)
+            L = sx + sy - 2.0 * dot - dt * dt
+            if L < 0.0:
+                L = 0.0
+            dist[s] = (2.0 / math.sqrt(c)) * math.asinh(math.sqrt(c * L) / 2.0)
+        order = np.argsort(dist, kind="mergesort")
+        top_row = top_row[order]
+        dist = dist[order]
+    return (top_row[:kk], dist, leaves[:nl], t_nodes[:tpos], t_cos[:tpos], t_sel[:tpos], depth_end[:nd], total,
+            fallback)
