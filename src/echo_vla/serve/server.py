@@ -111,7 +111,9 @@ class PolicyServer:
     async def _handler(self, conn: ServerConnection) -> None:
         assert self._stopping is not None
         loop = asyncio.get_running_loop()
-        session = Session(self.service.open_session(), self._spec, label=f"{conn.remote_address}")
+        # Opening a session builds per-robot state (an EchoMemory view): off the loop, like inference.
+        policy = await loop.run_in_executor(self._executor, self.service.open_session)
+        session = Session(policy, self._spec, label=f"{conn.remote_address}")
         self._open.add(conn)
         self.stats["connections"] += 1
         log.info("%s: connected", session.label)
