@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from echo_vla.envs import episodes as ep_mod
-from echo_vla.envs.episodes import Episode, EpisodeWriter, SubgoalEvent, list_episodes, load_episode, read_episodes
+from echo_vla.envs.episodes import (
+    Episode,
+    EpisodeWriter,
+    SubgoalEvent,
+    list_episodes,
+    load_episode,
+    read_episodes,
+)
 
 
 def _episode(t=6, seed=0, success=True, verified=True, images=True, hidden=True) -> Episode:
