@@ -1,0 +1,195 @@
+"""``echo-vla demo``, ``echo-vla eval`` and ``echo-vla ablate``: the paper's protocols from the command line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command(name="demo")(demo_cmd)
+    app.command(name="eval")(eval_cmd)
+    app.command(name="ablate")(ablate_cmd)
+
+
+def demo_cmd(
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Run folder (stages are cached inside it)."),
+    small: bool = typer.Option(False, "--small", help="A reduced size (a few episodes per stage) for smoke runs."),
+    set_: list[str] = typer.Option([], "--set", help="Override a DemoConfig field: --set bc_steps=500 (repeatable)."),
+    force: bool = typer.Option(False, "--force", help="Re-run every stage even if cached."),
+    seed: int = typer.Option(0, "--seed", help="Seed of every stage."),
+    env: str = typer.Option("metaworld", "--env", help="metaworld (the embedded default)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
+) -> None:
+    """The main job: demos -> BC policy -> rollouts -> HAE -> memory -> pathway -> ablation + cross-task."""
+    from echo_vla.eval.demo import DemoConfig, run_demo, summary_markdown
+
+    try:
+        cfg = (DemoConfig.small() if small else DemoConfig()).override([f"seed={seed}", f"env={env}", *set_])
+    except (ValueError, TypeError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    summary = run_demo(cfg, out, force=force, progress=not quiet, log=typer.echo)
+    typer.echo("")
+    typer.echo(summary_markdown(summary))
+    typer.echo(f"Results: {out / 'summary.json'}, tables and figures under {out}/")
+
+
+def eval_cmd(
+    tasks: str = typer.Option(..., "--tasks", help="Comma-separated env specs, e.g. metaworld:reach-v3,metaworld:push-v3"),
+    policy: str = typer.Option(..., "--policy", help="TinyPi0 checkpoint folder (e.g. runs/demo/policy/policy)."),
+    variant: str = typer.Option("echo", "--variant", help="vanilla|short_term|flat_knn|hyperbolic_knn|cone_tree|echo"),
+    hae: Path | None = typer.Option(None, "--hae", help="HAE checkpoint folder."),
+    memory: Path | None = typer.Option(None, "--memory", help="Memory bank folder."),
+    pathway: Path | None = typer.Option(None, "--pathway", help="Trained ECHO pathway folder."),
+    episodes: int = typer.Option(10, "--episodes", min=1, help="Trials per task and seed (LIBERO official: 50)."),
+    seeds: str = typer.Option("0,1,2", "--seeds", help="Evaluation seeds (std is over seeds)."),
+    max_steps: int | None = typer.Option(None, "--max-steps", help="Step limit (default: the suite's official)."),
+    replan_every: int = typer.Option(5, "--replan-every", min=1, help="Actions executed per chunk."),
+    alpha_0: float | None = typer.Option(None, "--alpha-0", help="Override the injection strength alpha_0."),
+    out: Path = typer.Option(Path("runs/eval"), "--out", help="Folder for results.json / results.md."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Evaluate one policy + ECHO variant with the standard protocol; writes results.json and results.md."""
+    from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate
+    from echo_vla.eval.results import markdown_table, write_json
+    from echo_vla.eval.stack import load_stack
+
+    if policy.startswith(("ws://", "wss://", "lerobot:")):
+        result = _eval_external(policy, tasks, episodes, seeds, max_steps, quiet)
+    else:
+        try:
+            protocol = ProtocolConfig(tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+                                      seeds=[int(s) for s in seeds.split(",") if s.strip()], episodes=episodes,
+                                      max_steps=max_steps, replan_every=replan_every)
+            stack = load_stack(policy, variant=variant, hae=hae, memory=memory, pathway=pathway)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from None
+        if stack.echo is not None and alpha_0 is not None:
+            stack.echo.injector.alpha_0 = float(alpha_0)
+        try:
+            result = evaluate(VariantSpec(variant, stack.batch_policy), protocol, progress=not quiet)
+        finally:
+            stack.close()
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "results.json", [result.to_json()])
+    (out / "results.md").write_text(markdown_table([result]))
+    typer.echo(markdown_table([result]))
+    typer.echo(f"Written: {out / 'results.json'}, {out / 'results.md'}")
+
+
+def ablate_cmd(
+    run: Path = typer.Option(Path("runs/demo"), "--run", help="A demo run folder (policy, hae, memory, pathway)."),
+    tasks: str | None = typer.Option(None, "--tasks", help="Env specs (default: the run's source tasks)."),
+    episodes: int = typer.Option(5, "--episodes", min=1),
+    seeds: str = typer.Option("0,1,2", "--seeds"),
+    out: Path | None = typer.Option(None, "--out", help="Folder for the table (default: RUN/ablate)."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """The six variants of Table 3 on the same memory bank, retrieval budget, fusion and injection."""
+    from echo_vla.eval.demo import DemoConfig
+    from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate
+    from echo_vla.eval.results import markdown_table, write_json
+    from echo_vla.eval.rollouts import TinyPi0BatchPolicy
+    from echo_vla.fusion import VARIANTS, EchoMemory
+    from echo_vla.hae import load_hae
+    from echo_vla.memory.store import MemoryBank
+    from echo_vla.policies.tiny_pi0 import TinyPi0
+
+    summary_file = run / "summary.json"
+    if not summary_file.is_file():
+        raise typer.BadParameter(f"{run} holds no finished demo run (summary.json missing); run `echo-vla demo` first")
+    cfg = DemoConfig(**{k: tuple(v) if isinstance(v, list) else v
+                        for k, v in json.loads(summary_file.read_text())["config"].items()})
+    task_list = [t.strip() for t in tasks.split(",")] if tasks else [f"metaworld:{t}" for t in cfg.source_tasks]
+    protocol = ProtocolConfig(tasks=task_list, seeds=[int(s) for s in seeds.split(",")], episodes=episodes,
+                              max_steps=cfg.max_steps, replan_every=cfg.replan_every)
+    policy = TinyPi0.load(run / "policy" / "policy").eval()
+    hae = load_hae(run / "hae" / "hae")
+    banks = {n: MemoryBank.open(run / "memory" / n) for n in ("inserted", "consolidated")}
+    results = []
+    try:
+        for v in VARIANTS:
+            if v == "vanilla":
+                spec = VariantSpec(v, lambda s: TinyPi0BatchPolicy(policy, None, seed=s))
+            else:
+                bank = banks["inserted" if v == "cone_tree" else "consolidated"]
+                echo = EchoMemory.load(run / "pathway" / v, hae, memory=bank, consolidate_on_end=False)
+                spec = VariantSpec(v, lambda s, e=echo: TinyPi0BatchPolicy(policy, e, seed=s))
+            r = evaluate(spec, protocol, progress=not quiet)
+            typer.echo(f"{v:<15} {100 * r.success_rate:5.1f}% +- {100 * r.std:4.1f} ({r.episodes} episodes)")
+            results.append(r)
+    finally:
+        for b in banks.values():
+            b.close()
+    out = out or run / "ablate"
+    write_json(out / "results.json", [r.to_json() for r in results])
+    (out / "results.md").write_text(markdown_table(results, title="Ablation (Table 3 protocol)"))
+    typer.echo(markdown_table(results, title="Ablation (Table 3 protocol)"))
+
+
+def _eval_external(policy: str, tasks: str, episodes: int, seeds: str, max_steps: int | None, quiet: bool):
+    """Evaluate a remote openpi-compatible server (``ws://``) or a LeRobot checkpoint (``lerobot:``), one
+    episode at a time, with the same protocol and seeds as the batched path."""
+    from tqdm import tqdm
+
+    from echo_vla.envs import make_env
+    from echo_vla.envs.rollout import rollout
+    from echo_vla.eval.protocols import ProtocolConfig
+    from echo_vla.eval.results import EpisodeOutcome, aggregate
+
+    protocol = ProtocolConfig(tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+                              seeds=[int(s) for s in seeds.split(",") if s.strip()], episodes=episodes,
+                              max_steps=max_steps)
+    if policy.startswith(("ws://", "wss://")):
+        from echo_vla.serve.client import RemotePolicy
+
+        actor = RemotePolicy(policy)
+        name = "remote"
+    else:
+        from echo_vla.policies.lerobot import load_lerobot_policy
+
+        actor = _LeRobotActor(load_lerobot_policy(policy))
+        name = "lerobot"
+    outcomes = []
+    bar = tqdm(total=len(protocol.tasks) * len(protocol.seeds) * episodes, desc=f"eval {name}", disable=quiet)
+    try:
+        for task in protocol.tasks:
+            render = task.startswith("libero:")  # VLA checkpoints see the cameras
+            env = make_env(task, render=render)
+            try:
+                for seed in protocol.seeds:
+                    for trial, env_seed in enumerate(protocol.env_seeds(task, seed)):
+                        init = env_seed if task.startswith("libero:") else None
+                        ep = rollout(env, actor, seed=env_seed, init_state=init, max_steps=max_steps,
+                                     policy_name=name, privileged=False)
+                        end = getattr(actor, "end_episode", None)
+                        if end is not None:  # a server commits memories only of verified successes
+                            end(bool(ep.success and ep.verified))
+                        outcomes.append(EpisodeOutcome(name, task, seed, trial, bool(ep.success), ep.num_steps))
+                        bar.update(1)
+            finally:
+                env.close()
+    finally:
+        close = getattr(actor, "close", None)
+        if close is not None:
+            close()
+        bar.close()
+    return aggregate(name, outcomes)
+
+
+class _LeRobotActor:
+    """The env-policy convention around a loaded LeRobot checkpoint (its own action queue replans)."""
+
+    def __init__(self, lerobot_policy) -> None:
+        self.p = lerobot_policy
+        self.instruction = ""
+
+    def reset(self, instruction: str) -> None:
+        self.instruction = instruction
+        self.p.reset()
+
+    def __call__(self, obs):
+        action = self.p.select_action(self.p.to_observation(obs, self.instruction))
+        return action.reshape(-1).detach().cpu().numpy()

@@ -1,0 +1,390 @@
+"""The main job: the whole ECHO pipeline end to end on a CPU (``echo-vla demo`` / ``make demo``).
+
+Stages (each cached under ``run_dir/<stage>/`` and re-run only when its settings or an upstream stage change):
+
+1. ``demos``      scripted-expert demonstrations on the source tasks (goal variants 0-24)
+2. ``policy``     TinyPi0 trained on them by behaviour cloning (flow matching)
+3. ``rollouts``   the policy rolled out on goal variants 25-34, with hidden states, sub-goal events from the
+                  simulator oracle and its consistency check
+4. ``hae``        the hyperbolic autoencoder trained on (instruction, sub-goal transition) pairs of the
+                  verified successful rollouts
+5. ``memory``     the memory banks built from those rollouts: one through insertion only (cone tree
+                  ablation) and one consolidated (full ECHO)
+6. ``pathway``    the memory pathway (alignment, gate, proj) trained per variant with the policy frozen
+7. ``ablation``   the six variants of Table 3 evaluated on held-out goal variants 35-49 of the source tasks
+8. ``cross_task`` vanilla vs ECHO on unseen target tasks with source-task memories only (Fig. 3 protocol)
+9. ``figures``    the memory-tree figures of the consolidated bank
+
+``summary.json`` holds per variant ``success_rate``, ``std``, ``episodes`` and the stage timings.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from echo_vla.fusion.config import VARIANTS
+
+from .protocols import MW_DEMO_VARIANTS, MW_MEMORY_VARIANTS, ProtocolConfig, VariantSpec, evaluate
+from .results import markdown_table, write_json
+from .stages import StageRunner
+
+SOURCE_TASKS = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v3",
+                "button-press-topdown-v3", "window-open-v3")
+TARGET_TASKS = ("drawer-open-v3", "door-close-v3", "lever-pull-v3")  # from ML10's test split
+
+
+@dataclass
+class DemoConfig:
+    """Sizes of the embedded-default demo; every field can be overridden from the CLI (``--set key=value``)."""
+
+    env: str = "metaworld"
+    source_tasks: tuple[str, ...] = SOURCE_TASKS
+    target_tasks: tuple[str, ...] = TARGET_TASKS
+    demos_per_task: int = 25
+    bc_steps: int = 3000
+    bc_batch: int = 128
+    rollouts_per_task: int = 10
+    hae_steps: int = 600
+    latent_dim: int = 512
+    hae_hidden: int = 256
+    # keep latents out of the apex region r < asinh(2K) where every cone is a half-space (docs/hae.md)
+    hae_min_radius: float = 0.5
+    hae_norm_weight: float = 1.0
+    pathway_steps: int = 400
+    k_ret: int = 4
+    alpha_0: float = 0.03
+    eval_seeds: tuple[int, ...] = (0, 1, 2)
+    eval_episodes: int = 5  # per task and seed
+    cross_episodes: int = 5
+    max_steps: int = 150
+    replan_every: int = 5
+    variants: tuple[str, ...] = VARIANTS
+    seed: int = 0
+    figures: bool = True
+
+    def __post_init__(self) -> None:
+        unknown = [v for v in self.variants if v not in VARIANTS]
+        if unknown:
+            raise ValueError(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+        if self.env != "metaworld":
+            raise ValueError(f"the demo runs on 'metaworld' (LIBERO: see docs/eval.md), got env={self.env!r}")
+        if self.demos_per_task > len(MW_DEMO_VARIANTS) or self.rollouts_per_task > len(MW_MEMORY_VARIANTS):
+            raise ValueError(f"demos_per_task <= {len(MW_DEMO_VARIANTS)} and rollouts_per_task <= "
+                             f"{len(MW_MEMORY_VARIANTS)} keep demo, memory and evaluation goals disjoint")
+
+    @classmethod
+    def small(cls) -> DemoConfig:
+        """A reduced size for the end-to-end test (a few episodes per stage)."""
+        return cls(source_tasks=("reach-v3", "drawer-close-v3"), target_tasks=("drawer-open-v3",),
+                   demos_per_task=6, bc_steps=150, rollouts_per_task=4, hae_steps=60, latent_dim=64,
+                   hae_hidden=64, pathway_steps=20, eval_seeds=(0, 1), eval_episodes=2, cross_episodes=2,
+                   max_steps=60, figures=True)
+
+    def override(self, pairs: list[str]) -> DemoConfig:
+        """``["bc_steps=500", "source_tasks=reach-v3,push-v3"]`` -> a new config."""
+        types = {f.name: f.type for f in fields(self)}
+        values = asdict(self)
+        for pair in pairs:
+            key, sep, raw = pair.partition("=")
+            key = key.strip().replace("-", "_")
+            if not sep or key not in types:
+                raise ValueError(f"bad override {pair!r}: expected key=value with key one of {', '.join(types)}")
+            cur = values[key]
+            if isinstance(cur, tuple):
+                items = [s.strip() for s in raw.split(",") if s.strip()]
+                values[key] = tuple(int(s) for s in items) if cur and isinstance(cur[0], int) else tuple(items)
+            elif isinstance(cur, bool):
+                values[key] = raw.strip().lower() in ("1", "true", "yes", "on")
+            elif isinstance(cur, int):
+                values[key] = int(raw)
+            elif isinstance(cur, float):
+                values[key] = float(raw)
+            else:
+                values[key] = raw
+        return DemoConfig(**values)
+
+
+def _specs(tasks: tuple[str, ...]) -> list[str]:
+    return [f"metaworld:{t}" for t in tasks]
+
+
+def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo", *, force: bool = False,
+             progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or resume) the demo pipeline; returns the summary also written to ``run_dir/summary.json``."""
+    from echo_vla.envs import EpisodeWriter, read_episodes
+    from echo_vla.envs.rollout import collect
+
+    cfg = config or DemoConfig()
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(1)  # a tiny policy is overhead-bound: one thread is fastest and steadiest
+    run_dir = Path(run_dir)
+    runner = StageRunner(run_dir, force=force, log=log)
+    t_start = time.perf_counter()
+    src, tgt = _specs(cfg.source_tasks), _specs(cfg.target_tasks)
+
+    # 1. expert demonstrations ---------------------------------------------------------------------------
+    def demos(d: Path) -> dict[str, Any]:
+        s = collect(src, cfg.demos_per_task, d / "episodes", seed=MW_DEMO_VARIANTS.start, progress=progress,
+                    max_steps=cfg.max_steps)
+        return {"tasks": {k: {"success_rate": v.get("success_rate")} for k, v in s["tasks"].items()}}
+
+    runner.run("demos", {"tasks": src, "n": cfg.demos_per_task, "max_steps": cfg.max_steps}, demos)
+
+    # 2. behaviour cloning ---------------------------------------------------------------------------------
+    def policy_stage(d: Path) -> dict[str, Any]:
+        from echo_vla.policies.tiny_pi0 import PolicyTrainConfig, TinyPi0, train_policy
+
+        eps = [e for e in read_episodes(runner.dir("demos") / "episodes") if e.success]
+        policy = TinyPi0.from_config()
+        hist = train_policy(policy, eps, PolicyTrainConfig(steps=cfg.bc_steps, batch_size=cfg.bc_batch,
+                                                           seed=cfg.seed, progress=progress))
+        policy.save(d / "policy")
+        write_json(d / "history.json", hist)
+        return {"episodes": len(eps), "final_val_loss": hist["val_loss"][-1] if hist["val_loss"] else None}
+
+    runner.run("policy", {"steps": cfg.bc_steps, "batch": cfg.bc_batch, "seed": cfg.seed}, policy_stage,
+               after=("demos",))
+    policy = _load_policy(runner.dir("policy") / "policy")
+
+    # 3. policy rollouts with hidden states, sub-goal events and the consistency check -----------------------
+    def rollouts(d: Path) -> dict[str, Any]:
+        from .rollouts import TinyPi0BatchPolicy, run_batch
+
+        writer = EpisodeWriter(d / "episodes")
+        bp = TinyPi0BatchPolicy(policy, seed=cfg.seed)
+        per_task = {}
+        for spec in src:
+            seeds = list(range(MW_MEMORY_VARIANTS.start, MW_MEMORY_VARIANTS.start + cfg.rollouts_per_task))
+            res = run_batch(spec, seeds, bp, replan_every=cfg.replan_every, max_steps=cfg.max_steps, record=True,
+                            policy_name="tiny_pi0")
+            for ep, s in zip(res.episodes, seeds, strict=True):
+                ep.episode_id = f"{spec.replace(':', '-')}-seed{s}"
+                writer.write(ep)
+            per_task[spec] = {"success_rate": sum(e.success for e in res.episodes) / len(res.episodes),
+                              "verified": sum(bool(e.verified) for e in res.episodes)}
+            log(f"  {spec:<38} success {per_task[spec]['success_rate']:.2f} verified {per_task[spec]['verified']}")
+        return {"tasks": per_task}
+
+    runner.run("rollouts", {"n": cfg.rollouts_per_task, "replan": cfg.replan_every, "max_steps": cfg.max_steps},
+               rollouts, after=("policy",))
+
+    # 4. hyperbolic autoencoder ------------------------------------------------------------------------------
+    from .pipeline import build_bank, hae_episodes, memory_entries, usable
+
+    def hae_stage(d: Path) -> dict[str, Any]:
+        from echo_vla.hae import (
+            HAEConfig,
+            HyperbolicAutoencoder,
+            PairDataset,
+            hierarchy_metrics,
+            save_hae,
+            train_hae,
+        )
+
+        eps = usable(read_episodes(runner.dir("rollouts") / "episodes"))
+        if not eps:
+            raise RuntimeError("no verified successful rollouts: the policy solved nothing; raise bc_steps")
+        pairs = PairDataset.from_episodes(hae_episodes(eps))
+        model = HyperbolicAutoencoder(policy.config.width, latent_dim=cfg.latent_dim, hidden_dim=cfg.hae_hidden)
+        hist = train_hae(model, pairs.parents, pairs.children,
+                         HAEConfig(max_steps=cfg.hae_steps, seed=cfg.seed, progress=progress,
+                                   norm_min_radius=cfg.hae_min_radius, norm_weight=cfg.hae_norm_weight),
+                         recon=pairs.recon)
+        save_hae(model, d / "hae")
+        write_json(d / "history.json", hist.to_dict())
+        metrics = hierarchy_metrics(model, pairs.parents, pairs.children)
+        return {"pairs": len(pairs), "episodes": len(eps), "metrics": {k: float(v) for k, v in metrics.items()}}
+
+    runner.run("hae", {"steps": cfg.hae_steps, "latent": cfg.latent_dim, "hidden": cfg.hae_hidden,
+                       "min_radius": cfg.hae_min_radius, "norm_weight": cfg.hae_norm_weight}, hae_stage,
+               after=("rollouts",))
+    from echo_vla.hae import load_hae
+
+    hae = load_hae(runner.dir("hae") / "hae")
+
+    # 5. memory banks ------------------------------------------------------------------------------------------
+    def memory_stage(d: Path) -> dict[str, Any]:
+        eps = usable(read_episodes(runner.dir("rollouts") / "episodes"))
+        entries = memory_entries(hae, eps, policy.config.chunk_size)
+        out = {}
+        for name, consolidate in (("inserted", False), ("consolidated", True)):
+            bank = build_bank(d / name, entries, consolidate=consolidate)
+            out[name] = {**bank.tree.stats(), "entries": len(bank.tree)}
+            bank.close()
+        return out
+
+    runner.run("memory", {}, memory_stage, after=("hae",))
+
+    def open_bank(variant: str):
+        from echo_vla.memory.store import MemoryBank
+
+        return MemoryBank.open(runner.dir("memory") / ("inserted" if variant == "cone_tree" else "consolidated"))
+
+    # 6. memory pathway per variant ----------------------------------------------------------------------------
+    trained = [v for v in cfg.variants if v != "vanilla"]
+
+    def pathway_stage(d: Path) -> dict[str, Any]:
+        from echo_vla.fusion.training import PathwayTrainConfig, train_memory_pathway
+
+        demos_eps = [e for e in read_episodes(runner.dir("demos") / "episodes") if e.success]
+        out = {}
+        for v in trained:
+            bank = open_bank(v)
+            try:
+                echo = _make_echo(hae, policy, bank, v, cfg)
+                hist = train_memory_pathway(echo, policy, demos_eps, PathwayTrainConfig(
+                    steps=cfg.pathway_steps, seed=cfg.seed, progress=progress, stride=cfg.replan_every))
+                echo.save(d / v)
+                write_json(d / v / "history.json", hist)
+                out[v] = {"val_loss": hist["val_loss"][-1], "base_val_loss": hist["base_val_loss"]}
+                log(f"  {v:<15} pathway val loss {out[v]['val_loss']:.4f} (frozen base {out[v]['base_val_loss']:.4f})")
+            finally:
+                bank.close()
+        return out
+
+    runner.run("pathway", {"steps": cfg.pathway_steps, "variants": trained, "k": cfg.k_ret, "alpha": cfg.alpha_0},
+               pathway_stage, after=("memory",))
+
+    # 7-8. evaluation ------------------------------------------------------------------------------------------
+    def variant_specs(names: tuple[str, ...]) -> tuple[list[VariantSpec], dict[str, Any]]:
+        from echo_vla.fusion import EchoMemory
+
+        from .rollouts import TinyPi0BatchPolicy
+
+        specs, banks = [], {}
+        for v in names:
+            if v == "vanilla":
+                specs.append(VariantSpec(v, lambda s: TinyPi0BatchPolicy(policy, None, seed=s)))
+                continue
+            name = "inserted" if v == "cone_tree" else "consolidated"
+            if name not in banks:  # a bank may be open once per process: the variants share it
+                banks[name] = open_bank(v)
+            bank = banks[name]
+            echo = EchoMemory.load(runner.dir("pathway") / v, hae, memory=bank)
+            echo.config.consolidate_on_end = False  # banks are read-only while evaluating
+            specs.append(VariantSpec(v, lambda s, e=echo, v=v: TinyPi0BatchPolicy(policy, e, seed=s,
+                                                                                 record_traces=v == "echo")))
+        return specs, banks
+
+    def eval_stage(d: Path, tasks: list[str], names: tuple[str, ...], episodes: int) -> dict[str, Any]:
+        protocol = ProtocolConfig(tasks=tasks, seeds=cfg.eval_seeds, episodes=episodes, max_steps=cfg.max_steps,
+                                  replan_every=cfg.replan_every)
+        from .traces import write_traces
+
+        specs, banks = variant_specs(names)
+        results, raw = [], []
+        try:
+            for spec in specs:
+                r = evaluate(spec, protocol, progress=progress, traces=raw if spec.name == "echo" else None)
+                log(f"  {spec.name:<15} success {100 * r.success_rate:5.1f}% +- {100 * r.std:4.1f} "
+                    f"({r.episodes} episodes)")
+                results.append(r)
+            if raw:
+                write_traces(d / "traces.jsonl", raw, banks["consolidated"].tree)
+        finally:
+            for b in banks.values():
+                b.close()
+        write_json(d / "results.json", [r.to_json() for r in results])
+        (d / "results.md").write_text(markdown_table(results))
+        return {r.variant: {k: v for k, v in r.to_json(with_outcomes=False).items()} for r in results}
+
+    runner.run("ablation", {"tasks": src, "seeds": cfg.eval_seeds, "n": cfg.eval_episodes, "variants": cfg.variants,
+                            "max_steps": cfg.max_steps, "replan": cfg.replan_every},
+               lambda d: eval_stage(d, src, cfg.variants, cfg.eval_episodes), after=("pathway",))
+    cross_variants = tuple(v for v in ("vanilla", "echo") if v in cfg.variants)
+    runner.run("cross_task", {"tasks": tgt, "seeds": cfg.eval_seeds, "n": cfg.cross_episodes,
+                              "variants": cross_variants, "max_steps": cfg.max_steps},
+               lambda d: eval_stage(d, tgt, cross_variants, cfg.cross_episodes), after=("pathway",))
+
+    # 9. figures ------------------------------------------------------------------------------------------------
+    if cfg.figures:
+        def figures(d: Path) -> dict[str, Any]:
+            from echo_vla.viz.adapter import snapshot_from_tree
+            from echo_vla.viz.report import render_figures
+
+            bank = open_bank("echo")
+            try:
+                info = render_figures(snapshot_from_tree(bank.tree), d, run=runner.dir("ablation"))
+            finally:
+                bank.close()
+            return {"files": info.get("files", {}), "skipped": info.get("skipped", {})}
+
+        runner.run("figures", {}, figures, after=("ablation",))
+
+    summary = _summary(cfg, runner, time.perf_counter() - t_start)
+    write_json(run_dir / "summary.json", summary)
+    (run_dir / "summary.md").write_text(summary_markdown(summary))
+    return summary
+
+
+def _load_policy(path: Path):
+    from echo_vla.policies.tiny_pi0 import TinyPi0
+
+    return TinyPi0.load(path).eval()
+
+
+def _make_echo(hae: Any, policy: Any, bank: Any, variant: str, cfg: DemoConfig):
+    from echo_vla.fusion import EchoConfig, EchoMemory
+
+    ec = EchoConfig(variant=variant, k_ret=cfg.k_ret, alpha_0=cfg.alpha_0, latent_dim=cfg.latent_dim,
+                    consolidate_on_end=False)
+    return EchoMemory(hae, policy.config.expert_width, memory=bank, config=ec)
+
+
+def _summary(cfg: DemoConfig, runner: StageRunner, wall: float) -> dict[str, Any]:
+    ab = runner.records["ablation"].summary
+    cross = runner.records["cross_task"].summary
+    keep = ("success_rate", "std", "episodes", "per_task", "mean_steps")
+    return {
+        "config": asdict(cfg),
+        "variants": {v: {k: ab[v][k] for k in keep} for v in cfg.variants if v in ab},
+        "cross_task": {v: {k: cross[v][k] for k in keep} for v in cross},
+        "stages": runner.timings(),
+        "rollouts": runner.records["rollouts"].summary,
+        "memory": runner.records["memory"].summary,
+        "pathway": runner.records["pathway"].summary,
+        "hae": runner.records["hae"].summary,
+        "wall_s": round(wall, 1),
+        "machine": {"platform": platform.platform(), "processor": _cpu_name(), "torch": torch.__version__,
+                    "threads": torch.get_num_threads()},
+        "date": time.strftime("%Y-%m-%d"),
+    }
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    """The table ``make demo`` prints: every variant's success with its std and number of episodes."""
+    lines = ["| variant | success (%) | std (%) | episodes |", "|---|---|---|---|"]
+    for v, r in summary["variants"].items():
+        lines.append(f"| {v} | {100 * r['success_rate']:.1f} | {100 * r['std']:.1f} | {r['episodes']} |")
+    lines += ["", "Cross-task (memory from source tasks only, unseen target tasks):", "",
+              "| variant | success (%) | std (%) | episodes |", "|---|---|---|---|"]
+    for v, r in summary["cross_task"].items():
+        lines.append(f"| {v} | {100 * r['success_rate']:.1f} | {100 * r['std']:.1f} | {r['episodes']} |")
+    stages = ", ".join(f"{k} {v['seconds']:.0f}s{' (cached)' if v['cached'] else ''}" for k, v in summary["stages"].items())
+    lines += ["", f"Stages: {stages}. Total {summary['wall_s']:.0f} s on {summary['machine']['processor']}."]
+    return "\n".join(lines) + "\n"
+
+
+def load_summary(run_dir: str | Path) -> dict[str, Any]:
+    return json.loads((Path(run_dir) / "summary.json").read_text())
+
+
+__all__ = ["DemoConfig", "run_demo", "summary_markdown", "load_summary"]

@@ -1,0 +1,119 @@
+"""From verified episodes to ECHO's inputs: HAE parent-child pairs and long-term memory entries (Sec. 3.1, 3.2).
+
+Parents are the instruction hidden states of episodes, children the hidden states at their sub-goal
+transition frames; a memory entry is ``M_i = (z_i, g_i, s_i, a_i)`` with ``z_i = E(h_t)`` at a transition
+frame ``t``, the instruction ``g_i``, the sub-goal ``s_i`` and the action chunk ``a_i = a_{t : t+H}``.
+Only episodes that passed the judge's consistency check (``episode.verified``) and succeeded are used.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from echo_vla.envs import Episode
+
+
+def usable(episodes: Iterable[Episode]) -> list[Episode]:
+    """Episodes that may build memory: successful, verified, with hidden states and at least one event."""
+    out = []
+    for ep in episodes:
+        if ep.success and ep.verified is True and ep.hidden is not None and ep.instruction_hidden is not None and ep.events:
+            out.append(ep)
+    return out
+
+
+def subgoal_text(ep: Episode, event: Any) -> str:
+    """A readable sub-goal description: the judge's description, else ``"<instruction>: <name>"``."""
+    if getattr(event, "description", ""):
+        return str(event.description)
+    return f"{ep.instruction}: {str(event.name).replace('_', ' ')}"
+
+
+def hae_episodes(episodes: Sequence[Episode], recon_stride: int = 5) -> list[Any]:
+    """``HierarchyEpisode`` inputs for ``hae.PairDataset``: parent, (child, text) per event, extra states."""
+    from echo_vla.hae import HierarchyEpisode
+
+    out = []
+    for ep in episodes:
+        hid = torch.from_numpy(ep.hidden)
+        subs = [(hid[ev.step], subgoal_text(ep, ev)) for ev in sorted(ep.events, key=lambda e: e.step)]
+        out.append(HierarchyEpisode(torch.from_numpy(ep.instruction_hidden), subs, instruction=ep.instruction,
+                                    extra_states=hid[::recon_stride]))
+    return out
+
+
+def action_chunk(ep: Episode, t: int, horizon: int) -> np.ndarray:
+    """``a_{t : t+H}``, padded with the episode's last action when it ends sooner."""
+    a = ep.action[t: t + horizon]
+    if a.shape[0] < horizon:
+        a = np.concatenate([a, np.repeat(ep.action[-1:], horizon - a.shape[0], axis=0)])
+    return a.astype(np.float32)
+
+
+@torch.no_grad()
+def memory_entries(hae: Any, episodes: Sequence[Episode], horizon: int) -> list[Any]:
+    """One ``MemoryEntry`` per sub-goal transition of each usable episode, encoded by ``hae``."""
+    from echo_vla.memory import MemoryEntry
+
+    hae.eval()
+    out = []
+    for ep in episodes:
+        events = sorted(ep.events, key=lambda e: e.step)
+        if not events:
+            continue
+        h = torch.from_numpy(np.stack([ep.hidden[ev.step] for ev in events]))
+        z = hae.encode(h).float()
+        for ev, zi in zip(events, z, strict=True):
+            out.append(MemoryEntry(
+                z=zi, instruction=ep.instruction, subgoal=subgoal_text(ep, ev),
+                actions=torch.from_numpy(action_chunk(ep, ev.step, horizon)), episode_id=ep.episode_id or "",
+                step=int(ev.step), source=ep.task,
+            ))
+    return out
+
+
+def insertion_only(config: Any = None) -> Any:
+    """The tree settings of the "cone tree" ablation (Table 3), which has no consolidation.
+
+    Entries still descend top-down and open new branches by Eq. 4, and a leaf over capacity is still
+    bisected, but there are no violation-ratio splits (``tau_split = 1``: Eq. 5 never fires), no
+    de-duplication (``dedup_dist = 0``) and no merging of small sibling leaves (``min_split_size = 2``).
+    """
+    from dataclasses import replace
+
+    from echo_vla.memory import ConeTreeConfig
+
+    return replace(config or ConeTreeConfig(), tau_split=1.0, dedup_dist=0.0, min_split_size=2)
+
+
+def build_bank(path: Any, entries: Sequence[Any], *, consolidate: bool, config: Any = None) -> Any:
+    """Write ``entries`` into a new ``MemoryBank`` at ``path``, one episode at a time, as a robot would.
+
+    ``consolidate=True`` (full ECHO): every episode goes through the online path (pool -> commit), then one
+    idle-time consolidation drains the pool into the tree (splits, merges, de-duplication, labels).
+    ``consolidate=False`` (the "cone tree" ablation): each episode is inserted straight into the tree with
+    :func:`insertion_only` settings.
+    """
+    from echo_vla.memory import EntryTable
+    from echo_vla.memory.store import MemoryBank
+
+    if not entries:
+        raise ValueError("no memory entries to build a bank from (no verified successful episodes?)")
+    dim = int(entries[0].z.shape[0])
+    bank = MemoryBank.create(path, dim, config=config if consolidate else insertion_only(config))
+    by_episode: dict[str, list[Any]] = {}
+    for e in entries:
+        by_episode.setdefault(e.episode_id, []).append(e)
+    for eid, group in by_episode.items():
+        if consolidate:
+            bank.append_many(group)
+            bank.commit(eid)
+        else:
+            bank.add_to_tree(EntryTable.from_entries(group))
+    if consolidate:
+        bank.consolidate()
+    return bank

@@ -1,0 +1,265 @@
+"""Batched closed-loop rollouts: B copies of one task stepped in lockstep, one batched policy call per chunk.
+
+A tiny policy on a CPU is dominated by per-call overhead, so evaluating B episodes of a task together costs
+about as much as one. Each row is an independent episode (its own environment, seed and noise); a row that
+has finished is frozen (its environment is no longer stepped) while the others go on. ECHO's short-term
+buffer and retrieval work on the batch row by row, exactly as they would for B separate robots.
+
+Policies without a batched interface (a LeRobot checkpoint, a remote server) go through
+``echo_vla.envs.rollout.rollout`` one episode at a time instead; see :func:`run_sequential`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from echo_vla.envs import Env, Episode, make_env
+from echo_vla.envs.rollout import make_judge
+
+
+class BatchPolicy(Protocol):
+    """A policy that acts for a batch of observations of one task."""
+
+    chunk_size: int
+
+    def reset(self, instruction: str, batch: int) -> None: ...
+
+    def act(self, states: np.ndarray) -> np.ndarray:  # [B, S] -> [B, H, A]
+        ...
+
+    def hidden(self, states: np.ndarray) -> np.ndarray:  # [B, S] -> [B, D] (h_last, what ECHO encodes)
+        ...
+
+    def instruction_hidden(self) -> np.ndarray:  # [D], the parent node of the episode
+        ...
+
+
+class TinyPi0BatchPolicy:
+    """:class:`~echo_vla.policies.tiny_pi0.TinyPi0` for :func:`run_batch`, optionally with ECHO attached.
+
+    ``echo`` is an :class:`~echo_vla.fusion.EchoMemory` (any variant) or None; it is attached through
+    :class:`~echo_vla.policies.tiny_pi0.TinyPi0Adapter` for the policy's lifetime (``close`` detaches).
+    """
+
+    def __init__(self, policy: Any, echo: Any | None = None, seed: int = 0, record_traces: bool = False) -> None:
+        from echo_vla.policies.tiny_pi0 import TinyPi0Adapter
+
+        self.policy = policy.eval()
+        self.record_traces = record_traces
+        self.traces: list[dict[str, Any]] = []  # per active row and lookup: step, row, ids, scores, retrieval
+        self.echo = echo
+        self.chunk_size = int(policy.config.chunk_size)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.adapter = TinyPi0Adapter().attach(policy, echo) if echo is not None else None
+        self.tokens = self.mask = None
+        self.instruction = ""
+        self.lookups = 0
+
+    def reset(self, instruction: str, batch: int, source: str = "") -> None:
+        self.instruction = instruction
+        tokens, mask = self.policy.encode_instructions([instruction])
+        self.tokens, self.mask = tokens.expand(batch, -1, -1), mask.expand(batch, -1)
+        if self.echo is not None:
+            self.echo.reset(instruction, source=source)
+
+    @torch.no_grad()
+    def act(self, states: np.ndarray) -> np.ndarray:
+        s = torch.as_tensor(np.asarray(states, dtype=np.float32))
+        noise = torch.randn(s.shape[0], self.chunk_size, self.policy.config.action_dim, generator=self.generator)
+        self.lookups += 1
+        return self.policy.sample_actions(s, self.tokens, self.mask, noise=noise).numpy()
+
+    def on_chunk(self, step: int, active: np.ndarray) -> None:
+        """Called by :func:`run_batch` after each lookup: keep the retrieval trace of the rows still running."""
+        if not self.record_traces or self.echo is None or self.echo.last_trace is None:
+            return
+        tr = self.echo.last_trace
+        if "ids" not in tr:
+            return
+        rows = len(active)
+        per_row = (lambda key: tr.get(key)) if rows == 1 else None
+        for b in np.nonzero(active)[0].tolist():
+            get = per_row or (lambda key, b=b: (tr.get(key) or [None] * rows)[b])
+            self.traces.append({"step": int(step), "row": int(b), "ids": get("ids"), "scores": get("scores"),
+                                "retrieval": get("retrieval"), "s_t": get("s_t"), "alpha_t": get("alpha_t"),
+                                "beta": get("beta")})
+
+    @torch.no_grad()
+    def hidden(self, states: np.ndarray) -> np.ndarray:
+        from echo_vla.policies.base import BackboneAdapter
+        from echo_vla.policies.tiny_pi0 import TinyPi0
+
+        s = torch.as_tensor(np.asarray(states, dtype=np.float32))
+        # the class method, not the adapter's hook: recording a state is not a memory lookup
+        h, m = TinyPi0.embed_prefix(self.policy, s, self.tokens[: s.shape[0]], self.mask[: s.shape[0]])
+        return BackboneAdapter.pick_last(h, m).numpy()
+
+    @torch.no_grad()
+    def instruction_hidden(self) -> np.ndarray:
+        """Mean prefix state over the language tokens at episode start (DESIGN.md "Parents and children")."""
+        from echo_vla.policies.tiny_pi0 import TinyPi0
+
+        tokens, mask = self.tokens[:1], self.mask[:1]
+        state = self.policy.state_mean.reshape(1, -1).float()
+        h, hm = TinyPi0.embed_prefix(self.policy, state, tokens, mask)
+        lang = torch.zeros_like(hm)
+        lang[:, -tokens.shape[1]:] = mask
+        return ((h * lang[..., None]).sum(1) / lang.sum(1, keepdim=True))[0].numpy()
+
+    def close(self) -> None:
+        if self.adapter is not None:
+            self.adapter.detach()
+            self.adapter = None
+
+
+@dataclass
+class BatchRolloutResult:
+    episodes: list[Episode]  # one per row, in seed order
+    wall_s: float
+    lookups: int
+
+
+def run_batch(
+    spec: str,
+    seeds: Sequence[int],
+    policy: BatchPolicy,
+    *,
+    replan_every: int | None = None,
+    max_steps: int | None = None,
+    record: bool = False,
+    judge: str = "oracle",
+    policy_name: str = "policy",
+    envs: Sequence[Env] | None = None,
+) -> BatchRolloutResult:
+    """Roll ``policy`` out on ``len(seeds)`` episodes of task ``spec`` in lockstep.
+
+    ``record=True`` stores every step's hidden state, the instruction hidden state and the judge's sub-goal
+    events and verdict (what memory building needs); otherwise only states, actions and success are kept.
+    ``envs`` reuses already-built environments (one per seed).
+    """
+    from echo_vla.subgoals import SubgoalTracker, gate_episode
+
+    B = len(seeds)
+    if B == 0:
+        raise ValueError("run_batch needs at least one seed")
+    own_envs = envs is None
+    envs = list(envs) if envs is not None else [make_env(spec) for _ in range(B)]
+    if len(envs) != B:
+        raise ValueError(f"{len(envs)} environments for {B} seeds")
+    H = int(policy.chunk_size)
+    every = int(replan_every or H)
+    if not 1 <= every <= H:
+        raise ValueError(f"replan_every must be in [1, {H}], got {every}")
+    t0 = time.perf_counter()
+    try:
+        obs = [env.reset(seed=int(s)) for env, s in zip(envs, seeds, strict=True)]
+        instruction = envs[0].instruction
+        policy.reset(instruction, B, source=spec) if _takes_source(policy) else policy.reset(instruction, B)
+        limit = int(max_steps or envs[0].max_steps)
+        judges = trackers = None
+        if record:
+            judges = [make_judge(judge, env) for env in envs]
+            trackers = []
+            for j, o in zip(judges, obs, strict=True):
+                tr = SubgoalTracker(j, j.plan(instruction, o.get("image")), ordered=getattr(j, "ordered", True))
+                tr.arm(o)
+                trackers.append(tr)
+        states = [[] for _ in range(B)]
+        actions = [[] for _ in range(B)]
+        hiddens = [[] for _ in range(B)]
+        done = np.zeros(B, dtype=bool)
+        success = np.zeros(B, dtype=bool)
+        chunk = None
+        cursor = every
+        lookups = 0
+        for step in range(limit):
+            if done.all():
+                break
+            current = np.stack([o["state"] for o in obs]).astype(np.float32)
+            if cursor >= every:
+                chunk = policy.act(current)
+                cursor = 0
+                lookups += 1
+                hook = getattr(policy, "on_chunk", None)
+                if hook is not None:
+                    hook(step, ~done)
+            if record:
+                hid = policy.hidden(current)
+            for b in range(B):
+                if done[b]:
+                    continue
+                a = chunk[b, cursor].astype(np.float32)
+                states[b].append(current[b])
+                actions[b].append(a)
+                if record:
+                    hiddens[b].append(hid[b])
+                o, _, d, _ = envs[b].step(a)
+                obs[b] = o
+                if record:
+                    trackers[b].update(len(states[b]) - 1, o)
+                if d or o["success"]:
+                    done[b] = True
+                    success[b] = bool(o["success"])
+            cursor += 1
+        wall = time.perf_counter() - t0
+        instr_hidden = policy.instruction_hidden() if record else None
+        episodes = []
+        for b in range(B):
+            ep = Episode(
+                instruction=instruction, task=spec, suite=envs[b].suite,
+                state=np.stack(states[b]) if states[b] else np.zeros((0, current.shape[1]), np.float32),
+                action=np.stack(actions[b]) if actions[b] else np.zeros((0, envs[b].action_dim), np.float32),
+                success=bool(success[b]), seed=int(seeds[b]),
+                hidden=np.stack(hiddens[b]) if record and hiddens[b] else None,
+                instruction_hidden=instr_hidden, policy=policy_name,
+                meta={"replan_every": every, "max_steps": limit},
+            )
+            if record:
+                if states[b]:
+                    trackers[b].finish(len(states[b]) - 1)
+                ep.events = list(trackers[b].events)
+                ep.plan = list(trackers[b].plan)
+                gate_episode(judges[b], ep)
+            episodes.append(ep)
+        return BatchRolloutResult(episodes, wall, lookups)
+    finally:
+        if own_envs:
+            for env in envs:
+                env.close()
+
+
+def _takes_source(policy: Any) -> bool:
+    import inspect
+
+    try:
+        return "source" in inspect.signature(policy.reset).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def run_sequential(
+    spec: str,
+    seeds: Sequence[int],
+    make_policy: Callable[[Env], Any],
+    *,
+    max_steps: int | None = None,
+    policy_name: str = "policy",
+) -> BatchRolloutResult:
+    """One episode at a time through ``envs.rollout`` (for policies that act on one observation)."""
+    from echo_vla.envs.rollout import rollout
+
+    env = make_env(spec)
+    t0 = time.perf_counter()
+    try:
+        policy = make_policy(env)
+        eps = [rollout(env, policy, seed=int(s), max_steps=max_steps, policy_name=policy_name, privileged=False)
+               for s in seeds]
+    finally:
+        env.close()
+    return BatchRolloutResult(eps, time.perf_counter() - t0, 0)
