@@ -11,16 +11,23 @@ export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: setup test demo lint bench bench-setup test-lerobot clean
+.PHONY: setup sysdeps test test-serve demo lint bench bench-setup bench-serve test-lerobot clean
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory sysdeps
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(TORCH)
 	$(BIN)/python -m pip install -q -e '.[$(EXTRAS)]'
 	@touch $@
+
+# Debian's chromium drives the HTML explorer's browser test; without root or apt that test skips.
+sysdeps:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+	  || echo "chromium could not be installed: the explorer browser test will skip"; }
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
@@ -37,9 +44,16 @@ bench-setup: $(STAMP)
 bench: bench-setup
 	$(BIN)/python benchmarks/run_all.py $(BENCH_ARGS)
 
+# The serving tests alone (the first run creates .venv-openpi: openpi-client 0.1.2 pins numpy<2).
+test-serve: $(STAMP)
+	$(BIN)/python -m pytest -q tests/test_serve.py tests/test_serve_echo.py tests/test_serve_openpi.py tests/test_serve_cli.py
+
+bench-serve: $(STAMP)
+	$(BIN)/python benchmarks/serve_load.py --prepare /tmp/serve-bench $(SERVE_BENCH_ARGS)
+
 # LeRobot pi0 / pi0.5 / SmolVLA integration tests in their own Python 3.12 venv (.venv-lerobot); see docs/lerobot.md.
 test-lerobot:
 	bash scripts/test_lerobot.sh $(PYTEST_ARGS)
 
 clean:
-	rm -rf $(VENV) build dist src/*.egg-info .pytest_cache
+	rm -rf $(VENV) .venv-openpi .venv-lerobot build dist src/*.egg-info .pytest_cache
