@@ -89,7 +89,7 @@ def ablate_cmd(
 ) -> None:
     """The six variants of Table 3 on the same memory bank, retrieval budget, fusion and injection."""
     from echo_vla.eval.demo import DemoConfig
-    from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate
+    from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate_all
     from echo_vla.eval.results import markdown_table, write_json
     from echo_vla.eval.rollouts import TinyPi0BatchPolicy
     from echo_vla.fusion import VARIANTS, EchoMemory
@@ -108,18 +108,16 @@ def ablate_cmd(
     policy = TinyPi0.load(run / "policy" / "policy").eval()
     hae = load_hae(run / "hae" / "hae")
     banks = {n: MemoryBank.open(run / "memory" / n) for n in ("inserted", "consolidated")}
-    results = []
+    specs = []
     try:
         for v in VARIANTS:
             if v == "vanilla":
-                spec = VariantSpec(v, lambda s: TinyPi0BatchPolicy(policy, None, seed=s))
+                specs.append(VariantSpec(v, lambda s: TinyPi0BatchPolicy(policy, None, seed=s)))
             else:
                 bank = banks["inserted" if v == "cone_tree" else "consolidated"]
                 echo = EchoMemory.load(run / "pathway" / v, hae, memory=bank, consolidate_on_end=False)
-                spec = VariantSpec(v, lambda s, e=echo: TinyPi0BatchPolicy(policy, e, seed=s))
-            r = evaluate(spec, protocol, progress=not quiet)
-            typer.echo(f"{v:<15} {100 * r.success_rate:5.1f}% +- {100 * r.std:4.1f} ({r.episodes} episodes)")
-            results.append(r)
+                specs.append(VariantSpec(v, lambda s, e=echo: TinyPi0BatchPolicy(policy, e, seed=s)))
+        results = evaluate_all(specs, protocol, progress=not quiet, log=typer.echo)
     finally:
         for b in banks.values():
             b.close()

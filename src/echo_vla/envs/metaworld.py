@@ -8,6 +8,7 @@ delta, gripper effort; +1 closes). Sub-goal signals are the step ``info`` flags 
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import Any
 
@@ -62,6 +63,15 @@ def all_tasks() -> list[str]:
     return list(env_dict.ALL_V3_ENVIRONMENTS)
 
 
+@functools.lru_cache(maxsize=None)
+def _mt1(task: str) -> Any:
+    """The task's MT1 benchmark (its 50 goal variations). Building it samples every variation, which costs
+    about a second; the read-only result is shared by all environments of the task in a process."""
+    import metaworld
+
+    return metaworld.MT1(task, seed=0)
+
+
 class MetaWorldEnv:
     """One Meta-World task. ``reset(seed, init_state)``: ``init_state`` picks one of the task's 50 fixed
     goal/object variations (default ``seed % 50``); ``seed`` seeds the simulator."""
@@ -79,7 +89,7 @@ class MetaWorldEnv:
         self.name = f"metaworld:{task}"
         self.instruction = instruction_for(task)
         self.render = render
-        self._bench = metaworld.MT1(task, seed=0)
+        self._bench = _mt1(task)
         kwargs: dict[str, Any] = {}
         if render:
             kwargs = {"render_mode": "rgb_array", "camera_name": camera, "width": image_size, "height": image_size}

@@ -32,7 +32,7 @@ import torch
 
 from echo_vla.fusion.config import VARIANTS
 
-from .protocols import MW_DEMO_VARIANTS, MW_MEMORY_VARIANTS, ProtocolConfig, VariantSpec, evaluate
+from .protocols import MW_DEMO_VARIANTS, MW_MEMORY_VARIANTS, ProtocolConfig, VariantSpec, evaluate_all
 from .results import markdown_table, write_json
 from .stages import StageRunner
 
@@ -49,8 +49,8 @@ class DemoConfig:
     source_tasks: tuple[str, ...] = SOURCE_TASKS
     target_tasks: tuple[str, ...] = TARGET_TASKS
     demos_per_task: int = 25
-    bc_steps: int = 3000
-    bc_batch: int = 128
+    bc_steps: int = 2000
+    bc_batch: int = 64
     rollouts_per_task: int = 10
     hae_steps: int = 600
     latent_dim: int = 512
@@ -280,15 +280,11 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
         from .traces import write_traces
 
         specs, banks = variant_specs(names)
-        results, raw = [], []
+        raw: dict[str, list[dict[str, Any]]] = {"echo": []}
         try:
-            for spec in specs:
-                r = evaluate(spec, protocol, progress=progress, traces=raw if spec.name == "echo" else None)
-                log(f"  {spec.name:<15} success {100 * r.success_rate:5.1f}% +- {100 * r.std:4.1f} "
-                    f"({r.episodes} episodes)")
-                results.append(r)
-            if raw:
-                write_traces(d / "traces.jsonl", raw, banks["consolidated"].tree)
+            results = evaluate_all(specs, protocol, progress=progress, log=log, traces=raw)
+            if raw["echo"]:
+                write_traces(d / "traces.jsonl", raw["echo"], banks["consolidated"].tree)
         finally:
             for b in banks.values():
                 b.close()

@@ -38,7 +38,7 @@ class ProtocolConfig:
     episodes: int = 10  # per task and seed
     max_steps: int | None = None  # None: the environment's official limit
     replan_every: int = 5
-    batch: int = 16  # episodes of one task stepped together
+    batch: int = 32  # trials of one task stepped together (environments are shared by the variants)
     heldout_offset: int = MW_EVAL_VARIANTS.start
 
     def __post_init__(self) -> None:
@@ -70,52 +70,70 @@ class VariantSpec:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
-def evaluate(variant: VariantSpec, protocol: ProtocolConfig, *, progress: bool = True,
-             traces: list[dict[str, Any]] | None = None) -> VariantResult:
-    """Run one variant through the protocol and pool its outcomes.
-
-    ``traces`` (a list) receives the policy's per-lookup retrieval traces, tagged with task, seed and
-    episode, when the policy records them (``TinyPi0BatchPolicy(record_traces=True)``).
-    """
-    outcomes: list[EpisodeOutcome] = []
-    total = len(protocol.tasks) * len(protocol.seeds) * protocol.episodes
-    bar = tqdm(total=total, desc=f"eval {variant.name}", unit="ep", disable=not progress, leave=False)
-    for seed in protocol.seeds:
-        policy = variant.make(int(seed))
-        try:
-            for task in protocol.tasks:
-                env_seeds = protocol.env_seeds(task, int(seed))
-                for start in range(0, len(env_seeds), protocol.batch):
-                    block = env_seeds[start: start + protocol.batch]
-                    res = run_batch(task, block, policy, replan_every=protocol.replan_every,
-                                    max_steps=protocol.max_steps, policy_name=variant.name)
-                    for i, ep in enumerate(res.episodes):
-                        outcomes.append(EpisodeOutcome(variant.name, task, int(seed), start + i, bool(ep.success),
-                                                       ep.num_steps, res.lookups))
-                    recorded = getattr(policy, "traces", None)
-                    if traces is not None and recorded:
-                        for tr in recorded:
-                            ep = res.episodes[tr["row"]]
-                            traces.append({**tr, "task": task, "seed": int(seed), "instruction": ep.instruction,
-                                           "episode": f"{task}/seed{seed}/trial{start + tr['row']}",
-                                           "success": bool(ep.success)})
-                        recorded.clear()
-                    bar.update(len(block))
-                    bar.set_postfix(success=f"{sum(o.success for o in outcomes) / len(outcomes):.2f}")
-        finally:
-            close = getattr(policy, "close", None)
-            if close is not None:
-                close()
-    bar.close()
-    return aggregate(variant.name, outcomes)
+def noise_seed(seed: int, trial: int) -> int:
+    """The policy-noise seed of one trial: a function of (evaluation seed, trial) only, so a trial draws the
+    same noise whichever rows share its batch and whichever variant runs it (paired comparisons)."""
+    return 1_000_003 * int(seed) + int(trial)
 
 
 def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, progress: bool = True,
-                 log: Callable[[str], None] = print) -> list[VariantResult]:
-    """The ablation protocol: every variant on the same protocol, one result per variant."""
-    results = []
-    for v in variants:
-        r = evaluate(v, protocol, progress=progress)
-        log(f"  {v.name:<15} success {100 * r.success_rate:5.1f}% +- {100 * r.std:4.1f} ({r.episodes} episodes)")
-        results.append(r)
+                 log: Callable[[str], None] | None = print,
+                 traces: dict[str, list[dict[str, Any]]] | None = None) -> list[VariantResult]:
+    """Run every variant through the protocol; one result per variant, in order.
+
+    Trials of one task (all seeds together) run as one batch, and the environments built for a batch serve
+    every variant in turn: each variant sees exactly the same initial states and noise seeds. ``traces``
+    maps a variant name to a list that receives its per-lookup retrieval traces (tagged with task, seed and
+    episode) when its policy records them (``TinyPi0BatchPolicy(record_traces=True)``).
+    """
+    from echo_vla.envs import make_env
+
+    outcomes: dict[str, list[EpisodeOutcome]] = {v.name: [] for v in variants}
+    total = len(protocol.tasks) * len(protocol.seeds) * protocol.episodes * len(variants)
+    bar = tqdm(total=total, desc="eval", unit="ep", disable=not progress, leave=False)
+    for task in protocol.tasks:
+        rows = [(int(seed), trial, env_seed) for seed in protocol.seeds
+                for trial, env_seed in enumerate(protocol.env_seeds(task, int(seed)))]
+        for start in range(0, len(rows), protocol.batch):
+            block = rows[start: start + protocol.batch]
+            envs = [make_env(task) for _ in block]
+            try:
+                for v in variants:
+                    policy = v.make(block[0][0])
+                    try:
+                        res = run_batch(task, [r[2] for r in block], policy, replan_every=protocol.replan_every,
+                                        max_steps=protocol.max_steps, policy_name=v.name, envs=envs,
+                                        row_seeds=[noise_seed(r[0], r[1]) for r in block])
+                        recorded = getattr(policy, "traces", None)
+                    finally:
+                        close = getattr(policy, "close", None)
+                        if close is not None:
+                            close()
+                    for (seed, trial, _), ep in zip(block, res.episodes, strict=True):
+                        outcomes[v.name].append(EpisodeOutcome(v.name, task, seed, trial, bool(ep.success),
+                                                               ep.num_steps, res.lookups))
+                    if traces is not None and v.name in traces and recorded:
+                        for tr in recorded:
+                            seed, trial, _ = block[tr["row"]]
+                            ep = res.episodes[tr["row"]]
+                            traces[v.name].append({**tr, "task": task, "seed": seed, "instruction": ep.instruction,
+                                                   "episode": f"{task}/seed{seed}/trial{trial}",
+                                                   "success": bool(ep.success)})
+                    bar.update(len(block))
+                    bar.set_postfix(variant=v.name)
+            finally:
+                for env in envs:
+                    env.close()
+    bar.close()
+    results = [aggregate(v.name, outcomes[v.name]) for v in variants]
+    if log is not None:
+        for r in results:
+            log(f"  {r.variant:<15} success {100 * r.success_rate:5.1f}% +- {100 * r.std:4.1f} ({r.episodes} episodes)")
     return results
+
+
+def evaluate(variant: VariantSpec, protocol: ProtocolConfig, *, progress: bool = True,
+             traces: list[dict[str, Any]] | None = None) -> VariantResult:
+    """One variant through the protocol (see :func:`evaluate_all`)."""
+    sink = {variant.name: traces} if traces is not None else None
+    return evaluate_all([variant], protocol, progress=progress, log=None, traces=sink)[0]

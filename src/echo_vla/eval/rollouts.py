@@ -58,20 +58,32 @@ class TinyPi0BatchPolicy:
         self.generator = torch.Generator().manual_seed(int(seed))
         self.adapter = TinyPi0Adapter().attach(policy, echo) if echo is not None else None
         self.tokens = self.mask = None
+        self.row_generators: list[torch.Generator] | None = None
         self.instruction = ""
         self.lookups = 0
 
-    def reset(self, instruction: str, batch: int, source: str = "") -> None:
+    def reset(self, instruction: str, batch: int, source: str = "", row_seeds: Sequence[int] | None = None) -> None:
+        """Start ``batch`` episodes of one task. ``row_seeds`` gives each row its own noise stream, so a row's
+        actions do not depend on which other rows share its batch."""
         self.instruction = instruction
         tokens, mask = self.policy.encode_instructions([instruction])
         self.tokens, self.mask = tokens.expand(batch, -1, -1), mask.expand(batch, -1)
+        self.row_generators = None
+        if row_seeds is not None:
+            if len(row_seeds) != batch:
+                raise ValueError(f"{len(row_seeds)} row seeds for a batch of {batch}")
+            self.row_generators = [torch.Generator().manual_seed(int(s)) for s in row_seeds]
         if self.echo is not None:
             self.echo.reset(instruction, source=source)
 
     @torch.no_grad()
     def act(self, states: np.ndarray) -> np.ndarray:
         s = torch.as_tensor(np.asarray(states, dtype=np.float32))
-        noise = torch.randn(s.shape[0], self.chunk_size, self.policy.config.action_dim, generator=self.generator)
+        shape = (self.chunk_size, self.policy.config.action_dim)
+        if self.row_generators is not None:
+            noise = torch.stack([torch.randn(shape, generator=g) for g in self.row_generators])
+        else:
+            noise = torch.randn(s.shape[0], *shape, generator=self.generator)
         self.lookups += 1
         return self.policy.sample_actions(s, self.tokens, self.mask, noise=noise).numpy()
 
@@ -136,12 +148,13 @@ def run_batch(
     judge: str = "oracle",
     policy_name: str = "policy",
     envs: Sequence[Env] | None = None,
+    row_seeds: Sequence[int] | None = None,
 ) -> BatchRolloutResult:
     """Roll ``policy`` out on ``len(seeds)`` episodes of task ``spec`` in lockstep.
 
     ``record=True`` stores every step's hidden state, the instruction hidden state and the judge's sub-goal
     events and verdict (what memory building needs); otherwise only states, actions and success are kept.
-    ``envs`` reuses already-built environments (one per seed).
+    ``envs`` reuses already-built environments (one per seed); ``row_seeds`` seeds each row's policy noise.
     """
     from echo_vla.subgoals import SubgoalTracker, gate_episode
 
@@ -160,7 +173,15 @@ def run_batch(
     try:
         obs = [env.reset(seed=int(s)) for env, s in zip(envs, seeds, strict=True)]
         instruction = envs[0].instruction
-        policy.reset(instruction, B, source=spec) if _takes_source(policy) else policy.reset(instruction, B)
+        extra: dict[str, Any] = {}
+        params = _reset_params(policy)
+        if "source" in params:
+            extra["source"] = spec
+        if row_seeds is not None:
+            if "row_seeds" not in params:
+                raise ValueError(f"{type(policy).__name__}.reset takes no row_seeds")
+            extra["row_seeds"] = list(row_seeds)
+        policy.reset(instruction, B, **extra)
         limit = int(max_steps or envs[0].max_steps)
         judges = trackers = None
         if record:
@@ -234,13 +255,13 @@ def run_batch(
                 env.close()
 
 
-def _takes_source(policy: Any) -> bool:
+def _reset_params(policy: Any) -> set[str]:
     import inspect
 
     try:
-        return "source" in inspect.signature(policy.reset).parameters
+        return set(inspect.signature(policy.reset).parameters)
     except (TypeError, ValueError):
-        return False
+        return set()
 
 
 def run_sequential(
