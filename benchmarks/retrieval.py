@@ -124,7 +124,12 @@ def run_size(n: int, args, rows: list) -> None:
     for bw in args.beams:
         r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False)
         add("cone_tree", f"beam_width={bw}", measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries.ids], q, gt),
-            build_s, beam_width=bw, backend=r.backend, tree=stats, config=tree.config.to_dict())
+            build_s, beam_width=bw, backend=r.backend, rank="phi", tree=stats, config=tree.config.to_dict())
+    for bw in args.beams:  # ablation: children ranked by distance to their centroid instead of by phi
+        r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, rank="distance")
+        add("cone_tree_dist", f"beam_width={bw}",
+            measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries.ids], q, gt),
+            build_s, beam_width=bw, backend=r.backend, rank="distance")
 
     if n <= args.bank_max_n:
         d = Path(tempfile.mkdtemp(prefix="echo-bench-bank-", dir=args.tmp))
@@ -247,7 +252,7 @@ def main() -> None:
     ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--slow-queries", type=int, default=50, help="queries for the exact scans at N >= 1e6")
     ap.add_argument("--dim", type=int, default=513)
-    ap.add_argument("--beams", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8, 12])
+    ap.add_argument("--beams", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8, 12, 16])
     ap.add_argument("--nlist-max", type=int, default=1000)
     ap.add_argument("--graph-max-n", type=int, default=100_000, help="largest N for hnswlib/usearch-IP/FAISS-HNSW")
     ap.add_argument("--usearch-lorentz-max-n", type=int, default=1_000_000)

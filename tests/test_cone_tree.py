@@ -136,7 +136,8 @@ def test_capacity_bound_and_invariants_on_hierarchical_data():
             assert nd.size == sum(nodes[c].size for c in nd.children)
             assert all(nodes[c].depth == nd.depth + 1 for c in nd.children)
         # the label is the subtree's most frequent sub-goal
-        assert nd.label == tree.top_labels(nd.index, 1)[0][0]
+        counts = dict(tree.top_labels(nd.index, 1000))
+        assert counts[nd.label] == max(counts.values())
         # the stored centroid is the Lorentzian centroid of the subtree's entries
     for nd in nodes[:5]:
         ref = G.lorentz_centroid(torch.from_numpy(tree.z[tree.sub_lo[nd.index]:tree.sub_hi[nd.index]]))

@@ -8,7 +8,6 @@ import signal
 import time
 from collections import Counter
 
-import numpy as np
 import pytest
 import torch
 
@@ -19,24 +18,26 @@ DIM = 33
 CFG = ConeTreeConfig(leaf_capacity=32, min_split_size=8)
 
 
-Z = synthetic_memories(4000, SyntheticConfig(dim=DIM), seed=100)[0]
+PER_RUN = 800
+Z = synthetic_memories(20 * PER_RUN, SyntheticConfig(dim=DIM), seed=100)[0]  # distinct vectors: no dedup merges
 
 
 def _child(path: str, log_path: str, run: int) -> None:
-    z = np.roll(Z, run * 97, axis=0)
+    z = Z[run * PER_RUN: (run + 1) * PER_RUN]
     bank = MemoryBank(path, dim=DIM, config=CFG)
     log = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
     ep = 0
     i = 0
-    while True:
+    while i + 5 <= len(z):
         for _ in range(5):
             eid = f"r{run}-{i}"
-            bank.append(MemoryEntry(z=torch.from_numpy(z[i % len(z)]), episode_id=f"r{run}-ep{ep}", id=eid))
+            bank.append(MemoryEntry(z=torch.from_numpy(z[i]), episode_id=f"r{run}-ep{ep}", id=eid))
             os.write(log, f"{eid}\n".encode())  # only after append returned
             i += 1
         bank.commit(f"r{run}-ep{ep}")
         bank.consolidate()
         ep += 1
+    time.sleep(60)  # out of data: wait for the kill
 
 
 @pytest.mark.slow

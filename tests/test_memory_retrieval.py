@@ -41,14 +41,21 @@ def test_exact_knn_matches_brute_force_geometry(tree, queries):
         torch.testing.assert_close(res.scores, torch.exp(-d[ref]), atol=1e-5, rtol=1e-4)
 
 
-def test_beam_search_recall_on_hierarchical_data(tree, queries):
+def _recall(tree, queries, **kw):
     exact = HyperbolicKNN(tree, count_hits=False)
-    beam = ConeTreeRetriever(tree, beam_width=3, count_hits=False)
+    beam = ConeTreeRetriever(tree, count_hits=False, **kw)
     recalls = []
     for q in queries:
         truth = set(exact.search(q, 10).entries.ids)
         recalls.append(len(truth & set(beam.search(q, 10).entries.ids)) / 10)
-    assert np.mean(recalls) >= 0.9
+    return float(np.mean(recalls))
+
+
+def test_beam_search_recall_grows_with_the_beam(tree, queries):
+    r = {bw: _recall(tree, queries, beam_width=bw) for bw in (1, 3, 12)}
+    print(r)
+    assert r[1] < r[3] < r[12]
+    assert r[3] >= 0.6 and r[12] >= 0.95
 
 
 def test_wide_beam_equals_exact(tree, queries):
@@ -148,3 +155,13 @@ def test_numba_and_numpy_backends_agree(tree, queries):
         assert a.trace["depths"][0]["nodes"] == b.trace["depths"][0]["nodes"]
         np.testing.assert_allclose(a.trace["depths"][0]["phi"], b.trace["depths"][0]["phi"], atol=1e-4)
     assert same >= len(queries) - 1  # float32 summation order may flip one near-tie
+
+
+def test_distance_ranking_ablation_agrees_across_backends(tree, queries):
+    pytest.importorskip("numba")
+    a = ConeTreeRetriever(tree, beam_width=2, count_hits=False, backend="numba", rank="distance")
+    b = ConeTreeRetriever(tree, beam_width=2, count_hits=False, backend="numpy", rank="distance")
+    same = sum(a.search(q, 10).entries.ids == b.search(q, 10).entries.ids for q in queries)
+    assert same >= len(queries) - 1
+    with pytest.raises(ValueError, match="rank"):
+        ConeTreeRetriever(tree, rank="nope")

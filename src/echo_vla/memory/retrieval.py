@@ -112,12 +112,17 @@ class ConeTreeRetriever:
     hold fewer than ``k`` entries the search falls back to an exact scan (``trace["fallback"]``).
     ``backend``: ``"numba"`` runs the whole search in one compiled kernel (needs numba, the ``bench`` extra),
     ``"numpy"`` in numpy; ``"auto"`` picks numba when it is installed. Both return the same hits.
+    ``rank="distance"`` ranks children by the Lorentz distance to their centroid instead of by ``phi`` (an
+    ablation of App. C.1's rule; see docs/memory.md for how the two compare).
     """
 
     def __init__(self, source: ConeTree | Any, beam_width: int = 3, *, count_hits: bool = True,
-                 trace: bool = True, backend: str = "auto") -> None:
+                 trace: bool = True, backend: str = "auto", rank: str = "phi") -> None:
         if int(beam_width) < 1:
             raise ValueError(f"beam_width must be >= 1, got {beam_width}")
+        if rank not in ("phi", "distance"):
+            raise ValueError(f"rank must be 'phi' or 'distance', got {rank!r}")
+        self.rank = rank
         if backend not in ("auto", "numpy", "numba"):
             raise ValueError(f"backend must be auto, numpy or numba, got {backend!r}")
         kernel = _numba_kernel() if backend in ("auto", "numba") else None
@@ -158,7 +163,7 @@ class ConeTreeRetriever:
         rows, dist, leaves, t_nodes, t_cos, t_sel, depth_end, total, fallback = self._kernel(
             tree.centroid, tree._c_c0, tree.snorm, tree._cos_omega, tree.child_start, cc, tree.is_leaf,
             tree.entry_start, tree.entry_count, tree.table.z, qf, q0, c, self.beam_width, k,
-            tree._max_children, tree.max_depth)
+            tree._max_children, tree.max_depth, self.rank == "distance")
         if fallback:
             rows, scores = _rank_by_distance(tree.table.z, _exact_rows(tree.table.z, qf, k), q, c)
         else:
@@ -217,7 +222,10 @@ class ConeTreeRetriever:
             cip = c * ip.astype(np.float64)
             cos_phi = (q0 + cip * c_c0[sl]) / (snorm[sl] * np.sqrt(np.maximum(cip * cip - 1.0, 1e-12)))
             inside = cos_phi >= cos_omega[sl]
-            key = np.where(inside, -cos_phi, 10.0 - cos_phi)  # contained first, then by phi
+            if self.rank == "phi":
+                key = np.where(inside, -cos_phi, 10.0 - cos_phi)  # contained first, then by phi
+            else:  # ablation: nearest centroid first (larger <mu, q>_L = smaller d_L)
+                key = -ip.astype(np.float64)
             if idx.size > bw:
                 sel = np.argpartition(key, bw - 1)[:bw]
                 sel = sel[np.argsort(key[sel], kind="stable")]

@@ -5,7 +5,8 @@ origin: every level's direction is its parent's plus an angular perturbation tha
 radius that grows with depth, so children lie farther from the origin than their parents (the layout the
 HAE's entailment loss, Eq. 3, trains towards). Memories are noisy instances of random segments, mapped onto
 L^n by ``geometry.expmap0``. Nearest neighbours therefore mostly share a segment, and otherwise a sub-goal:
-the structure a memory tree can exploit, with realistic overlap at the boundaries.
+the structure a memory tree can exploit, with realistic overlap at the boundaries: within a sub-goal, memories
+vary continuously along a few shared latent directions, so sibling segments overlap and no partition is exact.
 """
 
 from __future__ import annotations
@@ -23,12 +24,16 @@ __all__ = ["SyntheticConfig", "synthetic_memories"]
 @dataclass
 class SyntheticConfig:
     """Shape of the synthetic hierarchy. ``spread[l]`` is the tangent of the angular perturbation a level-l
-    node adds to its parent's direction; ``instance_spread`` the same for memories around their segment."""
+    node adds to its parent's direction. Memories vary around their segment along ``latent_dims`` directions
+    shared by the segment's parent (continuous factors such as object positions, ``latent_spread``), so
+    neighbouring segments overlap, plus isotropic noise (``instance_spread``)."""
 
     dim: int = 513
     branching: tuple[int, ...] = (8, 8, 8, 16)
     spread: tuple[float, ...] = (1.0, 0.5, 0.3, 0.2)
-    instance_spread: float = 0.12
+    instance_spread: float = 0.05
+    latent_dims: int = 8
+    latent_spread: float = 0.3
     instance_radius: float = 3.0
     radius_jitter: float = 0.1
 
@@ -62,6 +67,10 @@ def synthetic_memories(n: int, config: SyntheticConfig | None = None, *, seed: i
         dirs.append(_unit(parent + s * noise) if dirs[-1].any() else _unit(noise))
     leaf_dirs = dirs[-1]
     num_leaves = leaf_dirs.shape[0]
+    fan = cfg.branching[-1]
+    num_parents = num_leaves // fan
+    m = cfg.latent_dims
+    bases = hrng.standard_normal((num_parents, m, space)).astype(np.float32) / np.sqrt(space) if m else None
     rng = np.random.default_rng(seed)
     leaf = rng.integers(num_leaves, size=n)
     z = np.empty((n, cfg.dim), np.float32)
@@ -69,7 +78,11 @@ def synthetic_memories(n: int, config: SyntheticConfig | None = None, *, seed: i
     for a in range(0, n, chunk):
         lf = leaf[a: a + chunk]
         noise = rng.standard_normal((lf.size, space)) / np.sqrt(space)
-        u = _unit(leaf_dirs[lf] + cfg.instance_spread * noise)
+        u = leaf_dirs[lf] + cfg.instance_spread * noise
+        if m:
+            coef = rng.standard_normal((lf.size, 1, m)).astype(np.float32)
+            u = u + cfg.latent_spread * (coef @ bases[lf // fan])[:, 0]
+        u = _unit(u)
         r = cfg.instance_radius + cfg.radius_jitter * rng.standard_normal((lf.size, 1))
         v = torch.from_numpy((u * r).astype(np.float32))
         z[a: a + lf.size] = expmap0(v).numpy()

@@ -55,7 +55,7 @@ class ConeTreeConfig:
     tau_split: float = 0.3
     leaf_capacity: int = 1024
     min_split_size: int = 256
-    max_children: int = 32
+    max_children: int = 4
     max_depth: int = 32
     kmeans_iters: int = 6
     kmeans_sample: int = 2048
@@ -566,7 +566,7 @@ class _Builder:
             return rows
         from .retrieval import ConeTreeRetriever  # retrieval imports this module
 
-        search = ConeTreeRetriever(tree, beam_width=3, count_hits=False, trace=False)
+        search = ConeTreeRetriever(tree, beam_width=3, count_hits=False, trace=False, backend="numpy")
         keep = []
         for r in rows.tolist():
             hit, _, _ = search._search_one(tree, self.table.z[r], 1)
