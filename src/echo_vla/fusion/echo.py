@@ -28,6 +28,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from echo_vla import geometry
+from echo_vla.fusion import _fast
 from echo_vla.fusion.config import EchoConfig
 from echo_vla.fusion.modules import (
     FusionGate,
@@ -48,23 +49,13 @@ def pick_last(h: torch.Tensor, h_mask: torch.Tensor | None) -> torch.Tensor:
         return h
     if h_mask is None:
         return h[:, -1]
+    # a prefix whose last position is valid in every row (the usual, unpadded one) ends there: one check
+    # instead of the general search for the last valid position
+    if h_mask.shape == h.shape[:2] and h.shape[1] > 0 and bool(h_mask[:, -1].bool().all()):
+        return h[:, -1]
     from echo_vla.policies.base import BackboneAdapter
 
     return BackboneAdapter.pick_last(h, h_mask)
-
-
-_SYNTH: list = []
-
-
-def _memory_synthesize() -> Any:
-    """``echo_vla.memory.synthesize`` if the memory package exports it (looked up once)."""
-    if not _SYNTH:
-        try:
-            from echo_vla.memory import synthesize
-        except ImportError:
-            synthesize = None
-        _SYNTH.append(synthesize)
-    return _SYNTH[0]
 
 
 @dataclass
@@ -193,7 +184,7 @@ class EchoMemory(nn.Module):
     def _query(self, z: torch.Tensor) -> torch.Tensor:
         # flat kNN searches tangent vectors; every other retriever searches Lorentz points
         if self._explicit_retriever is None and self.config.retriever_kind == "euclidean":
-            return geometry.logmap0(z, c=self.c)
+            return _fast.logmap0(z, self.c)
         return z
 
     @torch.no_grad()
@@ -215,15 +206,24 @@ class EchoMemory(nn.Module):
         extra = K if cfg.exclude_same_episode and self.episode_id else 0
         for b in range(B):
             res = retr.search(q[b], K + extra)
-            entries, vecs, sc = list(res.entries), res.vectors, res.scores
-            keep = [i for i, e in enumerate(entries) if not (extra and getattr(e, "episode_id", "") == self.episode_id)][:K]
-            if vecs is None and keep:
-                vecs = torch.stack([entries[i].z for i in range(len(entries))])
-            for j, i in enumerate(keep):
-                out_z[b, j] = torch.as_tensor(vecs[i], dtype=torch.float32)
-                scores[b, j] = float(sc[i])
-                valid[b, j] = True
-            ids.append([entries[i].id for i in keep])
+            entries, vecs, sc = res.entries, res.vectors, res.scores
+            n_hits = len(entries)
+            # entries are built lazily by the memory package; touch them only to filter by episode
+            if extra:
+                keep = [i for i in range(n_hits) if getattr(entries[i], "episode_id", "") != self.episode_id][:K]
+            else:
+                keep = list(range(min(n_hits, K)))
+            m = len(keep)
+            if m:
+                sel = keep if extra else slice(0, m)
+                if vecs is None:
+                    out_z[b, :m] = torch.stack([torch.as_tensor(entries[i].z, dtype=torch.float32) for i in keep])
+                else:
+                    out_z[b, :m] = torch.as_tensor(vecs, dtype=torch.float32)[sel]
+                scores[b, :m] = torch.as_tensor(sc, dtype=torch.float32)[sel]
+                valid[b, :m] = True
+            all_ids = getattr(entries, "ids", None)
+            ids.append([all_ids[i] for i in keep] if isinstance(all_ids, list) else [entries[i].id for i in keep])
             traces.append(dict(res.trace) if isinstance(res.trace, dict) else {})
         return Retrieved(out_z, valid, scores, ids, traces)
 
@@ -235,28 +235,36 @@ class EchoMemory(nn.Module):
         (Eq. 6, rho from their normalised similarities to the query) when synthesis is on and two hits exist;
         otherwise the learned null slot, which lets attention put its mass on "nothing relevant".
         """
-        B, K, _ = mem_z.shape
         c = self.c
-        slots = geometry.logmap0(mem_z.float(), c=c)
+        z, mem_z = z.float(), mem_z.float()
+        return self._slots(z, mem_z, valid, c, self._top_dists(z, mem_z, c))
+
+    @staticmethod
+    def _top_dists(z: torch.Tensor, mem_z: torch.Tensor, c: float) -> torch.Tensor:
+        """``[B, 3]``: d_L(z, m_1), d_L(z, m_2), d_L(m_1, m_2) for the two best hits, in one call (``[B, 1]``
+        when K_ret = 1). They give s_t (Eq. 9), rho and the geodesic (Eq. 6); nothing else measures them."""
+        if mem_z.shape[1] < 2:
+            return _fast.dist(z.unsqueeze(1), mem_z[:, :1], c)
+        x = torch.cat([z.unsqueeze(1).expand(-1, 2, -1), mem_z[:, :1]], dim=1)
+        y = torch.cat([mem_z[:, :2], mem_z[:, 1:2]], dim=1)
+        return _fast.dist(x, y, c)
+
+    def _slots(self, z: torch.Tensor, mem_z: torch.Tensor, valid: torch.Tensor, c: float,
+               d_top: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`memory_slots` given ``d_top`` from :meth:`_top_dists`."""
+        B, K, _ = mem_z.shape
+        slots = _fast.logmap0(mem_z, c)
         extra = self.null_slot.expand(B, -1)
         if self.config.synthesis and K >= 2:
             two = valid[:, 0] & valid[:, 1]
-            if bool(two.any()):
-                s1 = geometry.similarity(z, mem_z[:, 0], c=c)
-                s2 = geometry.similarity(z, mem_z[:, 1], c=c)
-                rho = synthesis_weight(s1, s2)
-                syn = self._synthesize(z, mem_z[:, 0], mem_z[:, 1], s1, s2, rho)
-                extra = torch.where(two.unsqueeze(-1), geometry.logmap0(syn, c=c), extra)
+            s_top = torch.exp(-d_top[:, :2])
+            rho = synthesis_weight(s_top[:, 0], s_top[:, 1])
+            # a row with fewer than two hits keeps the null slot; its (padding) geodesic is computed and dropped
+            syn = _fast.geodesic(mem_z[:, 0], mem_z[:, 1], rho, c, d=d_top[:, 2])
+            extra = torch.where(two.unsqueeze(-1), _fast.logmap0(syn, c), extra)
         slots = torch.cat([slots, extra.unsqueeze(1)], dim=1)
         slot_valid = torch.cat([valid.bool(), torch.ones(B, 1, dtype=torch.bool)], dim=1)
         return slots, slot_valid
-
-    def _synthesize(self, q: torch.Tensor, zi: torch.Tensor, zj: torch.Tensor, si: torch.Tensor, sj: torch.Tensor,
-                    rho: torch.Tensor) -> torch.Tensor:
-        fn = _memory_synthesize()
-        if fn is None:  # the memory package exports synthesize once it lands; the same Eq. (6)
-            return geometry.geodesic(zi, zj, rho, c=self.c)
-        return torch.as_tensor(fn(q, zi, zj, si, sj), dtype=torch.float32)
 
     # ----------------------------------------------------------------------------------------- fuse
     def fuse(
@@ -275,7 +283,8 @@ class EchoMemory(nn.Module):
         cfg = self.config
         B = h_last.shape[0]
         c = self.c
-        q = geometry.logmap0(z.float(), c=c)
+        z = z.float()
+        q = _fast.logmap0(z, c)
         zero = torch.zeros(B)
         if cfg.variant == "vanilla":
             res = torch.zeros(B, 1, self.expert_dim)
@@ -286,16 +295,20 @@ class EchoMemory(nn.Module):
         if cfg.uses_retrieval:
             if mem_z is None or mem_valid is None:
                 raise ValueError(f"variant {cfg.variant!r} needs retrieved memories (mem_z, mem_valid)")
-            slots, slot_valid = self.memory_slots(z, mem_z, mem_valid)
-            z_mem, attn = self.alignment(q, slots, slot_valid)
+            mem_z = mem_z.float()
+            # distances among the query and the two best memories, computed once: s_t (Eq. 9), rho (Eq. 6)
+            d_top = self._top_dists(z, mem_z, c)
+            slots, slot_valid = self._slots(z, mem_z, mem_valid, c, d_top)
+            # the extra slot is always valid, so no row is fully masked; same weights as self.alignment.attn
+            z_mem, attn = _fast.attend(self.alignment.attn, q, slots, slot_valid)
             beta = self.gate(z_short, z_mem)
             z_ctx = gate_mix(beta, z_short, z_mem)
             # s_t: similarity of the current state to the best retrieved memory; 0 when nothing was found
-            s_t = torch.where(mem_valid[:, 0].bool(), geometry.similarity(z, mem_z[:, 0], c=c), zero)
+            s_t = torch.where(mem_valid[:, 0].bool(), torch.exp(-d_top[:, 0]), zero)
         else:  # short-term only: z_ctx = z_short, and alpha follows how well the buffer matches now
             beta = torch.ones(B, 1)
             z_ctx = z_short
-            s_t = geometry.similarity(z, geometry.expmap0(z_short, c=c), c=c)
+            s_t = _fast.similarity(z, _fast.expmap0(z_short, c), c)
         v_prior = self.hae.decode_tangent(z_ctx)
         residual, alpha_t = self.injector(v_prior, h_last, s_t)
         return FusionOutput(residual, alpha_t, beta.reshape(-1), s_t, v_prior, z_ctx, z_mem, attn)

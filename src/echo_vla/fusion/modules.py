@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from echo_vla import geometry
+from echo_vla.fusion import _fast
 
 
 # ------------------------------------------------------------------------------------ pure functions
@@ -53,10 +54,12 @@ def synthesis_weight(s_i: torch.Tensor, s_j: torch.Tensor) -> torch.Tensor:
     """rho for Eq. (6) from the normalised similarities: ``s_j / (s_i + s_j)``, in [0, 1].
 
     The synthesised point moves from z_i toward z_j in proportion to how well z_j matches the query, so
-    two equally good memories give the geodesic midpoint and an irrelevant z_j leaves z_i.
+    two equally good memories give the geodesic midpoint and an irrelevant z_j leaves z_i. Two zero
+    similarities give the midpoint, as ``echo_vla.memory.synthesis_rho`` does.
     """
     s_i, s_j = s_i.float().clamp_min(0.0), s_j.float().clamp_min(0.0)
-    return s_j / (s_i + s_j).clamp_min(1e-12)
+    total = s_i + s_j
+    return torch.where(total > 0, s_j / total.clamp_min(1e-30), torch.full_like(total, 0.5))
 
 
 # -------------------------------------------------------------------------------------------- modules
@@ -108,33 +111,57 @@ class MemoryAlignment(nn.Module):
 class ShortTermBuffer:
     """The encoded latent states of the current episode (bounded, oldest dropped), Eq. (7).
 
-    Holds Lorentz points ``[B, n+1]`` pushed once per action chunk; :meth:`mean` is z_short.
+    Holds Lorentz points ``[B, n+1]`` pushed once per action chunk; :meth:`mean` is z_short. Each point's
+    ``log0`` is computed once, when it is pushed, into a ring of ``max_len`` slots, so reading z_short is one
+    mean over the ring, not a log map of the whole buffer per step.
     """
 
     def __init__(self, max_len: int = 64, c: float = 1.0) -> None:
         if max_len < 1:
             raise ValueError(f"short-term buffer max_len must be >= 1, got {max_len}")
         self.max_len, self.c = int(max_len), float(c)
-        self._items: deque[torch.Tensor] = deque(maxlen=self.max_len)
+        self._points: deque[torch.Tensor] = deque(maxlen=self.max_len)
+        self._ring: torch.Tensor | None = None  # [max_len, B, n] tangent vectors, written round-robin
+        self._next = 0
+
+    @property
+    def _items(self) -> deque[torch.Tensor]:
+        """The buffered Lorentz points, oldest first (the serving layer snapshots and restores them)."""
+        return self._points
+
+    @_items.setter
+    def _items(self, items: deque[torch.Tensor]) -> None:
+        points = list(items)[-self.max_len :]
+        self.reset()
+        for z in points:
+            self.push(z)
 
     def reset(self) -> None:
-        self._items.clear()
+        self._points.clear()
+        self._next = 0
 
     def push(self, z: torch.Tensor) -> None:
         if z.dim() == 1:
             z = z.unsqueeze(0)
-        if self._items and self._items[-1].shape != z.shape:
-            raise ValueError(f"buffer holds {tuple(self._items[-1].shape)} points, got {tuple(z.shape)}")
-        self._items.append(z.detach().float())
+        if self._points and self._points[-1].shape != z.shape:
+            raise ValueError(f"buffer holds {tuple(self._points[-1].shape)} points, got {tuple(z.shape)}")
+        z = geometry.check_points(z.detach().float(), "z")
+        self._points.append(z)
+        with torch.no_grad():
+            v = _fast.logmap0(z, self.c)
+            if self._ring is None or self._ring.shape[1:] != v.shape:
+                self._ring = torch.empty(self.max_len, *v.shape)
+            self._ring[self._next] = v
+        self._next = (self._next + 1) % self.max_len
 
     def __len__(self) -> int:
-        return len(self._items)
+        return len(self._points)
 
     def mean(self) -> torch.Tensor:
         """z_short ``[B, n]`` (tangent space at the origin)."""
-        if not self._items:
+        if not self._points or self._ring is None:
             raise ValueError("the short-term buffer is empty; push the current state before reading z_short")
-        return tangent_mean(torch.stack(list(self._items), dim=1), c=self.c)
+        return self._ring[: len(self._points)].mean(dim=0)
 
 
 class FusionGate(nn.Module):
