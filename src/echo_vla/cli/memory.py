@@ -177,9 +177,13 @@ def search(
         else:
             raise typer.BadParameter(f"unknown method {method!r}")
         t0 = time.perf_counter()
+        r.search(q, k)  # the first call also loads (or compiles) the numba kernel
+        first = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
         res = r.search(q, k)
         ms = (time.perf_counter() - t0) * 1e3
-        typer.echo(f"{method}: {len(res.entries)} hits in {ms:.2f} ms, {res.trace.get('candidates')} candidates scanned")
+        typer.echo(f"{method}: {len(res.entries)} hits in {ms:.2f} ms (first call {first:.0f} ms), "
+                   f"{res.trace.get('candidates')} candidates scanned")
         for depth_rec in res.trace.get("depths", []):
             chosen = [n for n, s in zip(depth_rec["nodes"], depth_rec["selected"], strict=True) if s]
             typer.echo(f"  depth {depth_rec['depth']}: {len(depth_rec['nodes'])} children ranked, beam {chosen}")

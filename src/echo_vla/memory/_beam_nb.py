@@ -46,10 +46,9 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
                 nl += 1
                 continue
             a = child_start[node]
+            cips = np.dot(centroid[a: a + child_count[node]], qf)  # BLAS gemv on the contiguous children
             for j in range(a, a + child_count[node]):
-                ipc = np.float32(0.0)
-                for t in range(dim):
-                    ipc += centroid[j, t] * qf[t]
+                ipc = cips[j - a]
                 cip = c * np.float64(ipc)
                 den = cip * cip - 1.0
                 if den < 1e-12:
@@ -86,10 +85,10 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
         worst = 0
         for i in range(nl):
             a = entry_start[leaves[i]]
-            for r in range(a, a + entry_count[leaves[i]]):
-                ip = np.float32(0.0)
-                for t in range(dim):
-                    ip += z[r, t] * qf[t]
+            n_leaf = entry_count[leaves[i]]
+            ips = np.dot(z[a: a + n_leaf], qf)  # each leaf is a contiguous slice of z
+            for r in range(a, a + n_leaf):
+                ip = ips[r - a]
                 if ip > top_ip[worst]:
                     top_ip[worst] = ip
                     top_row[worst] = r
