@@ -170,14 +170,16 @@ class ConeTreeRetriever:
             scores = np.exp(-dist)
         depths: list[dict] = []
         if self.trace and t_nodes.size:
-            phi = np.arccos(np.clip(t_cos, -1.0 + 1e-6, 1.0 - 1e-6))
-            inside = t_cos >= tree._cos_omega[t_nodes]
+            # one conversion per array, then list slices per depth (the trace is built on every search)
+            nodes_l = t_nodes.tolist()
+            phi_l = np.arccos(np.clip(t_cos, -1.0 + 1e-6, 1.0 - 1e-6)).tolist()
+            omega_l = tree.omega[t_nodes].tolist()
+            inside_l = (t_cos >= tree._cos_omega[t_nodes]).tolist()
+            sel_l = t_sel.tolist()
             a = 0
             for d, b in enumerate(depth_end.tolist(), 1):
-                nodes = t_nodes[a:b]
-                depths.append({"depth": d, "nodes": nodes.tolist(), "phi": phi[a:b].tolist(),
-                               "omega": tree.omega[nodes].tolist(), "inside": inside[a:b].tolist(),
-                               "selected": t_sel[a:b].tolist()})
+                depths.append({"depth": d, "nodes": nodes_l[a:b], "phi": phi_l[a:b], "omega": omega_l[a:b],
+                               "inside": inside_l[a:b], "selected": sel_l[a:b]})
                 a = b
         tr = {"depths": depths, "leaves": leaves.tolist(), "candidates": int(total), "beam_width": self.beam_width,
               "fallback": bool(fallback)}
