@@ -120,6 +120,24 @@ def test_geodesic_endpoints_and_constant_speed(xs, ys, rho, c):
     assert float(G.dist(m, y, c=c)) == pytest.approx((1 - rho) * d, abs=tol)
 
 
+def test_geodesic_keeps_float32_precision_far_from_the_origin():
+    """At tangent radius 8 the exp/log composition in float32 lands tens of units off the geodesic; the
+    closed form stays on it (distances to both ends split as rho : 1 - rho)."""
+    gen = torch.Generator().manual_seed(0)
+    v = torch.randn(64, 16, generator=gen, dtype=torch.float64)
+    x = G.expmap0(8.0 * v / v.norm(dim=-1, keepdim=True))
+    y = G.expmap0(8.0 * torch.roll(v, 1, 0) / v.norm(dim=-1, keepdim=True))
+    rho = torch.rand(64, generator=gen, dtype=torch.float64)
+    d = G.dist(x, y)
+    ref = G.geodesic(x, y, rho)
+    assert float((G.dist(x, ref) - rho * d).abs().max()) < 1e-6
+    assert float((G.dist(ref, y) - (1 - rho) * d).abs().max()) < 1e-6
+    got = G.geodesic(x.float(), y.float(), rho.float()).double()
+    assert float(G.dist(got, ref).max()) < 1e-2
+    via_maps = G.expmap(x.float(), rho.float()[:, None] * G.logmap(x.float(), y.float())).double()
+    assert float(G.dist(via_maps, ref).max()) > 1.0  # why the closed form exists
+
+
 @SETTINGS
 @given(xs=space_vectors(max_norm=20.0), ys=space_vectors(max_norm=20.0), c=CURVATURES)
 def test_transport_is_an_isometry_onto_the_target_tangent_space(xs, ys, c):

@@ -342,18 +342,41 @@ def logmap(x: Tensor, y: Tensor, *, c: float = 1.0) -> Tensor:
     return project_tangent(x, factor * u, c=c)
 
 
+def _sinh_ratio(frac: Tensor, t: Tensor) -> Tensor:
+    """``sinh(frac t) / sinh(t)`` for ``0 <= frac <= 1``, ``t >= 0``, without overflow:
+    ``exp(a - t) expm1(-2a) / expm1(-2t)`` with ``a = frac t``, and ``frac`` in the limit ``t -> 0``."""
+    tiny = 1e-4
+    t_safe = torch.clamp_min(t, tiny)
+    a = frac * t_safe
+    ratio = torch.exp(a - t_safe) * torch.expm1(-2.0 * a) / torch.expm1(-2.0 * t_safe)
+    return torch.where(t > tiny, ratio, frac + torch.zeros_like(t))
+
+
+@fp32_safe
 def geodesic(x: Tensor, y: Tensor, rho: Tensor | float, *, c: float = 1.0) -> Tensor:
     r"""Point at fraction ``rho`` along the geodesic from ``x`` to ``y``: ``Exp_x(rho Log_x(y))`` (Eq. 6).
 
-    ``rho`` broadcasts against the leading dimensions (a float or a tensor of shape ``[...]``). ``rho = 0``
-    gives ``x``, ``rho = 1`` gives ``y``, and ``d(x, geodesic(x, y, rho)) = rho d(x, y)``.
+    Evaluated in the closed form ``(sinh((1 - rho) t) x + sinh(rho t) y) / sinh(t)`` with
+    ``t = sqrt(c) d_L(x, y)``, which equals the exp/log composition but adds two points with non-negative
+    weights, so it keeps float32 precision far from the origin where ``expmap(x, logmap(x, y))`` cancels.
+    ``rho`` broadcasts against the leading dimensions (a float or a tensor of shape ``[...]``); ``rho = 0``
+    gives ``x``, ``rho = 1`` gives ``y``, and ``d(x, geodesic(x, y, rho)) = rho d(x, y)`` for rho in [0, 1].
     """
-    rho_t = torch.as_tensor(rho, dtype=x.dtype if x.is_floating_point() else None, device=x.device)
+    c = check_curvature(c)
+    check_points(x, "x")
+    check_points(y, "y")
+    _check_same_dim(x, y)
+    rho_t = torch.as_tensor(rho, dtype=x.dtype, device=x.device)
     if not bool(torch.isfinite(rho_t).all()):
         raise ValueError("rho contains NaN or Inf")
+    if bool(((rho_t < 0) | (rho_t > 1)).any()):
+        return expmap(x, (rho_t.unsqueeze(-1) if rho_t.dim() else rho_t) * logmap(x, y, c=c), c=c)
     if rho_t.dim() > 0:
         rho_t = rho_t.unsqueeze(-1)
-    return expmap(x, rho_t * logmap(x, y, c=c), c=c)
+    x, y = project(x, c=c), project(y, c=c)
+    t = math.sqrt(c) * dist(x, y, c=c, keepdim=True)
+    out = _sinh_ratio(1.0 - rho_t, t) * x + _sinh_ratio(rho_t, t) * y
+    return project(out, c=c)
 
 
 @fp32_safe

@@ -1,0 +1,57 @@
+"""`make bench`: every benchmark, one after the other (they share 2 cores; never run them in parallel).
+
+    python benchmarks/run_all.py                 # retrieval (1e3..1e6), step overhead, serving load
+    python benchmarks/run_all.py --quick         # smaller sizes, for a smoke run (minutes)
+    python benchmarks/run_all.py --only retrieval step_overhead
+
+Each benchmark writes its JSON under benchmarks/results/; BENCHMARKS.md shows the tables with the command,
+the machine and the date.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+FULL = {
+    "retrieval": ["retrieval.py", "--sizes", "1000", "10000", "100000", "1000000"],
+    "step_overhead": ["step_overhead.py", "--n", "100000"],
+    "serve_load": ["serve_load.py", "--prepare", "/tmp/echo-vla-serve-bench", "--clients", "8", "--hz", "15",
+                   "--seconds", "60"],
+}
+QUICK = {
+    "retrieval": ["retrieval.py", "--sizes", "1000", "10000", "--out", "/tmp/echo-vla-retrieval-quick.json"],
+    "step_overhead": ["step_overhead.py", "--n", "10000", "--repeats", "2", "--steps", "200",
+                      "--out", "/tmp/echo-vla-step-quick.json"],
+    "serve_load": ["serve_load.py", "--prepare", "/tmp/echo-vla-serve-bench", "--seconds", "10",
+                   "--single-seconds", "5", "--out", "/tmp/echo-vla-serve-quick.json"],
+}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="small sizes; results go to /tmp, not benchmarks/results")
+    ap.add_argument("--only", nargs="+", choices=sorted(FULL), default=sorted(FULL))
+    args = ap.parse_args()
+    plan = QUICK if args.quick else FULL
+    failed = []
+    for name in args.only:
+        cmd = [sys.executable, str(HERE / plan[name][0]), *plan[name][1:]]
+        print(f"== {name}: {' '.join(cmd[1:])}", flush=True)
+        t0 = time.perf_counter()
+        rc = subprocess.call(cmd)
+        print(f"== {name}: exit {rc} after {time.perf_counter() - t0:.0f} s", flush=True)
+        if rc:
+            failed.append(name)
+    if failed:
+        print(f"failed: {', '.join(failed)}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
