@@ -59,6 +59,9 @@ class DemoConfig:
     hae_min_radius: float = 0.5
     hae_norm_weight: float = 1.0
     pathway_steps: int = 400
+    # a demo bank holds ~100 memories: smaller leaves than the library default (512 / 64) give it a hierarchy
+    tree_leaf_capacity: int = 32
+    tree_min_split: int = 8
     k_ret: int = 4
     alpha_0: float = 0.03
     eval_seeds: tuple[int, ...] = (0, 1, 2)
@@ -213,15 +216,20 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
     # 5. memory banks ------------------------------------------------------------------------------------------
     def memory_stage(d: Path) -> dict[str, Any]:
         eps = usable(read_episodes(runner.dir("rollouts") / "episodes"))
+        from echo_vla.memory import ConeTreeConfig
+
         entries = memory_entries(hae, eps, policy.config.chunk_size)
+        tree_cfg = ConeTreeConfig(leaf_capacity=cfg.tree_leaf_capacity, min_split_size=cfg.tree_min_split,
+                                  seed=cfg.seed)
         out = {}
         for name, consolidate in (("inserted", False), ("consolidated", True)):
-            bank = build_bank(d / name, entries, consolidate=consolidate)
+            bank = build_bank(d / name, entries, consolidate=consolidate, config=tree_cfg)
             out[name] = {**bank.tree.stats(), "entries": len(bank.tree)}
             bank.close()
         return out
 
-    runner.run("memory", {}, memory_stage, after=("hae",))
+    runner.run("memory", {"leaf_capacity": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split}, memory_stage,
+               after=("hae",))
 
     def open_bank(variant: str):
         from echo_vla.memory.store import MemoryBank
