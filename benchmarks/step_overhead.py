@@ -59,10 +59,11 @@ def build_world(args: argparse.Namespace) -> tuple[HyperbolicAutoencoder, ConeTr
     The cache stores the HAE weights next to the tree, so a cached tree always matches the encoder that
     queries it (the HAE code may change between runs).
     """
-    hae = HyperbolicAutoencoder(args.d, latent_dim=512, hidden_dim=1024, dropout=0.0).eval()
+    hae = HyperbolicAutoencoder(args.d, latent_dim=512, hidden_dim=args.hidden_dim, dropout=0.0).eval()
     with torch.no_grad():
         hae.log_alpha.fill_(0.0)  # alpha = 1: points spread over the manifold as a trained HAE's do
-    cache = Path(args.cache) / f"n{args.n}-d{args.d}-seed{args.seed}" if args.cache else None
+    width = "" if args.hidden_dim == 1024 else f"-hidden{args.hidden_dim}"
+    cache = Path(args.cache) / f"n{args.n}-d{args.d}{width}-seed{args.seed}" if args.cache else None
     if cache is not None and (cache / "tree.safetensors").is_file() and (cache / "hae.safetensors").is_file():
         hae.load_state_dict(safetensors.torch.load_file(str(cache / "hae.safetensors")))
         meta = json.loads((cache / "meta.json").read_text())
@@ -134,6 +135,8 @@ def main() -> None:
     ap.add_argument("--variant", default="echo", choices=["vanilla", "short_term", "flat_knn", "hyperbolic_knn",
                                                           "cone_tree", "echo"])
     ap.add_argument("--d", type=int, default=128, help="prefix width D (TinyPi0 default 128)")
+    ap.add_argument("--hidden-dim", type=int, default=1024,
+                    help="HAE hidden width (1024: the HAE's default; the demo pipeline uses 256)")
     ap.add_argument("--d-expert", type=int, default=64, help="suffix width D_expert (TinyPi0 default 64)")
     ap.add_argument("--prefix-len", type=int, default=16)
     ap.add_argument("--chunk", type=int, default=10)
@@ -145,8 +148,12 @@ def main() -> None:
     ap.add_argument("--cache", default="", help="folder to keep the encoded tree in between runs (rebuilt when absent)")
     ap.add_argument("--compare", default="", metavar="REV",
                     help="also time echo_vla.fusion at git revision REV, interleaved with the current one")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "step_overhead.json"))
+    ap.add_argument("--out", default="", help="result file (default benchmarks/results/step_overhead.json, "
+                    "step_overhead_hidden{W}.json for another --hidden-dim)")
     args = ap.parse_args()
+    if not args.out:
+        name = "step_overhead.json" if args.hidden_dim == 1024 else f"step_overhead_hidden{args.hidden_dim}.json"
+        args.out = str(Path(__file__).parent / "results" / name)
     if args.steps < 1 or args.repeats < 1:
         raise SystemExit("--steps and --repeats must be >= 1")
     torch.set_num_threads(args.threads)
@@ -220,6 +227,8 @@ def main() -> None:
         "steps": args.steps,
         "D": args.d,
         "D_expert": args.d_expert,
+        "hae_hidden_dim": args.hidden_dim,
+        "latent_dim": 512,
         "k_ret": echo.config.k_ret,
         "beam_width": echo.config.beam_width,
         "tree": {"nodes": tree.num_nodes, "max_depth": tree.max_depth, "build_s": t_build, "encode_s": t_encode},

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -130,3 +131,93 @@ def attend(attn: nn.MultiheadAttention, query: Tensor, memory: Tensor, valid: Te
     out = torch.nn.functional.linear(vals.transpose(0, 1).reshape(B, n) + b[2 * n :], attn.out_proj.weight,
                                      attn.out_proj.bias)
     return out, a.mean(dim=1)
+
+
+# ----------------------------------------------------------------------------------------------------
+# numpy mirrors for one query without autograd (EchoMemory's inference path)
+#
+# A torch call costs a few microseconds of dispatch however small its tensor; the step's Lorentz math is a
+# few dozen operations on 513-d vectors, where numpy costs about a microsecond each. The functions below are
+# the formulas above on float32 numpy arrays (rows ``[..., n+1]``), with the same float32 safety.
+# ----------------------------------------------------------------------------------------------------
+_F32_EPS = np.float32(1e-12)
+
+
+def _np_norm(x: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.maximum(np.einsum("...i,...i->...", x, x)[..., None], _F32_EPS))
+
+
+def _np_time(xs: np.ndarray, c: float) -> np.ndarray:
+    """``x_0 = sqrt(1/c + |x_s|^2)`` (``[..., 1]``)."""
+    return np.sqrt(np.float32(1.0 / c) + np.einsum("...i,...i->...", xs, xs)[..., None])
+
+
+def np_logmap0(x: np.ndarray, c: float) -> np.ndarray:
+    """:func:`logmap0` on numpy rows (App. A.1 / C.2)."""
+    sc = np.float32(math.sqrt(c))
+    xs = x[..., 1:]
+    r = sc * _np_norm(xs)
+    return (np.arcsinh(r) / r) * xs
+
+
+def np_expmap0(v: np.ndarray, c: float) -> np.ndarray:
+    """:func:`expmap0` on numpy rows (App. A.1)."""
+    sc = np.float32(math.sqrt(c))
+    r = sc * _np_norm(v)
+    xs = (np.sinh(np.minimum(r, np.float32(40.0))) / r) * v
+    return np.concatenate([_np_time(xs, c), xs], axis=-1)
+
+
+def np_dist(x: np.ndarray, y: np.ndarray, c: float) -> np.ndarray:
+    """:func:`dist` on numpy rows (Sec. 3.1, cancellation-free squared chord), ``[...]``."""
+    xs, ys = x[..., 1:], y[..., 1:]
+    ds = xs - ys
+    dt = np.einsum("...i,...i->...", ds, xs + ys) / (_np_time(xs, c) + _np_time(ys, c))[..., 0]
+    cl = np.float32(c) * np.maximum(np.einsum("...i,...i->...", ds, ds) - dt * dt, np.float32(0.0))
+    out = np.float32(2.0 / math.sqrt(c)) * np.arcsinh(np.sqrt(np.maximum(cl, _F32_EPS)) / np.float32(2.0))
+    return np.where(cl > _F32_EPS, out, np.float32(0.0)).astype(np.float32, copy=False)
+
+
+def np_geodesic(x: np.ndarray, y: np.ndarray, rho: float, c: float, d: float) -> np.ndarray:
+    """:func:`geodesic` (Eq. 6, closed form) for one pair of points, given ``d = d_L(x, y)``."""
+    f = np.float32
+    Dn = f(math.sqrt(c)) * f(d)
+    if Dn < 1e-4:  # the weights' limits
+        wx, wy = f(1.0) - f(rho), f(rho)
+    else:
+        D, r = Dn, f(rho)
+        den = np.expm1(f(-2.0) * D)
+        wx = np.exp(-r * D) * np.expm1(f(-2.0) * (f(1.0) - r) * D) / den
+        wy = np.exp((r - f(1.0)) * D) * np.expm1(f(-2.0) * r * D) / den
+    p = wx * x + wy * y
+    xs = p[1:]
+    return np.concatenate([_np_time(xs, c), xs])
+
+
+def np_softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def np_attend(w_in: Tensor, b_in: Tensor, w_out: Tensor, b_out: Tensor, heads: int, query: np.ndarray,
+              memory: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`attend` for one query ``[n]`` over ``memory [S, n]`` (``valid [S]`` bool) with the packed
+    in-projection ``w_in [3n, n]``, ``b_in [3n]`` and the out-projection: ``(out [n], head-averaged weights
+    [S])``, the same reassociation (W_k pulled back onto the query, slots mixed before W_v).
+
+    The products with the weight matrices run in torch (its thread pool; see ``hae.model.mlp_np``), the
+    ``[H, S]`` scores and the softmax in numpy.
+    """
+    S, n = memory.shape
+    H = heads
+    d = n // H
+    qh = torch.addmv(b_in[:n], w_in[:n], torch.from_numpy(query)) * (d**-0.5)  # [n], heads contiguous
+    qk = torch.bmm(qh.view(H, 1, d), w_in[n : 2 * n].view(H, d, n)).view(H, n).numpy()
+    scores = qk @ memory.T  # [H, S]
+    if not valid.all():
+        scores = np.where(valid[None], scores, np.float32(-np.inf))
+    a = np_softmax(scores)
+    mixed = torch.from_numpy(a @ memory)  # [H, n]
+    vals = torch.bmm(w_in[2 * n :].view(H, d, n), mixed.view(H, n, 1)).view(n)
+    out = torch.addmv(b_out, w_out, vals + b_in[2 * n :])
+    return out.numpy(), a.mean(axis=0)

@@ -39,8 +39,23 @@ from echo_vla.fusion.modules import (
     synthesis_weight,
     tangent_mean,
 )
+from echo_vla.hae.model import mlp_np
 
 FORMAT = "echo-vla/echo-fusion"
+
+
+def _np32(x: Any) -> np.ndarray:
+    """A float32 numpy view (or copy) of a tensor, array or list."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().float().numpy()
+    return np.asarray(x, dtype=np.float32)
+
+
+def _autocast_on() -> bool:
+    try:
+        return torch.is_autocast_enabled("cpu")
+    except TypeError:  # torch < 2.4 takes no device argument
+        return torch.is_autocast_cpu_enabled()
 
 
 def pick_last(h: torch.Tensor, h_mask: torch.Tensor | None) -> torch.Tensor:
@@ -120,6 +135,10 @@ class EchoMemory(nn.Module):
         self.traces: list[dict] = []
         self.pending: list[Any] = []  # entries recorded this episode (also appended to a bank's pool)
         self._lookups = 0
+        # run a single query without autograd on numpy (same numbers as the torch pathway, to float32
+        # rounding); False forces the torch pathway everywhere
+        self.fast_inference = True
+        self._np_cache: tuple[Any, dict[str, Any] | None] | None = None
 
     # ------------------------------------------------------------------------------------ properties
     @property
@@ -203,29 +222,44 @@ class EchoMemory(nn.Module):
         ids: list[list[str]] = []
         traces: list[dict] = []
         q = self._query(z.detach().float())
-        extra = K if cfg.exclude_same_episode and self.episode_id else 0
         for b in range(B):
-            res = retr.search(q[b], K + extra)
-            entries, vecs, sc = res.entries, res.vectors, res.scores
-            n_hits = len(entries)
-            # entries are built lazily by the memory package; touch them only to filter by episode
-            if extra:
-                keep = [i for i in range(n_hits) if getattr(entries[i], "episode_id", "") != self.episode_id][:K]
-            else:
-                keep = list(range(min(n_hits, K)))
-            m = len(keep)
+            vecs, sc, row_ids, trace = self._search_row(retr, q[b])
+            m = len(row_ids)
             if m:
-                sel = keep if extra else slice(0, m)
-                if vecs is None:
-                    out_z[b, :m] = torch.stack([torch.as_tensor(entries[i].z, dtype=torch.float32) for i in keep])
-                else:
-                    out_z[b, :m] = torch.as_tensor(vecs, dtype=torch.float32)[sel]
-                scores[b, :m] = torch.as_tensor(sc, dtype=torch.float32)[sel]
+                out_z[b, :m] = torch.from_numpy(vecs)
+                scores[b, :m] = torch.from_numpy(sc)
                 valid[b, :m] = True
-            all_ids = getattr(entries, "ids", None)
-            ids.append([all_ids[i] for i in keep] if isinstance(all_ids, list) else [entries[i].id for i in keep])
-            traces.append(dict(res.trace) if isinstance(res.trace, dict) else {})
+            ids.append(row_ids)
+            traces.append(trace)
         return Retrieved(out_z, valid, scores, ids, traces)
+
+    def _search_row(self, retr: Any, q: torch.Tensor) -> tuple[np.ndarray, np.ndarray, list[str], dict]:
+        """One query's hits, at most K_ret: ``(vectors [m, n+1], scores [m], ids, retriever trace)`` (float32
+        numpy), dropping this episode's own entries when ``exclude_same_episode`` is set."""
+        K = self.config.k_ret
+        extra = K if self.config.exclude_same_episode and self.episode_id else 0
+        res = retr.search(q, K + extra)
+        entries, vecs, sc = res.entries, res.vectors, res.scores
+        n_hits = len(entries)
+        # entries are built lazily by the memory package; touch them only to filter by episode
+        if extra:
+            keep = [i for i in range(n_hits) if getattr(entries[i], "episode_id", "") != self.episode_id][:K]
+        else:
+            keep = list(range(min(n_hits, K)))
+        m = len(keep)
+        sel: list[int] | slice = keep if extra else slice(0, m)
+        if not m:
+            z_hits = np.zeros((0, q.shape[-1]), dtype=np.float32)
+            s_hits = np.zeros(0, dtype=np.float32)
+        elif vecs is None:
+            z_hits = np.stack([_np32(entries[i].z) for i in keep])
+        else:
+            z_hits = _np32(vecs)[sel]
+        if m:
+            s_hits = _np32(sc)[sel]
+        all_ids = getattr(entries, "ids", None)
+        ids = [all_ids[i] for i in keep] if isinstance(all_ids, list) else [entries[i].id for i in keep]
+        return z_hits, s_hits, ids, dict(res.trace) if isinstance(res.trace, dict) else {}
 
     # ---------------------------------------------------------------------------------------- slots
     def memory_slots(self, z: torch.Tensor, mem_z: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -333,6 +367,9 @@ class EchoMemory(nn.Module):
         if self.variant == "vanilla":
             self.traces.append(trace)
             return torch.zeros(B, 1, suffix.shape[-1], dtype=suffix.dtype)
+        arrays = self._inference_arrays(h) if B == 1 else None
+        if arrays is not None:
+            return self._residual_np(h, h_mask, suffix, trace, arrays, t0)
         h_last, z = self.encode_state(h, h_mask)
         if len(self.buffer) and self.buffer._items[-1].shape[0] != B:
             self.buffer.reset()  # a different batch is a different rollout
@@ -356,6 +393,111 @@ class EchoMemory(nn.Module):
             trace["attention"] = out.attention.detach()[0].tolist() if B == 1 else out.attention.detach().tolist()
         self.traces.append(trace)
         return out.residual.to(dtype=suffix.dtype)
+
+    # ------------------------------------------------------------------- one query, no autograd (numpy)
+    def _inference_arrays(self, h: torch.Tensor) -> dict[str, Any] | None:
+        """The weights for :meth:`_residual_np` as float32 numpy views, or ``None`` where that path does
+        not apply and the torch pathway runs: ``fast_inference`` off, autograd on, training mode (dropout),
+        autocast, a non-CPU input, non-float32 or non-CPU weights, or a non-default module layout."""
+        if (not self.fast_inference or self.training or torch.is_grad_enabled() or h.device.type != "cpu"
+                or _autocast_on()):
+            return None
+        hae_arrays = getattr(self.hae, "inference_arrays", None)
+        hae_arrays = hae_arrays() if hae_arrays is not None else None
+        if hae_arrays is None:
+            return None
+        attn = self.alignment.attn
+        net = self.gate.net
+        tensors = (attn.in_proj_weight, attn.in_proj_bias, attn.out_proj.weight, attn.out_proj.bias,
+                   net[0].weight, net[0].bias, net[2].weight, net[2].bias, self.injector.proj.weight, self.null_slot)
+        key = (id(hae_arrays), *(None if t is None else t.data_ptr() for t in tensors))
+        cached = self._np_cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        arrays = None
+        layout_ok = (len(net) == 3 and type(net[1]) is nn.GELU and net[1].approximate == "none"
+                     and self.injector.proj.bias is None)
+        if layout_ok and all(t is not None and t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors):
+            names = ("w_in", "b_in", "w_out", "b_out", "gate_w1", "gate_b1", "gate_w2", "gate_b2", "proj", "null")
+            # detached views, not copies: an in-place update of the parameters (an optimiser step) shows
+            # through; the matrices stay torch tensors for the products (see hae.model.mlp_np)
+            arrays = {k: t.detach() for k, t in zip(names, tensors, strict=True)}
+            arrays["null"] = arrays["null"].numpy()
+            arrays["hae"] = hae_arrays
+        self._np_cache = (key, arrays)
+        return arrays
+
+    def _residual_np(self, h: torch.Tensor, h_mask: torch.Tensor | None, suffix: torch.Tensor, trace: dict[str, Any],
+                     w: dict[str, Any], t0: float) -> torch.Tensor:
+        """:meth:`residual` for one query without autograd: the same pathway (encode, buffer, retrieve, slots,
+        attention, gate, decode, injection) on float32 numpy vectors, where each of the step's ~100 small
+        operations costs about a microsecond instead of a torch call's several. ``tests/test_echo_memory_fast.py``
+        checks it against the torch pathway."""
+        cfg = self.config
+        hw = w["hae"]
+        c = hw["c"]
+        f32 = np.float32
+        h_last_t = pick_last(h, h_mask).float()
+        h_last = h_last_t.detach().numpy()[0]
+        z = self.hae.encode_np(h_last, hw)  # [n+1]
+        if len(self.buffer) and self.buffer._items[-1].shape[0] != 1:
+            self.buffer.reset()  # a different batch is a different rollout
+        z_short = self.buffer.push_np(z, _fast.np_logmap0(z, c))
+        t1 = time.perf_counter()
+        q = _fast.np_logmap0(z, c)
+        attn_w = None
+        if cfg.uses_retrieval:
+            retr = self.retriever
+            if retr is None:
+                raise ValueError(f"variant {cfg.variant!r} has no retriever")
+            query = q if self._explicit_retriever is None and cfg.retriever_kind == "euclidean" else z
+            vecs, sc, ids, rtrace = self._search_row(retr, torch.from_numpy(query))
+            m = len(ids)
+            K = cfg.k_ret
+            scores = np.zeros(K, dtype=f32)
+            scores[:m] = sc
+            trace.update(ids=ids, scores=scores.tolist(), retrieval=rtrace)
+            t2 = time.perf_counter()
+            mem = np.zeros((K, z.shape[0]), dtype=f32)
+            mem[:, 0] = 1.0 / c**0.5  # padding slots hold the origin (masked anyway)
+            mem[:m] = vecs
+            # d_L(z, m_1), d_L(z, m_2), d_L(m_1, m_2) in one call: s_t (Eq. 9), rho and the geodesic (Eq. 6)
+            if K >= 2:
+                d_top = _fast.np_dist(np.stack([z, z, mem[0]]), mem[[0, 1, 1]], c)
+            else:
+                d_top = _fast.np_dist(z[None], mem[:1], c)
+            slots = np.empty((K + 1, q.shape[0]), dtype=f32)
+            slots[:K] = _fast.np_logmap0(mem, c)
+            if cfg.synthesis and K >= 2 and m >= 2:
+                s1, s2 = (max(float(x), 0.0) for x in np.exp(-d_top[:2]))
+                rho = s2 / (s1 + s2) if s1 + s2 > 0 else 0.5  # synthesis_weight
+                slots[K] = _fast.np_logmap0(_fast.np_geodesic(mem[0], mem[1], rho, c, float(d_top[2])), c)
+            else:
+                slots[K] = w["null"]
+            valid = np.zeros(K + 1, dtype=bool)
+            valid[:m] = True
+            valid[K] = True
+            z_mem, attn_w = _fast.np_attend(w["w_in"], w["b_in"], w["w_out"], w["b_out"], self.alignment.heads, q,
+                                            slots, valid)
+            logit = mlp_np(np.concatenate([z_short, z_mem]), w["gate_w1"], w["gate_b1"], w["gate_w2"], w["gate_b2"])
+            beta = float(1.0 / (1.0 + np.exp(-logit))[0])  # Eq. (8)
+            z_ctx = f32(beta) * z_short + f32(1.0 - beta) * z_mem
+            s_t = float(np.exp(-d_top[0])) if m else 0.0
+        else:  # short-term only
+            t2 = t1
+            beta = 1.0
+            z_ctx = z_short
+            s_t = float(np.exp(-_fast.np_dist(z, _fast.np_expmap0(z_short, c), c)))
+        v_prior = self.hae.decode_tangent_np(z_ctx, hw)
+        alpha_t = float(f32(self.injector.alpha_0) * f32(min(max(s_t, 0.0), 1.0)))  # App. D.2
+        res = torch.mv(w["proj"], torch.from_numpy(f32(alpha_t) * (v_prior - h_last)))  # Eq. (9)
+        t3 = time.perf_counter()
+        trace.update(s_t=s_t, alpha_t=alpha_t, beta=beta, buffer=len(self.buffer),
+                     ms={"encode": 1e3 * (t1 - t0), "retrieve": 1e3 * (t2 - t1), "fuse": 1e3 * (t3 - t2)})
+        if attn_w is not None:
+            trace["attention"] = attn_w.tolist()
+        self.traces.append(trace)
+        return res.reshape(1, 1, -1).to(dtype=suffix.dtype)
 
     def step(self, h: torch.Tensor, h_mask: torch.Tensor, suffix_embeddings: torch.Tensor) -> torch.Tensor:
         """``E'_suffix = E_suffix + proj(alpha_t (v_prior - h_last))`` (Eq. 9), one lookup."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections import deque
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -153,6 +154,19 @@ class ShortTermBuffer:
                 self._ring = torch.empty(self.max_len, *v.shape)
             self._ring[self._next] = v
         self._next = (self._next + 1) % self.max_len
+
+    def push_np(self, z: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Push one point ``z [n+1]`` whose ``log0`` the caller computed (``v [n]``, float32, finite: the
+        encoder's own output) and return z_short ``[n]``: :meth:`push` then :meth:`mean` without torch calls."""
+        if self._points and self._points[-1].shape != (1, z.shape[-1]):
+            raise ValueError(f"buffer holds {tuple(self._points[-1].shape)} points, got {(1, z.shape[-1])}")
+        self._points.append(torch.from_numpy(z.reshape(1, -1)))
+        if self._ring is None or self._ring.shape[1:] != (1, v.shape[-1]):
+            self._ring = torch.empty(self.max_len, 1, v.shape[-1])
+        ring = self._ring.numpy()
+        ring[self._next, 0] = v
+        self._next = (self._next + 1) % self.max_len
+        return ring[: len(self._points), 0].mean(axis=0)
 
     def __len__(self) -> int:
         return len(self._points)

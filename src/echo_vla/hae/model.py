@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -52,6 +54,28 @@ def soft_cap(v: torch.Tensor, radius: float | torch.Tensor) -> torch.Tensor:
     sq = (v * v).sum(dim=-1, keepdim=True)
     norm = torch.sqrt(torch.clamp_min(sq, 1e-30 if v.dtype == torch.float64 else 1e-12))
     return v * (radius * torch.tanh(norm / radius) / norm)
+
+
+def soft_cap_np(v: np.ndarray, radius: np.float32) -> np.ndarray:
+    """:func:`soft_cap` on float32 numpy rows."""
+    sq = np.einsum("...i,...i->...", v, v)[..., None]
+    norm = np.sqrt(np.maximum(sq, np.float32(1e-12)))
+    return v * (radius * np.tanh(norm / radius) / norm)
+
+
+def mlp_np(x: np.ndarray, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor) -> np.ndarray:
+    """``W2 gelu(W1 x + b1) + b2`` for float32 numpy rows ``x [..., in]`` (the exact erf GELU of ``nn.GELU()``).
+
+    The matrix products run in torch, on its thread pool (``torch.set_num_threads``): numpy's BLAS would
+    spread each matrix-vector product over its own threads, which on a busy machine costs far more than it
+    saves.
+    """
+    xt = torch.from_numpy(np.ascontiguousarray(x))
+    if xt.dim() == 1:
+        y = torch.addmv(b2, w2, torch.nn.functional.gelu(torch.addmv(b1, w1, xt)))
+    else:
+        y = torch.nn.functional.linear(torch.nn.functional.gelu(torch.nn.functional.linear(xt, w1, b1)), w2, b2)
+    return y.numpy()
 
 
 class HyperbolicAutoencoder(nn.Module):
@@ -164,6 +188,71 @@ class HyperbolicAutoencoder(nn.Module):
         self.input_mean.copy_(mean.float())
         self.input_scale.copy_(scale.float())
         self.normalizer_fitted.fill_(True)
+
+    # -- inference without autograd ------------------------------------------------------------------
+    def _inference_tensors(self) -> tuple[torch.Tensor, ...]:
+        e, d = self.encoder, self.decoder
+        return (e[0].weight, e[0].bias, e[3].weight, e[3].bias, d[0].weight, d[0].bias, d[3].weight, d[3].bias,
+                self.log_alpha, self.log_c, self.input_mean, self.input_scale)
+
+    def inference_arrays(self) -> dict[str, Any] | None:
+        """Weights for a no-grad, eval-mode forward pass on numpy vectors (the fusion's one-query path).
+
+        The normaliser's scale is folded into the first encoder Linear (``W / scale``) and into the last
+        decoder Linear (``scale W``, ``scale b``); the mean stays a separate subtraction and addition, which
+        keeps the result as accurate as :meth:`encode` for inputs far from zero. The MLP weights stay torch
+        tensors (detached; see :func:`mlp_np`), the mean is a numpy view. ``c``, ``sqrt(c)``, alpha
+        and the soft-cap radius are float32 scalars. Cached, rebuilt when any parameter or buffer changes
+        (in place or replaced). ``None`` where this path does not apply: training mode (dropout), weights
+        that are not float32 CPU tensors, or a non-default activation.
+        """
+        if self.training:
+            return None
+        tensors = self._inference_tensors()
+        key = tuple((t.data_ptr(), t._version) for t in tensors)
+        cached = getattr(self, "_inference_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        arrays = None
+        acts = (self.encoder[1], self.decoder[1])
+        if (all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+                and all(type(a) is nn.GELU and a.approximate == "none" for a in acts)):
+            with torch.no_grad():
+                w1, b1, w2, b2, w3, b3, w4, b4 = (t.detach() for t in tensors[:8])
+                scale = self.input_scale.detach()
+                c = self.curvature().detach()
+
+                arrays = {
+                    "enc": (w1 / scale, b1, w2, b2), "dec": (w3, b3, w4 * scale, b4 * scale),
+                    "mean": self.input_mean.detach().numpy(),
+                    "alpha": np.float32(self.alpha().detach().item()),
+                    "radius": np.float32((self.max_radius * c.rsqrt()).item()),
+                    "sqrt_c": np.float32(c.sqrt().item()),
+                    "c": float(c.item()),
+                }
+        self._inference_cache = (key, arrays)
+        return arrays
+
+    def encode_np(self, h: np.ndarray, arrays: dict[str, Any]) -> np.ndarray:
+        """:meth:`encode` of float32 rows ``h [..., in_dim]`` with :meth:`inference_arrays` (no checks
+        beyond finiteness of the result): ``[..., latent_dim + 1]``."""
+        x = h - arrays["mean"]
+        u = mlp_np(x, *arrays["enc"])
+        v = soft_cap_np(u * arrays["alpha"], arrays["radius"])
+        s = arrays["sqrt_c"]
+        # expmap0 at c = 1 of sqrt(c) v, scaled back (as encode does through to_unit/from_unit)
+        vs = v * s
+        r = np.sqrt(np.maximum(np.einsum("...i,...i->...", vs, vs)[..., None], np.float32(1e-12)))
+        xs = (np.sinh(np.minimum(r, np.float32(40.0))) / r) * vs
+        x0 = np.sqrt(np.float32(1.0) + np.einsum("...i,...i->...", xs, xs)[..., None])
+        z = np.concatenate([x0, xs], axis=-1) / s
+        if not np.isfinite(z).all():
+            raise ValueError("v contains NaN or Inf (the hidden states are not finite)")
+        return z
+
+    def decode_tangent_np(self, v: np.ndarray, arrays: dict[str, Any]) -> np.ndarray:
+        """:meth:`decode_tangent` of float32 tangent rows ``[..., latent_dim]`` with :meth:`inference_arrays`."""
+        return mlp_np(v, *arrays["dec"]) + arrays["mean"]
 
     # -- forward maps ---------------------------------------------------------------------------------
     def _check_input(self, h: torch.Tensor) -> torch.Tensor:
