@@ -406,10 +406,19 @@ class EchoMemory(nn.Module):
         hae_arrays = hae_arrays() if hae_arrays is not None else None
         if hae_arrays is None:
             return None
-        attn = self.alignment.attn
-        net = self.gate.net
-        tensors = (attn.in_proj_weight, attn.in_proj_bias, attn.out_proj.weight, attn.out_proj.bias,
-                   net[0].weight, net[0].bias, net[2].weight, net[2].bias, self.injector.proj.weight, self.null_slot)
+        # the modules' own dicts, not attribute lookups (a microsecond a name, on every call)
+        mods = self._modules
+        try:
+            attn = mods["alignment"]._modules["attn"]
+            out_p = attn._modules["out_proj"]._parameters
+            net = mods["gate"]._modules["net"]
+            g0, g2 = net._modules["0"]._parameters, net._modules["2"]._parameters
+            a = attn._parameters
+            tensors = (a["in_proj_weight"], a["in_proj_bias"], out_p["weight"], out_p["bias"], g0["weight"],
+                       g0["bias"], g2["weight"], g2.get("bias"), mods["injector"]._modules["proj"]._parameters["weight"],
+                       self._parameters["null_slot"])
+        except KeyError:  # modules of another layout: the torch pathway handles them
+            return None
         key = (id(hae_arrays), *(None if t is None else t.data_ptr() for t in tensors))
         cached = self._np_cache
         if cached is not None and cached[0] == key:

@@ -191,9 +191,13 @@ class HyperbolicAutoencoder(nn.Module):
 
     # -- inference without autograd ------------------------------------------------------------------
     def _inference_tensors(self) -> tuple[torch.Tensor, ...]:
-        e, d = self.encoder, self.decoder
-        return (e[0].weight, e[0].bias, e[3].weight, e[3].bias, d[0].weight, d[0].bias, d[3].weight, d[3].bias,
-                self.log_alpha, self.log_c, self.input_mean, self.input_scale)
+        # read through the modules' own dicts: nn.Module attribute lookup costs a microsecond a name, and this
+        # runs on every inference call to check the cache
+        e, d = self._modules["encoder"]._modules, self._modules["decoder"]._modules
+        e0, e3, d0, d3 = e["0"]._parameters, e["3"]._parameters, d["0"]._parameters, d["3"]._parameters
+        own = {**self._parameters, **self._buffers}
+        return (e0["weight"], e0["bias"], e3["weight"], e3["bias"], d0["weight"], d0["bias"], d3["weight"],
+                d3["bias"], own["log_alpha"], own["log_c"], own["input_mean"], own["input_scale"])
 
     def inference_arrays(self) -> dict[str, Any] | None:
         """Weights for a no-grad, eval-mode forward pass on numpy vectors (the fusion's one-query path).
