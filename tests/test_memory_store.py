@@ -197,3 +197,15 @@ def test_retrievers_follow_the_current_version(tmp_path):
         assert flat.search(G.logmap0(q), 1).entries[0].id == "id7"
         with pytest.raises(ValueError, match="unknown retriever"):
             bank.retriever("nope")
+
+
+def test_corrupt_pool_row_is_refused(tmp_path):
+    bank = MemoryBank(tmp_path / "b", dim=DIM, config=CFG)
+    bank.append_many([entry(i, "a") for i in range(5)])
+    bank.commit("a")
+    with bank._db_lock:  # flip bytes of one stored vector behind the bank's back
+        bank._db.execute("UPDATE entries SET z = ? WHERE id = 'id2'", (np.ones(DIM, np.float32).tobytes(),))
+    with pytest.raises(ValueError, match="corrupt"):
+        bank.consolidate()
+    assert bank.counts() == {"pool": 0, "committed": 5, "tree": 0}  # nothing was lost or half-applied
+    bank.close()
