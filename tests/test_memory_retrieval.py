@@ -106,6 +106,8 @@ def test_batched_search_matches_single(tree, queries):
 
 def test_hits_are_counted(tree, queries):
     before = tree.table.hits.copy()
+    ConeTreeRetriever(tree, beam_width=3).warmup()
+    assert (tree.table.hits == before).all()  # warm-up counts nothing
     res = ConeTreeRetriever(tree, beam_width=3).search(queries[0], 3)
     rows = [tree.table.index_of(i) for i in res.entries.ids]
     assert (tree.table.hits[rows] == before[rows] + 1).all()

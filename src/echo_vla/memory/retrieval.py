@@ -140,6 +140,13 @@ class ConeTreeRetriever:
     def tree(self) -> ConeTree:
         return _resolve_tree(self.source)
 
+    def warmup(self) -> None:
+        """Load (or compile) the numba kernel now instead of in the first control step (about 1 s once per
+        process); counts no hits."""
+        tree = self.tree
+        if len(tree) and self._kernel is not None:
+            self._search_one(tree, tree.table.z[0].copy(), 1)
+
     def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult:
         tree = self.tree  # one read: the whole search sees one version
         k = _check_k(k)
