@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # `make test-lerobot`: build a Python 3.12 virtualenv with LeRobot 0.6.1 (pi0, pi0.5, SmolVLA) and
-# echo-vla, then run the integration tests in tests/lerobot against tiny random policies built offline.
+# echo-vla, then run the integration tests in tests/lerobot_integration against tiny random policies built offline.
 #
 # LeRobot needs Python >= 3.12 and torch < 2.12. The only torch builds PyPI has for Linux x86_64 are CUDA
 # builds, and torch's CUDA libraries are linked at import time, so they cannot all be dropped. What a CPU
@@ -103,5 +103,5 @@ if [[ ! -f "$STAMP" || "$(cat "$STAMP")" != "$(fingerprint)" ]]; then
     install
 fi
 echo "== $(du -sh "$VENV" | cut -f1) in $VENV"
-# --confcutdir keeps conftest.py files above tests/lerobot (written for the main 3.11 venv) out of this run.
-exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider --confcutdir=tests/lerobot tests/lerobot "$@"
+# --confcutdir keeps conftest.py files above tests/lerobot_integration (written for the main 3.11 venv) out of this run.
+exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider --confcutdir=tests/lerobot_integration tests/lerobot_integration "$@"
