@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.echo-vla-installed
 # torch is pinned and installed first: any other version or an open range can pull a multi-GB CUDA build.
 TORCH  := torch==2.13.0
-EXTRAS := text,sim,serve,viz,dev
+EXTRAS := text,fast,sim,serve,viz,dev
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
