@@ -63,7 +63,7 @@ def all_tasks() -> list[str]:
     return list(env_dict.ALL_V3_ENVIRONMENTS)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _mt1(task: str) -> Any:
     """The task's MT1 benchmark (its 50 goal variations). Building it samples every variation, which costs
     about a second; the read-only result is shared by all environments of the task in a process."""
