@@ -20,14 +20,16 @@ def demo_cmd(
     set_: list[str] = typer.Option([], "--set", help="Override a DemoConfig field: --set bc_steps=500 (repeatable)."),
     force: bool = typer.Option(False, "--force", help="Re-run every stage even if cached."),
     seed: int = typer.Option(0, "--seed", help="Seed of every stage."),
-    env: str = typer.Option("metaworld", "--env", help="metaworld (the embedded default)."),
+    env: str = typer.Option("metaworld", "--env", help="metaworld (the embedded default) or libero (LIBERO-Object "
+                            "sources, LIBERO-10 targets, physics-only observations; docs/eval.md)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
 ) -> None:
     """The main job: demos -> BC policy -> rollouts -> HAE -> memory -> pathway -> ablation + cross-task."""
     from echo_vla.eval.demo import DemoConfig, run_demo, summary_markdown
 
     try:
-        cfg = (DemoConfig.small() if small else DemoConfig()).override([f"seed={seed}", f"env={env}", *set_])
+        base = DemoConfig.small(env) if small else DemoConfig(env=env)
+        cfg = base.override([f"seed={seed}", *set_])
     except (ValueError, TypeError) as exc:
         raise typer.BadParameter(str(exc)) from None
     summary = run_demo(cfg, out, force=force, progress=not quiet, log=typer.echo)
@@ -89,7 +91,7 @@ def ablate_cmd(
 ) -> None:
     """The six variants of Table 3 on the same memory bank, retrieval budget, fusion and injection."""
     from echo_vla.eval.demo import DemoConfig
-    from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate_all
+    from echo_vla.eval.protocols import VariantSpec, evaluate_all
     from echo_vla.eval.results import markdown_table, write_json
     from echo_vla.eval.rollouts import TinyPi0BatchPolicy
     from echo_vla.fusion import VARIANTS, EchoMemory
@@ -102,9 +104,10 @@ def ablate_cmd(
         raise typer.BadParameter(f"{run} holds no finished demo run (summary.json missing); run `echo-vla demo` first")
     cfg = DemoConfig(**{k: tuple(v) if isinstance(v, list) else v
                         for k, v in json.loads(summary_file.read_text())["config"].items()})
-    task_list = [t.strip() for t in tasks.split(",")] if tasks else [f"metaworld:{t}" for t in cfg.source_tasks]
-    protocol = ProtocolConfig(tasks=task_list, seeds=[int(s) for s in seeds.split(",")], episodes=episodes,
-                              max_steps=cfg.max_steps, replan_every=cfg.replan_every)
+    prof = cfg.profile
+    task_list = [t.strip() for t in tasks.split(",")] if tasks else [prof.spec(t) for t in cfg.source_tasks]
+    protocol = prof.protocol(task_list, [int(s) for s in seeds.split(",")], episodes, cfg.max_steps,
+                             cfg.replan_every)
     policy = TinyPi0.load(run / "policy" / "policy").eval()
     hae = load_hae(run / "hae" / "hae")
     banks = {n: MemoryBank.open(run / "memory" / n) for n in ("inserted", "consolidated")}

@@ -7,6 +7,12 @@ gripper finger positions (2). Actions are 7-d OSC_POSE deltas (xyz, axis-angle) 
 (-1 open, +1 close). Each reset loads one of the task's official initial states and runs 10 settle steps
 (open gripper, no motion) that do not count toward the suite's official max steps.
 
+``LiberoEnv(..., object_state=True)`` is an explicit, non-default *privileged* option for state-only
+policies (8-d proprioception cannot locate anything): it appends the world positions of the task's objects
+of interest (every object and region named in the BDDL goal, in order of first appearance) to ``state``,
+3 numbers each, zero-padded to ``object_slots`` objects so that tasks with different goals share one width.
+The default observation is unchanged.
+
 LIBERO is configured through ``config.yaml`` in ``$LIBERO_CONFIG_PATH``; ``ensure_libero_config`` writes
 one into a project-owned folder (``$ECHO_VLA_CACHE`` or ``~/.cache/echo-vla``) pointing at the installed
 packages, so importing never prompts and never reads a stale user config.
@@ -98,12 +104,26 @@ def predicate_name(pred: list[str]) -> str:
     return f"{pred[0].lower()}({', '.join(pred[1:])})"
 
 
+def goal_objects(goal: list[list[str]]) -> list[str]:
+    """Names in the goal predicates' arguments, in order of first appearance:
+    ``[["in", "a_1", "basket_1_contain_region"], ["in", "b_1", "basket_1_contain_region"]]`` ->
+    ``["a_1", "basket_1_contain_region", "b_1"]``."""
+    return list(dict.fromkeys(arg for pred in goal for arg in pred[1:]))
+
+
 class LiberoEnv:
     """One LIBERO task: ``LiberoEnv("libero_10", 0)``. ``reset(seed, init_state)``: ``init_state`` indexes
-    the task's official initial states (default ``seed % n``)."""
+    the task's official initial states (default ``seed % n``).
+
+    ``object_state=True`` appends the positions of the goal's objects to ``state`` (privileged; see the
+    module docstring): ``8 + 3 * object_slots`` numbers, ``object_slots`` defaulting to the goal's count.
+    """
 
     def __init__(self, suite: str, task_id: int, *, render: bool = False, max_steps: int | None = None,
-                 resolution: int = RENDER_RESOLUTION, image_size: int = IMAGE_SIZE) -> None:
+                 resolution: int = RENDER_RESOLUTION, image_size: int = IMAGE_SIZE, object_state: bool = False,
+                 object_slots: int | None = None) -> None:
+        if object_slots is not None and not object_state:
+            raise ValueError("object_slots needs object_state=True")
         os.environ.setdefault("MUJOCO_GL", "egl")
         bench = _benchmark(suite)
         if not 0 <= task_id < bench.get_num_tasks():
@@ -136,6 +156,15 @@ class LiberoEnv:
             horizon=self.max_steps + NUM_SETTLE_STEPS + 10,
         )
         self.goal = [list(map(str, g)) for g in self._env.env.parsed_problem["goal_state"]]
+        self.object_state = bool(object_state)
+        self.objects: list[str] = goal_objects(self.goal) if object_state else []
+        self._object_refs = [self._locate(n) for n in self.objects]
+        self.object_slots = len(self.objects) if object_slots is None else int(object_slots)
+        if self.object_slots < len(self.objects):
+            self._env.close()
+            raise ValueError(f"{self.name} has {len(self.objects)} goal objects ({', '.join(self.objects)}); "
+                             f"object_slots={self.object_slots} cannot hold them")
+        self.state_dim = 8 + 3 * self.object_slots
         self._t = 0
         self._ready = False
 
@@ -154,12 +183,34 @@ class LiberoEnv:
     def eval_subgoals(self) -> dict[str, bool]:
         return {predicate_name(g): bool(self._env.env._eval_predicate(g)) for g in self.goal}
 
+    def _locate(self, name: str) -> tuple[str, int]:
+        """A goal name -> ("body", id) for objects or ("site", id) for regions (ids are fixed: no hard resets)."""
+        raw = self._env.env
+        if name in raw.obj_body_id:
+            return "body", int(raw.obj_body_id[name])
+        try:
+            return "site", int(raw.sim.model.site_name2id(name))
+        except Exception as exc:  # noqa: BLE001 - robosuite raises a bare ValueError for unknown names
+            self._env.close()
+            raise ValueError(f"goal object {name!r} of {self.name} is neither a body nor a site") from exc
+
+    def object_positions(self) -> np.ndarray:
+        """``[3 * object_slots]`` world positions of the goal's objects, zero-padded (privileged)."""
+        data = self._env.env.sim.data
+        out = np.zeros(3 * self.object_slots, dtype=np.float32)
+        for i, (kind, idx) in enumerate(self._object_refs):
+            out[3 * i: 3 * i + 3] = data.body_xpos[idx] if kind == "body" else data.site_xpos[idx]
+        return out
+
     def _obs(self, raw: dict[str, np.ndarray]) -> Obs:
-        state = np.concatenate([
+        parts = [
             np.asarray(raw["robot0_eef_pos"], dtype=np.float32),
             quat_to_axis_angle(raw["robot0_eef_quat"]),
             np.asarray(raw["robot0_gripper_qpos"], dtype=np.float32),
-        ]).astype(np.float32)
+        ]
+        if self.object_state:
+            parts.append(self.object_positions())
+        state = np.concatenate(parts).astype(np.float32)
         subgoals = self.eval_subgoals()
         obs: Obs = {
             "state": state,

@@ -16,6 +16,11 @@ Stages (each cached under ``run_dir/<stage>/`` and re-run only when its settings
 9. ``figures``    the memory-tree figures of the consolidated bank
 
 ``summary.json`` holds per variant ``success_rate``, ``std``, ``episodes`` and the stage timings.
+
+``DemoConfig(env="libero")`` (``echo-vla demo --env libero``) runs the same stages on LIBERO: LIBERO-Object
+source tasks, the LIBERO-10 tasks the privileged controller solves as cross-task targets, physics-only
+observations with the goal objects' positions appended to the state (``LiberoEnv(object_state=True)``), and
+init states 0-24 / 25-34 / 35-49 in the roles of Meta-World's goal variants. See :data:`ENV_PROFILES`.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import json
 import platform
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -32,76 +37,178 @@ import torch
 
 from echo_vla.fusion.config import VARIANTS
 
-from .protocols import MW_DEMO_VARIANTS, MW_MEMORY_VARIANTS, ProtocolConfig, VariantSpec, evaluate_all
+from .protocols import (
+    MW_DEMO_VARIANTS,
+    MW_EVAL_VARIANTS,
+    MW_MEMORY_VARIANTS,
+    ProtocolConfig,
+    VariantSpec,
+    evaluate_all,
+)
 from .results import markdown_table, write_json
 from .stages import StageRunner
 
 SOURCE_TASKS = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v3",
                 "button-press-topdown-v3", "window-open-v3")
 TARGET_TASKS = ("drawer-open-v3", "door-close-v3", "lever-pull-v3")  # from ML10's test split
+# LIBERO-Object tasks whose objects reappear in the LIBERO-10 targets (alphabet soup, tomato sauce) plus two
+# more the privileged controller solves 3/3 (cream cheese, 1/3, is left out); the targets are the two
+# LIBERO-10 tasks it solves 3/3: "put both the alphabet soup and the {tomato sauce, cream cheese box} in the
+# basket", i.e. two picks in a scene never seen in the sources.
+LIBERO_SOURCE_TASKS = ("libero_object:0", "libero_object:5", "libero_object:4")
+LIBERO_TARGET_TASKS = ("libero_10:0", "libero_10:7")
+LIBERO_OBJECT_SLOTS = 3  # LIBERO-10 tasks 0/7 name 3 goal objects (two items + the basket); Object tasks 2
+
+
+@dataclass(frozen=True)
+class EnvProfile:
+    """What the demo needs to know about one simulator: task specs, disjoint init-state/goal-variant ranges
+    for demos, memory rollouts and evaluation, observation options and the policy's dimensions."""
+
+    name: str
+    demo_states: range  # expert demonstrations (and behaviour cloning)
+    memory_states: range  # policy rollouts that build memory
+    eval_states: range  # held-out evaluation (never in memory)
+    state_dim: int
+    action_dim: int
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    batch: int = 32  # environments open at a time per task (LIBERO: ~0.5 GB each)
+
+    def spec(self, task: str) -> str:
+        return f"{self.name}:{task}"
+
+    def protocol(self, tasks: list[str], seeds: Any, episodes: int, max_steps: int | None,
+                 replan_every: int) -> ProtocolConfig:
+        """The standard protocol on this profile's held-out states."""
+        if self.name == "libero":
+            return ProtocolConfig(tasks=tasks, seeds=seeds, episodes=episodes, max_steps=max_steps,
+                                  replan_every=replan_every, batch=self.batch, init_offset=self.eval_states.start,
+                                  env_kwargs=dict(self.env_kwargs))
+        return ProtocolConfig(tasks=tasks, seeds=seeds, episodes=episodes, max_steps=max_steps,
+                              replan_every=replan_every)
+
+
+ENV_PROFILES: dict[str, EnvProfile] = {
+    "metaworld": EnvProfile("metaworld", MW_DEMO_VARIANTS, MW_MEMORY_VARIANTS, MW_EVAL_VARIANTS, 39, 4),
+    # LIBERO has 50 official init states per task: the same 0-24 / 25-34 / 35-49 split
+    "libero": EnvProfile("libero", range(0, 25), range(25, 35), range(35, 50), 8 + 3 * LIBERO_OBJECT_SLOTS, 7,
+                         {"object_state": True, "object_slots": LIBERO_OBJECT_SLOTS}, batch=3),
+}
+
+# Fields whose default depends on the environment (None in the signature = "this environment's default").
+ENV_DEFAULTS: dict[str, dict[str, Any]] = {
+    "metaworld": {"source_tasks": SOURCE_TASKS, "target_tasks": TARGET_TASKS, "demos_per_task": 25,
+                  "bc_steps": 2000, "rollouts_per_task": 10, "pathway_steps": 400, "eval_seeds": (0, 1, 2),
+                  "eval_episodes": 5, "cross_episodes": 5, "max_steps": 150, "memory_source": "rollouts"},
+    # sized for < 30 min on 2 shared cores: LIBERO physics runs ~40-50 steps/s, a solved Object task takes
+    # ~145 steps and a two-object LIBERO-10 task ~280 under the privileged controller
+    "libero": {"source_tasks": LIBERO_SOURCE_TASKS, "target_tasks": LIBERO_TARGET_TASKS, "demos_per_task": 20,
+               "bc_steps": 1500, "rollouts_per_task": 10, "pathway_steps": 300, "eval_seeds": (0, 1),
+               "eval_episodes": 3, "cross_episodes": 2, "max_steps": 200, "cross_max_steps": 320,
+               # an Object task has one goal predicate, so a rollout gives one memory: the verified expert
+               # demos (re-encoded through the policy) join the verified successful rollouts
+               "memory_source": "rollouts+demos"},
+}
+MEMORY_SOURCES = ("rollouts", "rollouts+demos")
 
 
 @dataclass
 class DemoConfig:
-    """Sizes of the embedded-default demo; every field can be overridden from the CLI (``--set key=value``)."""
+    """Sizes of the embedded-default demo; every field can be overridden from the CLI (``--set key=value``).
+
+    Fields left at None take the environment's default (:data:`ENV_DEFAULTS`); Meta-World's are the
+    embedded default.
+    """
 
     env: str = "metaworld"
-    source_tasks: tuple[str, ...] = SOURCE_TASKS
-    target_tasks: tuple[str, ...] = TARGET_TASKS
-    demos_per_task: int = 25
-    bc_steps: int = 2000
+    source_tasks: tuple[str, ...] | None = None
+    target_tasks: tuple[str, ...] | None = None
+    demos_per_task: int | None = None
+    bc_steps: int | None = None
     bc_batch: int = 64
-    rollouts_per_task: int = 10
+    rollouts_per_task: int | None = None
     hae_steps: int = 600
     latent_dim: int = 512
     hae_hidden: int = 256
     # keep latents out of the apex region r < asinh(2K) where every cone is a half-space (docs/hae.md)
     hae_min_radius: float = 0.5
     hae_norm_weight: float = 1.0
-    pathway_steps: int = 400
+    pathway_steps: int | None = None
     # a demo bank holds ~100 memories: smaller leaves than the library default (512 / 64) give it a hierarchy
     tree_leaf_capacity: int = 32
     tree_min_split: int = 8
     k_ret: int = 4
     alpha_0: float = 0.03
-    eval_seeds: tuple[int, ...] = (0, 1, 2)
-    eval_episodes: int = 5  # per task and seed
-    cross_episodes: int = 5
-    max_steps: int = 150
+    eval_seeds: tuple[int, ...] | None = None
+    eval_episodes: int | None = None  # per task and seed
+    cross_episodes: int | None = None
+    max_steps: int | None = None
+    cross_max_steps: int | None = None  # Meta-World: max_steps; LIBERO-10 targets need longer than the sources
+    memory_source: str | None = None  # "rollouts" | "rollouts+demos" (see ENV_DEFAULTS)
     replan_every: int = 5
     variants: tuple[str, ...] = VARIANTS
     seed: int = 0
     figures: bool = True
 
     def __post_init__(self) -> None:
+        if self.env not in ENV_PROFILES:
+            raise ValueError(f"unknown env {self.env!r}; the demo runs on {' or '.join(ENV_PROFILES)}")
+        for key, value in ENV_DEFAULTS[self.env].items():
+            if getattr(self, key) is None:
+                setattr(self, key, value)
         unknown = [v for v in self.variants if v not in VARIANTS]
         if unknown:
             raise ValueError(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
-        if self.env != "metaworld":
-            raise ValueError(f"the demo runs on 'metaworld' (LIBERO: see docs/eval.md), got env={self.env!r}")
-        if self.demos_per_task > len(MW_DEMO_VARIANTS) or self.rollouts_per_task > len(MW_MEMORY_VARIANTS):
-            raise ValueError(f"demos_per_task <= {len(MW_DEMO_VARIANTS)} and rollouts_per_task <= "
-                             f"{len(MW_MEMORY_VARIANTS)} keep demo, memory and evaluation goals disjoint")
+        if self.memory_source not in MEMORY_SOURCES:
+            raise ValueError(f"memory_source must be one of {', '.join(MEMORY_SOURCES)}, got {self.memory_source!r}")
+        prof = self.profile
+        if self.demos_per_task > len(prof.demo_states) or self.rollouts_per_task > len(prof.memory_states):
+            raise ValueError(f"demos_per_task <= {len(prof.demo_states)} and rollouts_per_task <= "
+                             f"{len(prof.memory_states)} keep demo, memory and evaluation goals disjoint")
+        if self.env == "libero" and max(self.eval_episodes, self.cross_episodes) > len(prof.eval_states):
+            raise ValueError(f"eval_episodes and cross_episodes <= {len(prof.eval_states)}: LIBERO evaluates on "
+                             f"the held-out init states {prof.eval_states.start}-{prof.eval_states.stop - 1}")
+
+    @property
+    def profile(self) -> EnvProfile:
+        return ENV_PROFILES[self.env]
 
     @classmethod
-    def small(cls) -> DemoConfig:
-        """A reduced size for the end-to-end test (a few episodes per stage)."""
-        return cls(source_tasks=("reach-v3", "drawer-close-v3"), target_tasks=("drawer-open-v3",),
+    def small(cls, env: str = "metaworld") -> DemoConfig:
+        """A reduced size for the end-to-end tests (a few episodes per stage)."""
+        if env == "libero":
+            # a solved Object task takes ~145 steps: shorter limits would leave no successful demo
+            return cls(env="libero", source_tasks=("libero_object:0",), target_tasks=("libero_10:0",),
+                       demos_per_task=4, bc_steps=100, rollouts_per_task=2, hae_steps=40, latent_dim=32,
+                       hae_hidden=32, pathway_steps=10, eval_seeds=(0, 1), eval_episodes=1, cross_episodes=1,
+                       max_steps=160, cross_max_steps=40, figures=True)
+        return cls(env=env, source_tasks=("reach-v3", "drawer-close-v3"), target_tasks=("drawer-open-v3",),
                    demos_per_task=6, bc_steps=150, rollouts_per_task=4, hae_steps=60, latent_dim=64,
                    hae_hidden=64, pathway_steps=20, eval_seeds=(0, 1), eval_episodes=2, cross_episodes=2,
                    max_steps=60, figures=True)
 
     def override(self, pairs: list[str]) -> DemoConfig:
-        """``["bc_steps=500", "source_tasks=reach-v3,push-v3"]`` -> a new config."""
+        """``["bc_steps=500", "source_tasks=reach-v3,push-v3"]`` -> a new config.
+
+        ``env=...`` naming another environment starts from that environment's defaults (task names and sizes
+        do not carry over between simulators); the other pairs then apply on top.
+        """
         types = {f.name: f.type for f in fields(self)}
-        values = asdict(self)
+        base = self
+        for pair in pairs:
+            key, sep, raw = pair.partition("=")
+            if key.strip() == "env" and sep and raw.strip() != self.env:
+                base = DemoConfig(env=raw.strip())
+        values = asdict(base)
         for pair in pairs:
             key, sep, raw = pair.partition("=")
             key = key.strip().replace("-", "_")
             if not sep or key not in types:
                 raise ValueError(f"bad override {pair!r}: expected key=value with key one of {', '.join(types)}")
             cur = values[key]
-            if isinstance(cur, tuple):
+            if key == "cross_max_steps":  # optional: "none" -> the environment's default
+                values[key] = None if raw.strip().lower() in ("", "none") else int(raw)
+            elif isinstance(cur, tuple):
                 items = [s.strip() for s in raw.split(",") if s.strip()]
                 values[key] = tuple(int(s) for s in items) if cur and isinstance(cur[0], int) else tuple(items)
             elif isinstance(cur, bool):
@@ -111,18 +218,62 @@ class DemoConfig:
             elif isinstance(cur, float):
                 values[key] = float(raw)
             else:
-                values[key] = raw
+                values[key] = raw.strip() if key == "env" else raw
         return DemoConfig(**values)
 
 
-def _specs(tasks: tuple[str, ...]) -> list[str]:
-    return [f"metaworld:{t}" for t in tasks]
+def _collect_demos(prof: EnvProfile, specs: list[str], n: int, out: Path, *, max_steps: int,
+                   progress: bool) -> dict[str, Any]:
+    """Scripted-expert demonstrations on ``prof.demo_states`` (LIBERO: init state i for demo i), written as
+    episodes; for environments that need ``prof.env_kwargs`` (the generic collector builds plain ones)."""
+    from tqdm import tqdm
+
+    from echo_vla.envs import EpisodeWriter, expert_for, make_env
+    from echo_vla.envs.rollout import rollout
+
+    writer = EpisodeWriter(out)
+    tasks: dict[str, Any] = {}
+    bar = tqdm(total=len(specs) * n, desc="collect", unit="ep", disable=not progress)
+    for spec in specs:
+        env = make_env(spec, **prof.env_kwargs)
+        try:
+            expert = expert_for(env)
+            succ = 0
+            for i in prof.demo_states[:n]:
+                ep = rollout(env, expert, seed=i, init_state=i, max_steps=max_steps)
+                ep.episode_id = f"{spec.replace(':', '-')}-seed{i}"
+                writer.write(ep)
+                succ += ep.success
+                bar.update(1)
+                bar.set_postfix(task=spec.split(":", 1)[-1], success=f"{succ}/{i - prof.demo_states.start + 1}")
+            tasks[spec] = {"success_rate": succ / max(n, 1)}
+        finally:
+            env.close()
+    bar.close()
+    return {"tasks": tasks}
+
+
+def _demo_memory_episodes(policy: Any, episodes: list[Any]) -> list[Any]:
+    """Verified successful expert demos with the policy's hidden states along their (teacher-forced) states,
+    so they can build memory like policy rollouts (``memory_source="rollouts+demos"``)."""
+    from .rollouts import TinyPi0BatchPolicy
+
+    bp = TinyPi0BatchPolicy(policy)
+    out = []
+    for ep in episodes:
+        if not (ep.success and ep.verified is True and ep.events):
+            continue
+        bp.reset(ep.instruction, int(ep.state.shape[0]))
+        ep.hidden = bp.hidden(ep.state).astype("float32")
+        ep.instruction_hidden = bp.instruction_hidden().astype("float32")
+        out.append(ep)
+    return out
 
 
 def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo", *, force: bool = False,
              progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run (or resume) the demo pipeline; returns the summary also written to ``run_dir/summary.json``."""
-    from echo_vla.envs import EpisodeWriter, read_episodes
+    from echo_vla.envs import EpisodeWriter, make_env, read_episodes
     from echo_vla.envs.rollout import collect
 
     cfg = config or DemoConfig()
@@ -131,22 +282,32 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
     run_dir = Path(run_dir)
     runner = StageRunner(run_dir, force=force, log=log)
     t_start = time.perf_counter()
-    src, tgt = _specs(cfg.source_tasks), _specs(cfg.target_tasks)
+    prof = cfg.profile
+    libero = cfg.env == "libero"
+    src, tgt = [prof.spec(t) for t in cfg.source_tasks], [prof.spec(t) for t in cfg.target_tasks]
+    # LIBERO stages record their observation options so a change re-runs them (Meta-World keys unchanged)
+    obs_key = {"env_kwargs": prof.env_kwargs} if libero else {}
 
     # 1. expert demonstrations ---------------------------------------------------------------------------
     def demos(d: Path) -> dict[str, Any]:
+        if libero:
+            return _collect_demos(prof, src, cfg.demos_per_task, d / "episodes", max_steps=cfg.max_steps,
+                                  progress=progress)
         s = collect(src, cfg.demos_per_task, d / "episodes", seed=MW_DEMO_VARIANTS.start, progress=progress,
                     max_steps=cfg.max_steps)
         return {"tasks": {k: {"success_rate": v.get("success_rate")} for k, v in s["tasks"].items()}}
 
-    runner.run("demos", {"tasks": src, "n": cfg.demos_per_task, "max_steps": cfg.max_steps}, demos)
+    runner.run("demos", {"tasks": src, "n": cfg.demos_per_task, "max_steps": cfg.max_steps, **obs_key}, demos)
 
     # 2. behaviour cloning ---------------------------------------------------------------------------------
     def policy_stage(d: Path) -> dict[str, Any]:
         from echo_vla.policies.tiny_pi0 import PolicyTrainConfig, TinyPi0, train_policy
 
         eps = [e for e in read_episodes(runner.dir("demos") / "episodes") if e.success]
-        policy = TinyPi0.from_config()
+        if not eps:
+            raise RuntimeError("no successful expert demonstration to train the policy on")
+        policy = (TinyPi0.from_config(state_dim=prof.state_dim, action_dim=prof.action_dim) if libero
+                  else TinyPi0.from_config())
         hist = train_policy(policy, eps, PolicyTrainConfig(steps=cfg.bc_steps, batch_size=cfg.bc_batch,
                                                            seed=cfg.seed, progress=progress))
         policy.save(d / "policy")
@@ -165,14 +326,27 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
         bp = TinyPi0BatchPolicy(policy, seed=cfg.seed)
         per_task = {}
         for spec in src:
-            seeds = list(range(MW_MEMORY_VARIANTS.start, MW_MEMORY_VARIANTS.start + cfg.rollouts_per_task))
-            res = run_batch(spec, seeds, bp, replan_every=cfg.replan_every, max_steps=cfg.max_steps, record=True,
-                            policy_name="tiny_pi0")
-            for ep, s in zip(res.episodes, seeds, strict=True):
+            seeds = list(range(prof.memory_states.start, prof.memory_states.start + cfg.rollouts_per_task))
+            if libero:  # a few environments at a time (memory), reset for every block
+                envs = [make_env(spec, **prof.env_kwargs) for _ in range(min(prof.batch, len(seeds)))]
+                try:
+                    episodes = []
+                    for i in range(0, len(seeds), prof.batch):
+                        block = seeds[i: i + prof.batch]
+                        episodes += run_batch(spec, block, bp, replan_every=cfg.replan_every,
+                                              max_steps=cfg.max_steps, record=True, policy_name="tiny_pi0",
+                                              envs=envs[: len(block)], init_states=block).episodes
+                finally:
+                    for env in envs:
+                        env.close()
+            else:
+                episodes = run_batch(spec, seeds, bp, replan_every=cfg.replan_every, max_steps=cfg.max_steps,
+                                     record=True, policy_name="tiny_pi0").episodes
+            for ep, s in zip(episodes, seeds, strict=True):
                 ep.episode_id = f"{spec.replace(':', '-')}-seed{s}"
                 writer.write(ep)
-            per_task[spec] = {"success_rate": sum(e.success for e in res.episodes) / len(res.episodes),
-                              "verified": sum(bool(e.verified) for e in res.episodes)}
+            per_task[spec] = {"success_rate": sum(e.success for e in episodes) / len(episodes),
+                              "verified": sum(bool(e.verified) for e in episodes)}
             log(f"  {spec:<38} success {per_task[spec]['success_rate']:.2f} verified {per_task[spec]['verified']}")
         return {"tasks": per_task}
 
@@ -181,6 +355,14 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
 
     # 4. hyperbolic autoencoder ------------------------------------------------------------------------------
     from .pipeline import build_bank, hae_episodes, memory_entries, usable
+
+    def memory_episodes() -> list[Any]:
+        eps = usable(read_episodes(runner.dir("rollouts") / "episodes"))
+        if cfg.memory_source == "rollouts+demos":
+            eps += _demo_memory_episodes(policy, list(read_episodes(runner.dir("demos") / "episodes")))
+        return eps
+
+    mem_key = {"memory_source": cfg.memory_source} if cfg.memory_source != "rollouts" else {}
 
     def hae_stage(d: Path) -> dict[str, Any]:
         from echo_vla.hae import (
@@ -192,7 +374,7 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
             train_hae,
         )
 
-        eps = usable(read_episodes(runner.dir("rollouts") / "episodes"))
+        eps = memory_episodes()
         if not eps:
             raise RuntimeError("no verified successful rollouts: the policy solved nothing; raise bc_steps")
         pairs = PairDataset.from_episodes(hae_episodes(eps))
@@ -207,7 +389,7 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
         return {"pairs": len(pairs), "episodes": len(eps), "metrics": {k: float(v) for k, v in metrics.items()}}
 
     runner.run("hae", {"steps": cfg.hae_steps, "latent": cfg.latent_dim, "hidden": cfg.hae_hidden,
-                       "min_radius": cfg.hae_min_radius, "norm_weight": cfg.hae_norm_weight}, hae_stage,
+                       "min_radius": cfg.hae_min_radius, "norm_weight": cfg.hae_norm_weight, **mem_key}, hae_stage,
                after=("rollouts",))
     from echo_vla.hae import load_hae
 
@@ -215,7 +397,7 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
 
     # 5. memory banks ------------------------------------------------------------------------------------------
     def memory_stage(d: Path) -> dict[str, Any]:
-        eps = usable(read_episodes(runner.dir("rollouts") / "episodes"))
+        eps = memory_episodes()
         from echo_vla.memory import ConeTreeConfig
 
         entries = memory_entries(hae, eps, policy.config.chunk_size)
@@ -228,7 +410,8 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
             bank.close()
         return out
 
-    runner.run("memory", {"leaf_capacity": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split}, memory_stage,
+    runner.run("memory", {"leaf_capacity": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split, **mem_key},
+               memory_stage,
                after=("hae",))
 
     def open_bank(variant: str):
@@ -282,9 +465,9 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
                                                                                  record_traces=v == "echo")))
         return specs, banks
 
-    def eval_stage(d: Path, tasks: list[str], names: tuple[str, ...], episodes: int) -> dict[str, Any]:
-        protocol = ProtocolConfig(tasks=tasks, seeds=cfg.eval_seeds, episodes=episodes, max_steps=cfg.max_steps,
-                                  replan_every=cfg.replan_every)
+    def eval_stage(d: Path, tasks: list[str], names: tuple[str, ...], episodes: int,
+                   max_steps: int) -> dict[str, Any]:
+        protocol = prof.protocol(tasks, cfg.eval_seeds, episodes, max_steps, cfg.replan_every)
         from .traces import write_traces
 
         specs, banks = variant_specs(names)
@@ -301,12 +484,13 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
         return {r.variant: {k: v for k, v in r.to_json(with_outcomes=False).items()} for r in results}
 
     runner.run("ablation", {"tasks": src, "seeds": cfg.eval_seeds, "n": cfg.eval_episodes, "variants": cfg.variants,
-                            "max_steps": cfg.max_steps, "replan": cfg.replan_every},
-               lambda d: eval_stage(d, src, cfg.variants, cfg.eval_episodes), after=("pathway",))
+                            "max_steps": cfg.max_steps, "replan": cfg.replan_every, **obs_key},
+               lambda d: eval_stage(d, src, cfg.variants, cfg.eval_episodes, cfg.max_steps), after=("pathway",))
     cross_variants = tuple(v for v in ("vanilla", "echo") if v in cfg.variants)
+    cross_steps = cfg.cross_max_steps or cfg.max_steps
     runner.run("cross_task", {"tasks": tgt, "seeds": cfg.eval_seeds, "n": cfg.cross_episodes,
-                              "variants": cross_variants, "max_steps": cfg.max_steps},
-               lambda d: eval_stage(d, tgt, cross_variants, cfg.cross_episodes), after=("pathway",))
+                              "variants": cross_variants, "max_steps": cross_steps, **obs_key},
+               lambda d: eval_stage(d, tgt, cross_variants, cfg.cross_episodes, cross_steps), after=("pathway",))
 
     # 9. figures ------------------------------------------------------------------------------------------------
     if cfg.figures:
@@ -391,4 +575,4 @@ def load_summary(run_dir: str | Path) -> dict[str, Any]:
     return json.loads((Path(run_dir) / "summary.json").read_text())
 
 
-__all__ = ["DemoConfig", "run_demo", "summary_markdown", "load_summary"]
+__all__ = ["DemoConfig", "EnvProfile", "ENV_PROFILES", "run_demo", "summary_markdown", "load_summary"]

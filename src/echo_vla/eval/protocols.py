@@ -1,7 +1,8 @@
 """Evaluation protocols (Table 1, Fig. 3, Table 3): which episodes, which seeds, how results pool.
 
 * **Standard**: every task of a suite, ``episodes`` trials per task and evaluation seed; LIBERO trial ``i``
-  uses init state ``i`` (50 per task by default, as the official protocol), Meta-World trial ``i`` uses goal
+  uses init state ``init_offset + i`` (offset 0 and 50 trials per task by default, as the official protocol;
+  the demo holds out init states 35-49 with ``init_offset=35``), Meta-World trial ``i`` uses goal
   variant ``heldout_offset + i`` so that evaluated goals are disjoint from those memories were built from.
   Success is reported per task and as mean +- std over seeds.
 * **Ablation**: the six variants of Table 3 on the same tasks, trials, memory bank and fusion settings.
@@ -40,6 +41,8 @@ class ProtocolConfig:
     replan_every: int = 5
     batch: int = 32  # trials of one task stepped together (environments are shared by the variants)
     heldout_offset: int = MW_EVAL_VARIANTS.start
+    init_offset: int = 0  # LIBERO: trial i uses init state init_offset + i
+    env_kwargs: dict[str, Any] = field(default_factory=dict)  # for make_env (e.g. LIBERO object_state)
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -48,15 +51,18 @@ class ProtocolConfig:
             raise ValueError("episodes, batch and replan_every must be >= 1")
         if not self.seeds:
             raise ValueError("the protocol needs at least one seed")
+        if self.init_offset < 0:
+            raise ValueError(f"init_offset must be >= 0, got {self.init_offset}")
 
     def env_seeds(self, task: str, seed: int) -> list[int]:
         """Environment seeds of the trials of ``task`` under evaluation seed ``seed``.
 
         Meta-World: ``variant = env_seed % 50`` walks the held-out goal variants, and the seed block shifts
-        the environment's reset randomness. LIBERO: the trial index is the init-state index.
+        the environment's reset randomness. LIBERO: trial ``i`` is init state ``init_offset + i`` (the
+        environment seed and the init-state index coincide, as in the official protocol).
         """
         if task.startswith("libero:"):
-            return list(range(self.episodes))
+            return list(range(self.init_offset, self.init_offset + self.episodes))
         n_heldout = MW_NUM_VARIANTS - self.heldout_offset
         return [MW_NUM_VARIANTS * (1000 + seed) + self.heldout_offset + (i % n_heldout) for i in range(self.episodes)]
 
@@ -84,7 +90,8 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
     Trials of one task (all seeds together) run as one batch, and the environments built for a batch serve
     every variant in turn: each variant sees exactly the same initial states and noise seeds. ``traces``
     maps a variant name to a list that receives its per-lookup retrieval traces (tagged with task, seed and
-    episode) when its policy records them (``TinyPi0BatchPolicy(record_traces=True)``).
+    episode) when its policy records them (``TinyPi0BatchPolicy(record_traces=True)``). At most ``batch``
+    environments are open at a time (a LIBERO environment holds ~0.5 GB).
     """
     from echo_vla.envs import make_env
 
@@ -94,16 +101,21 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
     for task in protocol.tasks:
         rows = [(int(seed), trial, env_seed) for seed in protocol.seeds
                 for trial, env_seed in enumerate(protocol.env_seeds(task, int(seed)))]
-        for start in range(0, len(rows), protocol.batch):
-            block = rows[start: start + protocol.batch]
-            envs = [make_env(task) for _ in block]
-            try:
+        libero = task.startswith("libero:")
+        # one set of environments per task serves every block and variant (every run_batch resets them)
+        n_envs = min(protocol.batch, len(rows))
+        task_envs = [make_env(task, **protocol.env_kwargs) for _ in range(n_envs)]
+        try:
+            for start in range(0, len(rows), protocol.batch):
+                block = rows[start: start + protocol.batch]
+                envs = task_envs[: len(block)]
                 for v in variants:
                     policy = v.make(block[0][0])
                     try:
                         res = run_batch(task, [r[2] for r in block], policy, replan_every=protocol.replan_every,
                                         max_steps=protocol.max_steps, policy_name=v.name, envs=envs,
-                                        row_seeds=[noise_seed(r[0], r[1]) for r in block])
+                                        row_seeds=[noise_seed(r[0], r[1]) for r in block],
+                                        init_states=[r[2] for r in block] if libero else None)
                         recorded = getattr(policy, "traces", None)
                     finally:
                         close = getattr(policy, "close", None)
@@ -121,9 +133,9 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
                                                    "success": bool(ep.success)})
                     bar.update(len(block))
                     bar.set_postfix(variant=v.name)
-            finally:
-                for env in envs:
-                    env.close()
+        finally:
+            for env in task_envs:
+                env.close()
     bar.close()
     results = [aggregate(v.name, outcomes[v.name]) for v in variants]
     if log is not None:

@@ -149,12 +149,17 @@ def run_batch(
     policy_name: str = "policy",
     envs: Sequence[Env] | None = None,
     row_seeds: Sequence[int] | None = None,
+    init_states: Sequence[int | None] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> BatchRolloutResult:
     """Roll ``policy`` out on ``len(seeds)`` episodes of task ``spec`` in lockstep.
 
     ``record=True`` stores every step's hidden state, the instruction hidden state and the judge's sub-goal
     events and verdict (what memory building needs); otherwise only states, actions and success are kept.
-    ``envs`` reuses already-built environments (one per seed); ``row_seeds`` seeds each row's policy noise.
+    ``envs`` reuses already-built environments (one per seed); ``row_seeds`` seeds each row's policy noise;
+    ``init_states`` picks each row's initial state explicitly (LIBERO init-state index, Meta-World goal
+    variant; default: the environment's own ``seed``-derived choice); ``env_kwargs`` go to ``make_env`` when
+    the environments are built here (e.g. ``{"object_state": True}`` for LIBERO).
     """
     from echo_vla.subgoals import SubgoalTracker, gate_episode
 
@@ -162,7 +167,9 @@ def run_batch(
     if B == 0:
         raise ValueError("run_batch needs at least one seed")
     own_envs = envs is None
-    envs = list(envs) if envs is not None else [make_env(spec) for _ in range(B)]
+    if init_states is not None and len(init_states) != B:
+        raise ValueError(f"{len(init_states)} init states for {B} seeds")
+    envs = list(envs) if envs is not None else [make_env(spec, **(env_kwargs or {})) for _ in range(B)]
     if len(envs) != B:
         raise ValueError(f"{len(envs)} environments for {B} seeds")
     H = int(policy.chunk_size)
@@ -171,7 +178,9 @@ def run_batch(
         raise ValueError(f"replan_every must be in [1, {H}], got {every}")
     t0 = time.perf_counter()
     try:
-        obs = [env.reset(seed=int(s)) for env, s in zip(envs, seeds, strict=True)]
+        inits = list(init_states) if init_states is not None else [None] * B
+        obs = [env.reset(seed=int(s), init_state=None if i is None else int(i))
+               for env, s, i in zip(envs, seeds, inits, strict=True)]
         instruction = envs[0].instruction
         extra: dict[str, Any] = {}
         params = _reset_params(policy)
@@ -236,7 +245,7 @@ def run_batch(
                 instruction=instruction, task=spec, suite=envs[b].suite,
                 state=np.stack(states[b]) if states[b] else np.zeros((0, current.shape[1]), np.float32),
                 action=np.stack(actions[b]) if actions[b] else np.zeros((0, envs[b].action_dim), np.float32),
-                success=bool(success[b]), seed=int(seeds[b]),
+                success=bool(success[b]), seed=int(seeds[b]), init_state=getattr(envs[b], "init_state", None),
                 hidden=np.stack(hiddens[b]) if record and hiddens[b] else None,
                 instruction_hidden=instr_hidden, policy=policy_name,
                 meta={"replan_every": every, "max_steps": limit},
