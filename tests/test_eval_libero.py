@@ -120,3 +120,56 @@ def test_libero_demo_pipeline_end_to_end_at_tiny_size(tmp_path):
     again = run_demo(cfg, run, progress=False, log=lambda s: None)
     assert all(s["cached"] for s in again["stages"].values())
     assert again["variants"] == summary["variants"]
+
+
+def _rot(axis_angle):
+    """Rodrigues' formula (test helper)."""
+    v = np.asarray(axis_angle, dtype=np.float64)
+    th = np.linalg.norm(v)
+    k = v / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+
+
+def test_rotation_log_inverts_rodrigues():
+    from echo_vla.eval.demo import rotation_log
+
+    for v in ([0.3, -0.2, 0.1], [0.0, 0.0, 1.2], [-0.01, 0.02, 0.0]):
+        np.testing.assert_allclose(rotation_log(_rot(v)), v, atol=1e-9)
+    np.testing.assert_array_equal(rotation_log(np.eye(3)), 0.0)
+
+
+def test_corrective_expert_labels_are_clean_and_rotate_the_hand_back():
+    from types import SimpleNamespace
+
+    from echo_vla.eval.demo import CorrectiveExpert
+
+    xmat = np.zeros((1, 9))
+    raw = SimpleNamespace(sim=SimpleNamespace(data=SimpleNamespace(site_xmat=xmat)),
+                          robots=[SimpleNamespace(eef_site_id=0)])
+
+    class Fake:
+        env = SimpleNamespace(raw=raw)
+
+        def reset(self, instruction):
+            pass
+
+        def __call__(self, obs):
+            return np.array([0.5, -0.5, 0.0, 0, 0, 0, 1.0], dtype=np.float32)
+
+    r0 = _rot([np.pi - 0.1, 0.05, 0.0])  # a hand pointing down, as in LIBERO
+    xmat[0] = r0.reshape(-1)
+    actor = CorrectiveExpert(Fake(), std=0.1, seed=0, rot_gain=0.5)
+    actor.reset("task")
+    first = actor({})
+    np.testing.assert_allclose(actor.labels[0], [0.5, -0.5, 0.0, 0, 0, 0, 1.0], atol=1e-6)  # no drift: no rotation
+    assert np.abs(first[:6] - actor.labels[0][:6]).max() > 0 and first[6] == 1.0  # noise, never on the gripper
+    drift = np.array([0.0, 0.0, 0.2])
+    xmat[0] = (_rot(drift) @ r0).reshape(-1)  # the hand turned 0.2 rad about world z
+    actor({})
+    np.testing.assert_allclose(actor.labels[1][3:6], -0.5 * drift / 0.5, atol=1e-6)  # command the turn back
+    np.testing.assert_allclose(actor.labels[1][:3], [0.5, -0.5, 0.0])
+    with pytest.raises(ValueError, match="demo_noise"):
+        CorrectiveExpert(Fake(), std=-1.0, seed=0)
+    with pytest.raises(ValueError, match="LIBERO-only"):
+        DemoConfig(demo_noise=0.1)

@@ -15,7 +15,8 @@ def register(app: typer.Typer) -> None:
 
 
 def demo_cmd(
-    out: Path = typer.Option(Path("runs/demo"), "--out", help="Run folder (stages are cached inside it)."),
+    out: Path | None = typer.Option(None, "--out", help="Run folder (stages are cached inside it); default "
+                                    "runs/demo (Meta-World) or runs/demo_libero."),
     small: bool = typer.Option(False, "--small", help="A reduced size (a few episodes per stage) for smoke runs."),
     set_: list[str] = typer.Option([], "--set", help="Override a DemoConfig field: --set bc_steps=500 (repeatable)."),
     force: bool = typer.Option(False, "--force", help="Re-run every stage even if cached."),
@@ -32,6 +33,8 @@ def demo_cmd(
         cfg = base.override([f"seed={seed}", *set_])
     except (ValueError, TypeError) as exc:
         raise typer.BadParameter(str(exc)) from None
+    # one folder per simulator: a LIBERO run must not invalidate (and clear) the cached Meta-World stages
+    out = out or Path("runs/demo" if cfg.env == "metaworld" else f"runs/demo_{cfg.env}")
     summary = run_demo(cfg, out, force=force, progress=not quiet, log=typer.echo)
     typer.echo("")
     typer.echo(summary_markdown(summary))
@@ -50,6 +53,11 @@ def eval_cmd(
     max_steps: int | None = typer.Option(None, "--max-steps", help="Step limit (default: the suite's official)."),
     replan_every: int = typer.Option(5, "--replan-every", min=1, help="Actions executed per chunk."),
     alpha_0: float | None = typer.Option(None, "--alpha-0", help="Override the injection strength alpha_0."),
+    object_slots: int = typer.Option(0, "--object-slots", min=0, help="LIBERO: append the goal objects' positions "
+                                     "(this many slots, privileged) to the state, as `demo --env libero` "
+                                     "policies expect (3); 0: the default 8-d state."),
+    init_offset: int = typer.Option(0, "--init-offset", min=0, help="LIBERO: trial i uses init state "
+                                    "OFFSET + i (the demo's held-out states start at 35)."),
     out: Path = typer.Option(Path("runs/eval"), "--out", help="Folder for results.json / results.md."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
@@ -64,7 +72,9 @@ def eval_cmd(
         try:
             protocol = ProtocolConfig(tasks=[t.strip() for t in tasks.split(",") if t.strip()],
                                       seeds=[int(s) for s in seeds.split(",") if s.strip()], episodes=episodes,
-                                      max_steps=max_steps, replan_every=replan_every)
+                                      max_steps=max_steps, replan_every=replan_every, init_offset=init_offset,
+                                      env_kwargs={"object_state": True, "object_slots": object_slots}
+                                      if object_slots else {})
             stack = load_stack(policy, variant=variant, hae=hae, memory=memory, pathway=pathway)
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from None

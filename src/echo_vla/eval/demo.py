@@ -99,7 +99,8 @@ ENV_PROFILES: dict[str, EnvProfile] = {
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "metaworld": {"source_tasks": SOURCE_TASKS, "target_tasks": TARGET_TASKS, "demos_per_task": 25,
                   "bc_steps": 2000, "rollouts_per_task": 10, "pathway_steps": 400, "eval_seeds": (0, 1, 2),
-                  "eval_episodes": 5, "cross_episodes": 5, "max_steps": 150, "memory_source": "rollouts"},
+                  "eval_episodes": 5, "cross_episodes": 5, "max_steps": 150, "memory_source": "rollouts",
+                  "demo_noise": 0.0},
     # sized for < 30 min on 2 shared cores: LIBERO physics runs ~40-50 steps/s, a solved Object task takes
     # ~145 steps and a two-object LIBERO-10 task ~280 under the privileged controller
     "libero": {"source_tasks": LIBERO_SOURCE_TASKS, "target_tasks": LIBERO_TARGET_TASKS, "demos_per_task": 20,
@@ -107,7 +108,9 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
                "eval_episodes": 3, "cross_episodes": 2, "max_steps": 200, "cross_max_steps": 320,
                # an Object task has one goal predicate, so a rollout gives one memory: the verified expert
                # demos (re-encoded through the policy) join the verified successful rollouts
-               "memory_source": "rollouts+demos"},
+               "memory_source": "rollouts+demos",
+               # 0.1 action units (~5 mm per step) keeps the controller's success >90% (0.2: ~67%)
+               "demo_noise": 0.1},
 }
 MEMORY_SOURCES = ("rollouts", "rollouts+demos")
 
@@ -145,6 +148,7 @@ class DemoConfig:
     max_steps: int | None = None
     cross_max_steps: int | None = None  # Meta-World: max_steps; LIBERO-10 targets need longer than the sources
     memory_source: str | None = None  # "rollouts" | "rollouts+demos" (see ENV_DEFAULTS)
+    demo_noise: float | None = None  # LIBERO: DART noise std on executed demo actions (CorrectiveExpert)
     replan_every: int = 5
     variants: tuple[str, ...] = VARIANTS
     seed: int = 0
@@ -161,6 +165,9 @@ class DemoConfig:
             raise ValueError(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
         if self.memory_source not in MEMORY_SOURCES:
             raise ValueError(f"memory_source must be one of {', '.join(MEMORY_SOURCES)}, got {self.memory_source!r}")
+        if self.demo_noise < 0 or (self.demo_noise > 0 and self.env != "libero"):
+            raise ValueError(f"demo_noise must be >= 0 and is LIBERO-only (Meta-World's experts collect clean "
+                             f"demos), got {self.demo_noise} for env={self.env!r}")
         prof = self.profile
         if self.demos_per_task > len(prof.demo_states) or self.rollouts_per_task > len(prof.memory_states):
             raise ValueError(f"demos_per_task <= {len(prof.demo_states)} and rollouts_per_task <= "
@@ -222,10 +229,80 @@ class DemoConfig:
         return DemoConfig(**values)
 
 
+def rotation_log(r: Any) -> Any:
+    """Axis-angle vector of a rotation matrix (the SO(3) log map), ``theta * axis`` with
+    ``theta = arccos((tr R - 1) / 2)`` and ``axis = vee(R - R^T) / (2 sin theta)``; zero for tiny angles.
+    Meant for small corrections (``theta`` well below pi, where the axis is ill-conditioned)."""
+    import numpy as np
+
+    r = np.asarray(r, dtype=np.float64)
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    theta = float(np.arccos(cos))
+    if theta < 1e-9:
+        return np.zeros(3)
+    vee = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return theta * vee / (2.0 * np.sin(theta))
+
+
+class CorrectiveExpert:
+    """The LIBERO scripted controller as a demonstrator for behaviour cloning (DART-style collection).
+
+    * Orientation hold: the controller sends zero rotation deltas (OSC_POSE then keeps whatever orientation
+      the hand has), so its demos never show how to undo a rotation. The label adds a proportional rotation
+      command back to the hand's orientation at episode start, ``a_rot = clip(k * log(R_0 R_t^T) / 0.5)``
+      (world-frame axis-angle; OSC maps a unit rotation action to 0.5 rad). On a clean run it is ~0.
+    * Noise: the environment executes the label plus Gaussian noise (``std`` on the position deltas,
+      ``rot_std`` on the rotation deltas), while ``labels`` keeps the clean actions that BC imitates.
+
+    LIBERO's official init states differ by millimetres, so clean demos trace one thin tube of states; a
+    cloned policy whose small errors (e.g. flow-matching noise on the rotation dimensions) drift it off that
+    tube has never seen a correction. The noise shows it the controller's recoveries.
+    """
+
+    ROT_SCALE = 0.5  # rad per unit rotation action (robosuite OSC_POSE default output range)
+
+    def __init__(self, expert: Any, std: float, seed: int, *, rot_std: float | None = None,
+                 rot_gain: float = 0.5) -> None:
+        import numpy as np
+
+        if std < 0 or (rot_std is not None and rot_std < 0):
+            raise ValueError(f"demo_noise must be >= 0, got {std}")
+        self.expert, self.std = expert, float(std)
+        self.rot_std = float(std / 2 if rot_std is None else rot_std)
+        self.rot_gain = float(rot_gain)
+        self.rng = np.random.default_rng(seed)
+        self.labels: list[Any] = []
+        self.name = getattr(expert, "name", "expert")
+        self._r0: Any = None
+
+    def _hand(self) -> Any:
+        raw = self.expert.env.raw
+        return raw.sim.data.site_xmat[raw.robots[0].eef_site_id].reshape(3, 3).copy()
+
+    def reset(self, instruction: str) -> None:
+        self.labels = []
+        self.expert.reset(instruction)
+        self._r0 = self._hand()
+
+    def __call__(self, obs: dict[str, Any]) -> Any:
+        import numpy as np
+
+        label = np.asarray(self.expert(obs), dtype=np.float32).copy()
+        err = rotation_log(self._r0 @ self._hand().T)
+        label[3:6] = np.clip(self.rot_gain * err / self.ROT_SCALE, -1.0, 1.0)
+        self.labels.append(label.copy())
+        noisy = label.copy()
+        noisy[:3] += self.rng.normal(0.0, self.std, 3).astype(np.float32)
+        noisy[3:6] += self.rng.normal(0.0, self.rot_std, 3).astype(np.float32)
+        return noisy
+
+
 def _collect_demos(prof: EnvProfile, specs: list[str], n: int, out: Path, *, max_steps: int,
-                   progress: bool) -> dict[str, Any]:
+                   progress: bool, noise: float = 0.0, seed: int = 0) -> dict[str, Any]:
     """Scripted-expert demonstrations on ``prof.demo_states`` (LIBERO: init state i for demo i), written as
-    episodes; for environments that need ``prof.env_kwargs`` (the generic collector builds plain ones)."""
+    episodes; for environments that need ``prof.env_kwargs`` (the generic collector builds plain ones).
+    ``noise > 0`` executes noisy actions and stores the clean labels (:class:`CorrectiveExpert`)."""
+    import numpy as np
     from tqdm import tqdm
 
     from echo_vla.envs import EpisodeWriter, expert_for, make_env
@@ -234,13 +311,17 @@ def _collect_demos(prof: EnvProfile, specs: list[str], n: int, out: Path, *, max
     writer = EpisodeWriter(out)
     tasks: dict[str, Any] = {}
     bar = tqdm(total=len(specs) * n, desc="collect", unit="ep", disable=not progress)
-    for spec in specs:
+    for k, spec in enumerate(specs):
         env = make_env(spec, **prof.env_kwargs)
         try:
             expert = expert_for(env)
+            actor = CorrectiveExpert(expert, noise, 1000 * seed + k) if noise > 0 else expert
             succ = 0
             for i in prof.demo_states[:n]:
-                ep = rollout(env, expert, seed=i, init_state=i, max_steps=max_steps)
+                ep = rollout(env, actor, seed=i, init_state=i, max_steps=max_steps)
+                if noise > 0:
+                    ep.action = np.stack(actor.labels).astype(np.float32)
+                    ep.meta["demo_noise"] = noise
                 ep.episode_id = f"{spec.replace(':', '-')}-seed{i}"
                 writer.write(ep)
                 succ += ep.success
@@ -292,12 +373,13 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
     def demos(d: Path) -> dict[str, Any]:
         if libero:
             return _collect_demos(prof, src, cfg.demos_per_task, d / "episodes", max_steps=cfg.max_steps,
-                                  progress=progress)
+                                  progress=progress, noise=cfg.demo_noise, seed=cfg.seed)
         s = collect(src, cfg.demos_per_task, d / "episodes", seed=MW_DEMO_VARIANTS.start, progress=progress,
                     max_steps=cfg.max_steps)
         return {"tasks": {k: {"success_rate": v.get("success_rate")} for k, v in s["tasks"].items()}}
 
-    runner.run("demos", {"tasks": src, "n": cfg.demos_per_task, "max_steps": cfg.max_steps, **obs_key}, demos)
+    demo_key = {**obs_key, "noise": cfg.demo_noise, "seed": cfg.seed, "labels": "orientation-hold"} if libero else {}
+    runner.run("demos", {"tasks": src, "n": cfg.demos_per_task, "max_steps": cfg.max_steps, **demo_key}, demos)
 
     # 2. behaviour cloning ---------------------------------------------------------------------------------
     def policy_stage(d: Path) -> dict[str, Any]:
