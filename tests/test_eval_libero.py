@@ -70,8 +70,8 @@ def test_object_state_appends_goal_object_positions_and_keeps_default_observatio
         soup = raw.sim.data.body_xpos[raw.obj_body_id["alphabet_soup_1"]]
         np.testing.assert_allclose(obs["state"][8:11], soup, atol=1e-6)
         np.testing.assert_array_equal(obs["state"][17:], 0.0)  # the padded slot
-        # positions follow the simulation: after settling they differ from the first frame only by physics
-        assert np.all(np.abs(obs["state"][8:17]) < 2.0)
+        basket = raw.sim.data.site_xpos[raw.sim.model.site_name2id("basket_1_contain_region")]
+        np.testing.assert_allclose(obs["state"][11:14], basket, atol=1e-6)
         assert env.init_state == 3
     finally:
         env.close()
@@ -79,6 +79,45 @@ def test_object_state_appends_goal_object_positions_and_keeps_default_observatio
         make_env("libero:libero_10:0", object_state=True, object_slots=2)
     with pytest.raises(ValueError, match="needs object_state"):
         make_env("libero:libero_10:0", object_slots=3)
+
+
+class _Still:
+    """A batch policy that holds still with the gripper open (for recording tests)."""
+
+    chunk_size = 4
+
+    def reset(self, instruction, batch):
+        self.batch = batch
+
+    def act(self, states):
+        a = np.zeros((len(states), 4, 7), np.float32)
+        a[..., 6] = -1.0
+        return a
+
+    def hidden(self, states):
+        return np.ones((len(states), 5), np.float32)
+
+    def instruction_hidden(self):
+        return np.zeros(5, np.float32)
+
+
+@pytest.mark.sim
+def test_recorded_libero_batch_rollouts_keep_init_states_and_per_step_signals():
+    """LIBERO's oracle check reads the last frame of every goal predicate's signal: batched rollouts must
+    record them (as envs.rollout does), or no policy rollout could ever be verified."""
+    pytest.importorskip("libero.libero")
+    from echo_vla.eval.rollouts import run_batch
+
+    res = run_batch("libero:libero_object:0", [40, 41], _Still(), max_steps=6, record=True, init_states=[40, 41],
+                    env_kwargs={"object_state": True, "object_slots": 3})
+    for ep, init in zip(res.episodes, [40, 41], strict=True):
+        assert ep.init_state == init and ep.state.shape == (6, 17) and ep.hidden.shape == (6, 5)
+        assert set(ep.signals) == {"in(alphabet_soup_1, basket_1_contain_region)"}
+        assert ep.signals["in(alphabet_soup_1, basket_1_contain_region)"].shape == (6,)
+        assert not ep.success and ep.verified is False
+    with pytest.raises(ValueError, match="init states"):
+        run_batch("libero:libero_object:0", [40, 41], _Still(), init_states=[40])
+
 
 
 @pytest.mark.slow

@@ -51,11 +51,11 @@ from .stages import StageRunner
 SOURCE_TASKS = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v3",
                 "button-press-topdown-v3", "window-open-v3")
 TARGET_TASKS = ("drawer-open-v3", "door-close-v3", "lever-pull-v3")  # from ML10's test split
-# LIBERO-Object tasks whose objects reappear in the LIBERO-10 targets (alphabet soup, tomato sauce) plus two
-# more the privileged controller solves 3/3 (cream cheese, 1/3, is left out); the targets are the two
-# LIBERO-10 tasks it solves 3/3: "put both the alphabet soup and the {tomato sauce, cream cheese box} in the
-# basket", i.e. two picks in a scene never seen in the sources.
-LIBERO_SOURCE_TASKS = ("libero_object:0", "libero_object:5", "libero_object:4")
+# LIBERO-Object tasks whose objects reappear in LIBERO-10 (alphabet soup, tomato sauce, butter) and that the
+# privileged controller finishes in ~145 steps (salad dressing, bbq sauce, milk, orange juice take 190-215,
+# ketchup over 200, cream cheese fails 2/3); the targets are the two LIBERO-10 tasks it solves 3/3: "put both the
+# alphabet soup and the {tomato sauce, cream cheese box} in the basket", two picks in a scene never seen.
+LIBERO_SOURCE_TASKS = ("libero_object:0", "libero_object:5", "libero_object:6")
 LIBERO_TARGET_TASKS = ("libero_10:0", "libero_10:7")
 LIBERO_OBJECT_SLOTS = 3  # LIBERO-10 tasks 0/7 name 3 goal objects (two items + the basket); Object tasks 2
 
@@ -432,8 +432,10 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
             log(f"  {spec:<38} success {per_task[spec]['success_rate']:.2f} verified {per_task[spec]['verified']}")
         return {"tasks": per_task}
 
-    runner.run("rollouts", {"n": cfg.rollouts_per_task, "replan": cfg.replan_every, "max_steps": cfg.max_steps},
-               rollouts, after=("policy",))
+    # LIBERO's oracle verifies from per-step signals, which rollouts record since this key was added
+    roll_key = {"signals": True} if libero else {}
+    runner.run("rollouts", {"n": cfg.rollouts_per_task, "replan": cfg.replan_every, "max_steps": cfg.max_steps,
+                            **roll_key}, rollouts, after=("policy",))
 
     # 4. hyperbolic autoencoder ------------------------------------------------------------------------------
     from .pipeline import build_bank, hae_episodes, memory_entries, usable

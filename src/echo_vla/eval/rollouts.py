@@ -202,6 +202,8 @@ def run_batch(
                 trackers.append(tr)
         states = [[] for _ in range(B)]
         actions = [[] for _ in range(B)]
+        # per-step sub-goal signals, as envs.rollout records them: LIBERO's oracle check reads their last frame
+        signals = [{n: [] for n in env.subgoal_names()} for env in envs] if record else None
         hiddens = [[] for _ in range(B)]
         done = np.zeros(B, dtype=bool)
         success = np.zeros(B, dtype=bool)
@@ -233,6 +235,8 @@ def run_batch(
                 obs[b] = o
                 if record:
                     trackers[b].update(len(states[b]) - 1, o)
+                    for n, sig in signals[b].items():
+                        sig.append(bool(o["subgoals"].get(n, False)))
                 if d or o["success"]:
                     done[b] = True
                     success[b] = bool(o["success"])
@@ -251,6 +255,7 @@ def run_batch(
                 meta={"replan_every": every, "max_steps": limit},
             )
             if record:
+                ep.signals = {k: np.asarray(v, bool) for k, v in signals[b].items()}
                 if states[b]:
                     trackers[b].finish(len(states[b]) - 1)
                 ep.events = list(trackers[b].events)
