@@ -142,11 +142,11 @@ def test_libero_demo_pipeline_end_to_end_at_tiny_size(tmp_path):
         assert r["episodes"] == len(cfg.target_tasks) * len(cfg.eval_seeds) * cfg.cross_episodes
         assert 0 < r["mean_steps"] <= cfg.cross_max_steps
     width = ENV_PROFILES["libero"].state_dim
-    demos = read_episodes(run / "demos" / "episodes")
+    demos = list(read_episodes(run / "demos" / "episodes"))
     assert [e.init_state for e in demos] == list(range(cfg.demos_per_task))
     assert all(e.state.shape[1] == width and e.action.shape[1] == 7 for e in demos)
     assert any(e.success and e.verified for e in demos)  # the privileged controller solves Object task 0
-    rolls = read_episodes(run / "rollouts" / "episodes")
+    rolls = list(read_episodes(run / "rollouts" / "episodes"))
     assert sorted(e.init_state for e in rolls) == [25, 26]
     assert all(e.hidden is not None and e.hidden.shape[0] == e.state.shape[0] for e in rolls)
     # memories: one per sub-goal event of the verified successful episodes (rollouts + re-encoded demos)
