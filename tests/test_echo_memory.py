@@ -24,14 +24,6 @@ class FixedText:
         return pad_token_rows([torch.randn(4, self.dim, generator=g) for _ in instructions], self.dim)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 @pytest.fixture(scope="module")
 def world():
     torch.manual_seed(0)

@@ -15,14 +15,6 @@ from echo_vla.memory import ConeTree, EntryTable, MemoryEntry
 D, DE = 32, 16
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def world():
     torch.manual_seed(0)

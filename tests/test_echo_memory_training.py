@@ -23,14 +23,6 @@ class ConstantText:
         return pad_token_rows([torch.ones(1, self.dim) for _ in instructions], self.dim)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def _task_world(n_tasks: int, seed: int):
     """State = [task code (4), goal slot (2), noise (2)]; the goal slot is 0 while acting and filled only in
     the memory's recorded states; every action of task k equals its goal g_k."""

@@ -16,14 +16,6 @@ from echo_vla.eval.stages import StageRunner
 from echo_vla.fusion import VARIANTS
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def test_aggregate_is_mean_and_std_over_seeds():
     outs = [EpisodeOutcome("v", "t1", 0, i, i < 3, 10) for i in range(4)]  # seed 0: 3/4
     outs += [EpisodeOutcome("v", "t2", 1, i, i < 1, 20) for i in range(4)]  # seed 1: 1/4

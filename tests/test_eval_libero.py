@@ -7,19 +7,10 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from echo_vla.eval.demo import ENV_PROFILES, LIBERO_OBJECT_SLOTS, DemoConfig, run_demo
 from echo_vla.eval.protocols import ProtocolConfig
 from echo_vla.fusion import VARIANTS
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def test_libero_demo_states_are_disjoint_and_evaluation_uses_held_out_init_states():

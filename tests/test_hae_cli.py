@@ -4,21 +4,11 @@ from __future__ import annotations
 
 import json
 
-import pytest
 import torch
 from typer.testing import CliRunner
 
 from echo_vla.cli import app
 from echo_vla.hae import HierarchyGenerator, load_hae, save_pairs
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 ARGS = [
     "--latent-dim",

@@ -9,15 +9,6 @@ from echo_vla import geometry
 from echo_vla.hae import HAEConfig, HyperbolicAutoencoder, hae_loss, latent_norm_loss
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # The test machine's cores are shared; one thread is faster there and keeps timings stable.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _manifold_residual(z: torch.Tensor, c: float) -> torch.Tensor:
     """|<z, z>_L + 1/c| relative to z_0^2, in float64."""
     z = z.double()

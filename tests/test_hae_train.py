@@ -23,14 +23,6 @@ from echo_vla.hae.trainer import _evaluate
 IN_DIM = 64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def hierarchy():
     """12 tasks x 4 sub-goals in a 16-d source space, through a fixed random tanh map into R^64."""

@@ -30,14 +30,6 @@ class LengthText:
         return pad_token_rows(rows, self.dim)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def small(**kw) -> TinyPi0:
     torch.manual_seed(0)
     cfg = TinyPi0Config(state_dim=6, action_dim=3, chunk_size=5, width=32, depth=1, heads=4, expert_width=16,
