@@ -277,6 +277,12 @@ def test_latency_curves_pick_the_fastest_setting_that_reaches_the_recall():
     assert [r.n for r in curves["flat"]] == [1000, 10000]
     with pytest.raises(ValueError, match="p50_ms"):
         parse_latency([{"method": "x", "n": 10, "recall_at_10": 1.0, "p99_ms": 1.0}])
+    # the benchmark's bank save/open timing rows carry no recall: they are not search results
+    timing = {"method": "bank_open", "n": 1000, "param": "", "recall_at_10": None, "p50_ms": 3.2, "p99_ms": None}
+    assert parse_latency([timing, {"method": "flat", "n": 10, "recall_at_10": 1.0, "p50_ms": 1.0, "p99_ms": 2.0}]) \
+        == parse_latency([{"method": "flat", "n": 10, "recall_at_10": 1.0, "p50_ms": 1.0, "p99_ms": 2.0}])
+    with pytest.raises(ValueError, match="recall_at_10"):
+        parse_latency([{"method": "x", "n": 10, "recall_at_10": "high", "p50_ms": 1.0, "p99_ms": 1.0}])
 
 
 # ---------------------------------------------------------------------------------------------- trace table
