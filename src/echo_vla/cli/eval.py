@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
@@ -100,7 +99,7 @@ def ablate_cmd(
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """The six variants of Table 3 on the same memory bank, retrieval budget, fusion and injection."""
-    from echo_vla.eval.demo import DemoConfig
+    from echo_vla.eval.demo import DemoConfig, load_summary
     from echo_vla.eval.protocols import VariantSpec, evaluate_all
     from echo_vla.eval.results import markdown_table, write_json
     from echo_vla.eval.rollouts import TinyPi0BatchPolicy
@@ -113,7 +112,7 @@ def ablate_cmd(
     if not summary_file.is_file():
         raise typer.BadParameter(f"{run} holds no finished demo run (summary.json missing); run `echo-vla demo` first")
     cfg = DemoConfig(**{k: tuple(v) if isinstance(v, list) else v
-                        for k, v in json.loads(summary_file.read_text())["config"].items()})
+                        for k, v in load_summary(run)["config"].items()})
     prof = cfg.profile
     task_list = [t.strip() for t in tasks.split(",")] if tasks else [prof.spec(t) for t in cfg.source_tasks]
     protocol = prof.protocol(task_list, [int(s) for s in seeds.split(",")], episodes, cfg.max_steps,

@@ -10,7 +10,7 @@ _EXPORTS = {
     "DemoConfig": "demo", "run_demo": "demo", "summary_markdown": "demo",
     "ProtocolConfig": "protocols", "VariantSpec": "protocols", "evaluate": "protocols", "evaluate_all": "protocols",
     "EpisodeOutcome": "results", "VariantResult": "results", "aggregate": "results", "markdown_table": "results",
-    "TinyPi0BatchPolicy": "rollouts", "run_batch": "rollouts", "run_sequential": "rollouts",
+    "TinyPi0BatchPolicy": "rollouts", "run_batch": "rollouts",
     "Stack": "stack", "load_stack": "stack", "run_alpha_sweep": "stack",
     "StageRunner": "stages", "write_traces": "traces",
 }

@@ -6,13 +6,13 @@ has finished is frozen (its environment is no longer stepped) while the others g
 buffer and retrieval work on the batch row by row, exactly as they would for B separate robots.
 
 Policies without a batched interface (a LeRobot checkpoint, a remote server) go through
-``echo_vla.envs.rollout.rollout`` one episode at a time instead; see :func:`run_sequential`.
+``echo_vla.envs.rollout.rollout`` one episode at a time instead (``echo-vla eval --policy ws://...``).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -276,25 +276,3 @@ def _reset_params(policy: Any) -> set[str]:
         return set(inspect.signature(policy.reset).parameters)
     except (TypeError, ValueError):
         return set()
-
-
-def run_sequential(
-    spec: str,
-    seeds: Sequence[int],
-    make_policy: Callable[[Env], Any],
-    *,
-    max_steps: int | None = None,
-    policy_name: str = "policy",
-) -> BatchRolloutResult:
-    """One episode at a time through ``envs.rollout`` (for policies that act on one observation)."""
-    from echo_vla.envs.rollout import rollout
-
-    env = make_env(spec)
-    t0 = time.perf_counter()
-    try:
-        policy = make_policy(env)
-        eps = [rollout(env, policy, seed=int(s), max_steps=max_steps, policy_name=policy_name, privileged=False)
-               for s in seeds]
-    finally:
-        env.close()
-    return BatchRolloutResult(eps, time.perf_counter() - t0, 0)

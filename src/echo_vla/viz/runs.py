@@ -35,6 +35,16 @@ __all__ = [
 ]
 
 
+def _read_json(path: Path, what: str) -> Any:
+    """A JSON file's content; ``ValueError`` naming the file when it is missing or not JSON."""
+    if not path.is_file():
+        raise ValueError(f"no {what} at {path}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc.msg})") from None
+
+
 # ---------------------------------------------------------------------------------------------- traces
 def validate_trace(obj: Any, where: str) -> dict[str, Any]:
     """Check one trace record's shape; returns it as a dict. Raises ``ValueError`` naming the problem."""
@@ -135,13 +145,7 @@ def load_sweep(path: str | Path) -> AlphaSweep:
     path = Path(path)
     if path.is_dir():
         path = path / "sweep_alpha.json"
-    if not path.is_file():
-        raise ValueError(f"no alpha_0 sweep at {path}")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc.msg})") from None
-    return parse_sweep(data, str(path))
+    return parse_sweep(_read_json(path, "alpha_0 sweep"), str(path))
 
 
 # ---------------------------------------------------------------------------------------------- latency
@@ -186,13 +190,7 @@ def parse_latency(data: Any, where: str = "latency") -> list[LatencyRow]:
 
 def load_latency(path: str | Path) -> list[LatencyRow]:
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"no benchmark results at {path}")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc.msg})") from None
-    return parse_latency(data, str(path))
+    return parse_latency(_read_json(path, "benchmark results"), str(path))
 
 
 def latency_curves(rows: Iterable[LatencyRow], min_recall: float = 0.95) -> dict[str, list[LatencyRow]]:
