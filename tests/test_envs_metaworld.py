@@ -43,6 +43,36 @@ def test_env_contract_and_variants():
         make_env("metaworld:no-such-task-v3")
 
 
+def test_hidden_goal_and_initial_frame_options():
+    """The memory-matters observation: the goal is zeroed for the policy, the first frame rides along, the
+    expert still sees everything, and another variant_seed draws other configurations."""
+    plain = make_env("metaworld:reach-v3")
+    env = make_env("metaworld:reach-v3", hide_goal=True, initial_obs=True)
+    other = make_env("metaworld:reach-v3", hide_goal=True, initial_obs=True, variant_seed=7)
+    try:
+        full = plain.reset(seed=0, init_state=3)["state"]
+        obs = env.reset(seed=0, init_state=3)
+        assert env.state_dim == 57 and obs["state"].shape == (57,)
+        assert np.all(obs["state"][36:39] == 0.0) and np.abs(full[36:39]).sum() > 0.1
+        np.testing.assert_allclose(obs["privileged_state"], full)
+        np.testing.assert_allclose(env.goal, full[36:39])
+        np.testing.assert_allclose(obs["state"][39:], full[:18])  # the first frame
+        expert = expert_for(env)
+        for _ in range(15):
+            obs, _, done, _ = env.step(expert(obs))
+        assert not np.allclose(obs["state"][:3], full[:3])  # the hand moved ...
+        np.testing.assert_allclose(obs["state"][39:], full[:18])  # ... the first frame did not
+        ep = rollout(env, expert_for(env), seed=0, init_state=3, max_steps=150)
+        assert ep.success and ep.state.shape[1] == 57 and np.all(ep.state[:, 36:39] == 0.0)
+        moved = other.reset(seed=0, init_state=3)
+        assert not np.allclose(moved["privileged_state"][36:39], full[36:39])  # another draw of goals
+    finally:
+        for e in (plain, env, other):
+            e.close()
+    with pytest.raises(ValueError, match="variant_seed"):
+        make_env("metaworld:reach-v3", variant_seed=-1)
+
+
 @pytest.mark.parametrize("task", ["pick-place-v3", "drawer-open-v3"])
 def test_expert_succeeds_with_subgoal_events_in_order(task):
     env = make_env(f"metaworld:{task}")

@@ -4,6 +4,14 @@
 Meta-World's 39-d vector (hand xyz, gripper opening, object poses, goal); actions are 4-d (hand xyz
 delta, gripper effort; +1 closes). Sub-goal signals are the step ``info`` flags ``near_object``,
 ``grasp_success`` and ``success``.
+
+Partial observability (the memory-matters benchmark, ``docs/eval.md``): ``hide_goal=True`` zeroes the goal
+coordinates (``state[36:39]``) in what the policy sees, so a policy cannot know where the goal is from its
+observation; ``initial_obs=True`` appends the episode's first frame (hand, gripper, objects: the first 18
+coordinates as seen at reset) to every observation, the scene as it was when the task was given, the way a
+multi-frame VLA prefix keeps its first image. ``obs["privileged_state"]`` always holds the full 39-d vector for
+scripted experts and judges. ``variant_seed`` picks another set of 50 goal/object variations (Meta-World's
+``MT1(task, seed=variant_seed)``), so protocols can draw many distinct configurations.
 """
 
 from __future__ import annotations
@@ -49,6 +57,8 @@ INSTRUCTIONS = {
 }
 SUBGOAL_FLAGS = ("near_object", "grasp_success", "success")
 NUM_VARIANTS = 50  # goal/object variations per task in MT1
+GOAL_SLICE = slice(36, 39)  # the goal position in the 39-d observation
+FRAME_DIMS = 18  # hand xyz, gripper, object 1 pose (7), object 2 pose (7): one frame without the goal
 
 
 def instruction_for(task: str) -> str:
@@ -64,12 +74,12 @@ def all_tasks() -> list[str]:
 
 
 @functools.cache
-def _mt1(task: str) -> Any:
-    """The task's MT1 benchmark (its 50 goal variations). Building it samples every variation, which costs
-    about a second; the read-only result is shared by all environments of the task in a process."""
+def _mt1(task: str, seed: int = 0) -> Any:
+    """The task's MT1 benchmark (its 50 goal variations drawn with ``seed``). Building it samples every
+    variation, which costs about a second; the read-only result is shared by all environments of the task."""
     import metaworld
 
-    return metaworld.MT1(task, seed=0)
+    return metaworld.MT1(task, seed=seed)
 
 
 class MetaWorldEnv:
@@ -79,17 +89,21 @@ class MetaWorldEnv:
     suite = "metaworld"
 
     def __init__(self, task: str, *, render: bool = False, camera: str = "corner2", image_size: int = 224,
-                 max_steps: int | None = None) -> None:
+                 max_steps: int | None = None, hide_goal: bool = False, initial_obs: bool = False,
+                 variant_seed: int = 0) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
         import metaworld
 
         if task not in metaworld.MT1.ENV_NAMES:
             raise ValueError(f"unknown Meta-World task {task!r}; e.g. {', '.join(MT10[:4])}, ...")
+        if int(variant_seed) < 0:
+            raise ValueError(f"variant_seed must be >= 0, got {variant_seed}")
         self.task = task
         self.name = f"metaworld:{task}"
         self.instruction = instruction_for(task)
         self.render = render
-        self._bench = _mt1(task)
+        self.hide_goal, self.initial_obs, self.variant_seed = bool(hide_goal), bool(initial_obs), int(variant_seed)
+        self._bench = _mt1(task, self.variant_seed)
         kwargs: dict[str, Any] = {}
         if render:
             kwargs = {"render_mode": "rgb_array", "camera_name": camera, "width": image_size, "height": image_size}
@@ -97,8 +111,21 @@ class MetaWorldEnv:
         self.max_steps = int(max_steps or self._env.max_path_length)  # 500
         self.action_dim = int(self._env.action_space.shape[0])
         self._last_raw: np.ndarray | None = None
+        self._first: np.ndarray | None = None
         self._t = 0
         self.init_state: int | None = None
+
+    @property
+    def goal(self) -> np.ndarray:
+        """The current configuration's goal position (privileged: hidden from the policy by ``hide_goal``)."""
+        if self._last_raw is None:
+            raise RuntimeError("call reset() before reading the goal")
+        return np.asarray(self._last_raw[GOAL_SLICE], dtype=np.float32).copy()
+
+    @property
+    def state_dim(self) -> int:
+        """Width of ``obs["state"]``: 39, plus 18 with ``initial_obs``."""
+        return 39 + (FRAME_DIMS if self.initial_obs else 0)
 
     @property
     def raw(self) -> Any:
@@ -109,8 +136,15 @@ class MetaWorldEnv:
         return list(SUBGOAL_FLAGS)
 
     def _obs(self, raw: np.ndarray, info: dict[str, Any]) -> Obs:
+        full = np.asarray(raw, dtype=np.float32)
+        state = full.copy()
+        if self.hide_goal:
+            state[GOAL_SLICE] = 0.0
+        if self.initial_obs:
+            state = np.concatenate([state, self._first])
         obs: Obs = {
-            "state": np.asarray(raw, dtype=np.float32),
+            "state": state,
+            "privileged_state": full,
             "subgoals": {k: bool(info.get(k, 0.0) > 0.5) for k in SUBGOAL_FLAGS},
             "success": bool(info.get("success", 0.0) > 0.5),
             "instruction": self.instruction,
@@ -127,6 +161,7 @@ class MetaWorldEnv:
         self._env.set_task(self._bench.train_tasks[variant])
         raw, _ = self._env.reset(seed=seed)
         self._last_raw = raw
+        self._first = np.asarray(raw[:FRAME_DIMS], dtype=np.float32).copy()
         self._t = 0
         self.init_state = variant
         try:  # the reset returns no info; evaluate the flags of the initial state (some start true)
@@ -171,4 +206,6 @@ class MetaWorldExpert:
 
         with warnings.catch_warnings():  # the policies warn that their gains exceed the action range
             warnings.simplefilter("ignore", UserWarning)
-            return np.asarray(self._policy.get_action(np.asarray(obs["state"], dtype=np.float64)), dtype=np.float32)
+            # the privileged vector when the environment hides part of the state from the policy
+            state = obs.get("privileged_state", obs["state"])
+            return np.asarray(self._policy.get_action(np.asarray(state, dtype=np.float64)), dtype=np.float32)

@@ -169,4 +169,4 @@ def collect(specs: Sequence[str], episodes: int, out: str | Path, *, seed: int =
 
 def obs_for_policy(obs: Obs) -> Obs:
     """The observation without privileged simulator signals (what a learned policy may see)."""
-    return {k: v for k, v in obs.items() if k not in ("subgoals", "success")}
+    return {k: v for k, v in obs.items() if k not in ("subgoals", "success", "privileged_state")}
