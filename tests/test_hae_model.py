@@ -165,5 +165,25 @@ def test_nonfinite_encoder_output_gives_nan_terms_not_an_exception():
     with torch.no_grad():
         model.encoder[3].bias.fill_(float("nan"))
     terms = hae_loss(model, torch.randn(4, 8), torch.randn(4, 8))
-    assert set(terms) == {"recon", "dist", "entail", "norm", "total"}
+    assert set(terms) == {"recon", "dist", "entail", "norm", "contrast", "total"}
     assert not torch.isfinite(terms["total"])
+
+
+def test_contrastive_term_ranks_a_parents_own_children_first():
+    """The contrastive parent-child term (HAEConfig.contrast_weight): low when every parent is nearest its
+    own children, high when the children sit nearer another parent; siblings are positives, not negatives."""
+    from echo_vla import geometry as G
+    from echo_vla.hae.losses import parent_child_contrastive_loss
+
+    g = torch.Generator().manual_seed(0)
+    centres = torch.randn(4, 16, generator=g) * 2
+    parents = G.expmap0(centres.repeat_interleave(3, dim=0))  # 4 parents, 3 children each
+    children = G.expmap0(centres.repeat_interleave(3, dim=0) + 0.05 * torch.randn(12, 16, generator=g))
+    same = torch.arange(12)[:, None] // 3 == torch.arange(12)[None, :] // 3
+    good = parent_child_contrastive_loss(parents, children, same, temperature=0.1)
+    shuffled = children[torch.roll(torch.arange(12), 3)]  # every child moved under the next parent
+    bad = parent_child_contrastive_loss(parents, shuffled, same, temperature=0.1)
+    assert float(good) < 0.05 and float(bad) > 5.0
+    # counting siblings as negatives would charge the well-placed batch ~log(3)
+    diag = torch.eye(12, dtype=torch.bool)
+    assert float(parent_child_contrastive_loss(parents, children, diag, temperature=0.1)) > 0.9

@@ -26,6 +26,11 @@ class HAEConfig:
       default; set it (with a larger weight) to keep parents out of the apex region r < asinh(2K), where
       omega is clamped to pi/2 and the cone constraint is a half-space.
     - ``K = 0.1``: the cone constant of App. B.2.
+    - ``contrast_weight = 0`` (off, the paper's objective): a contrastive parent-child term, MERU-style.
+      ``lambda d_L(z_p, z_c)`` only pulls a child toward its parent; with one parent per scene (first-frame
+      parents, docs/eval.md "Memory that matters") retrieval also needs a child to be *nearer* its own
+      parent than other scenes' children are, which only a push can teach. ``contrast_temperature`` scales
+      the distances in its softmax.
     """
 
     lambda_dist: float = 0.1
@@ -34,6 +39,8 @@ class HAEConfig:
     norm_radius: float = 2.0
     norm_min_radius: float = 0.0
     K: float = 0.1
+    contrast_weight: float = 0.0
+    contrast_temperature: float = 0.1
     lr: float = 1e-3
     weight_decay: float = 1e-6
     batch_size: int = 256
@@ -53,12 +60,13 @@ class HAEConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first setting that is out of range."""
-        nonneg = ("lambda_dist", "gamma_entail", "norm_weight", "norm_radius", "weight_decay", "min_delta")
+        nonneg = ("lambda_dist", "gamma_entail", "norm_weight", "norm_radius", "weight_decay", "min_delta",
+                  "contrast_weight")
         for name in nonneg:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"HAEConfig.{name} must be a finite number >= 0, got {value!r}")
-        for name in ("K", "lr", "grad_clip"):
+        for name in ("K", "lr", "grad_clip", "contrast_temperature"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"HAEConfig.{name} must be a finite number > 0, got {value!r}")

@@ -10,7 +10,7 @@ from echo_vla import geometry
 from echo_vla.hae.config import HAEConfig
 from echo_vla.hae.model import HyperbolicAutoencoder
 
-LOSS_TERMS = ("recon", "dist", "entail", "norm", "total")
+LOSS_TERMS = ("recon", "dist", "entail", "norm", "contrast", "total")
 
 
 def reconstruction_loss(x: torch.Tensor, x_hat: torch.Tensor) -> torch.Tensor:
@@ -21,6 +21,20 @@ def reconstruction_loss(x: torch.Tensor, x_hat: torch.Tensor) -> torch.Tensor:
 def latent_norm_loss(r: torch.Tensor, r_min: float, r_max: float) -> torch.Tensor:
     """Latent-norm regulariser (App. A.2): ``mean(max(0, r_min - r)^2 + max(0, r - r_max)^2)``, r = d_L(o, z)."""
     return (torch.relu(r_min - r).pow(2) + torch.relu(r - r_max).pow(2)).mean()
+
+
+def parent_child_contrastive_loss(z_parent: torch.Tensor, z_child: torch.Tensor, same_parent: torch.Tensor,
+                                  temperature: float = 0.1) -> torch.Tensor:
+    """InfoNCE over Lorentz distances: each parent's own children against every other child in the batch.
+
+    ``-mean_i log( sum_{j in P(i)} exp(-d_L(p_i, c_j) / T) / sum_j exp(-d_L(p_i, c_j) / T) )`` with ``P(i)``
+    the children whose parent is ``p_i`` (``same_parent [B, B]`` bool, diagonal true). Siblings count as
+    positives, so a parent with several sub-goals is never pushed away from its own children.
+    """
+    logits = -geometry.pairwise_dist(z_parent, z_child) / float(temperature)
+    log_all = torch.logsumexp(logits, dim=1)
+    log_pos = torch.logsumexp(logits.masked_fill(~same_parent, float("-inf")), dim=1)
+    return (log_all - log_pos).mean()
 
 
 def _nan_terms(device: torch.device) -> dict[str, torch.Tensor]:
@@ -39,8 +53,9 @@ def hae_loss(
 
     ``h_parent`` and ``h_child`` are paired ``[B, in_dim]`` hidden states (row i of each is one
     task / sub-goal pair); ``h_recon`` optional extra ``[M, in_dim]`` states that only enter the
-    reconstruction term. Returns float32 scalar tensors ``recon, dist, entail, norm`` (unweighted) and
-    ``total`` (weighted sum). All geometry runs in float32, also under autocast. When the encoder produces
+    reconstruction term. Returns float32 scalar tensors ``recon, dist, entail, norm, contrast`` (unweighted;
+    ``contrast`` is 0 unless ``config.contrast_weight > 0``, and rows with identical parent states count as one
+    parent) and ``total`` (weighted sum). All geometry runs in float32, also under autocast. When the encoder produces
     non-finite values every term is NaN, which the trainer counts and skips, instead of raising.
     """
     config = config or HAEConfig()
@@ -68,7 +83,13 @@ def hae_loss(
         r = geometry.dist0(z1[: 2 * b]) / s
         norm = latent_norm_loss(r, config.norm_min_radius, config.norm_radius)
         total = recon + config.lambda_dist * dist + config.gamma_entail * entail + config.norm_weight * norm
-    return {"recon": recon, "dist": dist, "entail": entail, "norm": norm, "total": total}
+        contrast = torch.zeros((), device=v.device)
+        if config.contrast_weight > 0:
+            hp = h_parent.float()
+            same = (hp[:, None, :] == hp[None, :, :]).all(dim=-1)
+            contrast = parent_child_contrastive_loss(zp1, zc1, same, config.contrast_temperature)
+            total = total + config.contrast_weight * contrast
+    return {"recon": recon, "dist": dist, "entail": entail, "norm": norm, "contrast": contrast, "total": total}
 
 
 @torch.no_grad()
