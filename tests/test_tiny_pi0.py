@@ -187,3 +187,31 @@ def test_controller_returns_actions_and_hidden_states():
     outs = [ctrl({"state": np.zeros(6, np.float32)}) for _ in range(3)]
     assert all(o.action.shape == (3,) and o.hidden.shape == (32,) for o in outs)
     assert np.array_equal(outs[0].hidden, outs[1].hidden)  # same observation, same h_last
+
+
+def test_state_last_layout_ends_the_prefix_with_the_state_token():
+    """pi0.5's order (state_last): h_last is the state token (it moves with the state, the pi0 layout's last
+    instruction token barely does), and the instruction pool still covers exactly the instruction tokens."""
+    from echo_vla.policies.tiny_pi0 import language_pool
+
+    for state_last in (False, True):
+        p = small(state_last=state_last)
+        tokens, mask = p.encode_instructions(["pick", "pick up the red block"])
+        s1, s2 = torch.zeros(2, 6), torch.zeros(2, 6)
+        s2[:, 0] = 5.0
+        with torch.no_grad():
+            h1, m1 = TinyPi0.embed_prefix(p, s1, tokens, mask)
+            h2, m2 = TinyPi0.embed_prefix(p, s2, tokens, mask)
+        assert h1.shape[1] == 1 + tokens.shape[1] and bool(m1[:, -1].all()) == state_last
+        # the state token sits where the layout says: first for pi0, last for pi0.5
+        pos = -1 if state_last else 0
+        assert float((h1[:, pos] - h2[:, pos]).abs().mean()) > 0.1
+        pooled = language_pool(h1, m1, mask, state_last)
+        offset = 0 if state_last else 1
+        n_valid = mask.sum(1, keepdim=True)
+        manual = (h1[:, offset: offset + tokens.shape[1]] * mask[..., None]).sum(1) / n_valid
+        torch.testing.assert_close(pooled, manual)
+    last = small(state_last=True)
+    state, tokens, mask = inputs(last)
+    loss = last.compute_loss(state, tokens, mask, torch.zeros(state.shape[0], 5, 3))
+    assert loss.shape == (state.shape[0],) and bool(torch.isfinite(loss).all())

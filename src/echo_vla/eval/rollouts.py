@@ -115,14 +115,12 @@ class TinyPi0BatchPolicy:
     @torch.no_grad()
     def instruction_hidden(self) -> np.ndarray:
         """Mean prefix state over the language tokens at episode start (DESIGN.md "Parents and children")."""
-        from echo_vla.policies.tiny_pi0 import TinyPi0
+        from echo_vla.policies.tiny_pi0 import TinyPi0, language_pool
 
         tokens, mask = self.tokens[:1], self.mask[:1]
         state = self.policy.state_mean.reshape(1, -1).float()
         h, hm = TinyPi0.embed_prefix(self.policy, state, tokens, mask)
-        lang = torch.zeros_like(hm)
-        lang[:, -tokens.shape[1]:] = mask
-        return ((h * lang[..., None]).sum(1) / lang.sum(1, keepdim=True))[0].numpy()
+        return language_pool(h, hm, mask, self.policy.config.state_last)[0].numpy()
 
     def close(self) -> None:
         if self.adapter is not None:

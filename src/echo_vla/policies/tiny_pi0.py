@@ -56,6 +56,10 @@ class TinyPi0Config:
     dropout: float = 0.0
     max_lang_tokens: int = 32
     num_steps: int = 10  # Euler steps in sample_actions
+    # token order of the prefix: False = pi0's [state, image..., language...] (h_last is the last instruction
+    # token); True = pi0.5's [image..., language..., state] (the state follows the prompt, so h_last is the
+    # state token, conditioned on the task and carrying the observation at full resolution)
+    state_last: bool = False
 
     def __post_init__(self) -> None:
         for name in ("state_dim", "action_dim", "chunk_size", "text_dim", "width", "depth", "heads",
@@ -210,7 +214,9 @@ class TinyPi0(nn.Module):
         """Prefix hidden states ``h [B, L, D]`` (after the final norm) and their pad mask ``[B, L]``.
 
         Token order is ``[state, image..., language...]`` so the last valid position is the last instruction
-        token, as in pi0 where the prefix ends with the language tokens.
+        token, as in pi0 where the prefix ends with the language tokens; with ``config.state_last`` it is
+        ``[image..., language..., state]`` (pi0.5 puts the state after the prompt) and the last position is the
+        state token.
         """
         cfg = self.config
         if state.dim() != 2 or state.shape[1] != cfg.state_dim:
@@ -222,8 +228,9 @@ class TinyPi0(nn.Module):
         lang_tokens = lang_tokens[:, : cfg.max_lang_tokens].to(torch.float32)
         lang_masks = lang_masks[:, : cfg.max_lang_tokens].bool()
         B = state.shape[0]
-        parts = [self.state_proj(self.normalize_state(state))[:, None] + self.type_embedding[0]]
-        masks = [torch.ones(B, 1, dtype=torch.bool, device=state.device)]
+        state_tok = self.state_proj(self.normalize_state(state))[:, None] + self.type_embedding[0]
+        state_mask = torch.ones(B, 1, dtype=torch.bool, device=state.device)
+        parts, masks = ([], []) if cfg.state_last else ([state_tok], [state_mask])
         if image_features is not None:
             if self.image_proj is None:
                 raise ValueError("this TinyPi0 was built with image_dim=0; it takes no image features")
@@ -235,6 +242,9 @@ class TinyPi0(nn.Module):
         n = lang_tokens.shape[1]
         parts.append(self.lang_proj(lang_tokens) + self.type_embedding[2] + self.lang_pos[:n])
         masks.append(lang_masks)
+        if cfg.state_last:
+            parts.append(state_tok)
+            masks.append(state_mask)
         x = torch.cat(parts, dim=1)
         mask = torch.cat(masks, dim=1)
         h = self.prefix_norm(self.prefix_encoder(x, src_key_padding_mask=~mask))
@@ -383,6 +393,16 @@ class TinyPi0(nn.Module):
         """``(h [1, L, D], mask [1, L])`` for one observation: what ECHO encodes into memory."""
         state, tokens, mask, image = self._obs_inputs(obs, instruction)
         return self.embed_prefix(state, tokens, mask, image)
+
+
+def language_pool(h: torch.Tensor, h_mask: torch.Tensor, lang_mask: torch.Tensor, state_last: bool) -> torch.Tensor:
+    """Mean prefix hidden state over the valid instruction tokens, ``[B, D]`` (the ECHO parent node of an
+    instruction). The instruction tokens end the prefix, or precede the one state token with ``state_last``."""
+    n = lang_mask.shape[1]
+    lang = torch.zeros_like(h_mask)
+    end = h_mask.shape[1] - (1 if state_last else 0)
+    lang[:, end - n: end] = lang_mask
+    return (h * lang[..., None]).sum(1) / lang.sum(1, keepdim=True)
 
 
 class TinyPi0Adapter(BackboneAdapter):
@@ -637,10 +657,7 @@ class TinyPi0Controller:
         dummy = torch.zeros(1, self.policy.config.state_dim) + self.policy.state_mean
         with torch.no_grad():
             h, hmask = TinyPi0.embed_prefix(self.policy, dummy, tokens, mask)  # class method: no ECHO capture
-        lang = torch.zeros_like(hmask)
-        lang[:, -tokens.shape[1]:] = mask
-        pooled = (h * lang[..., None]).sum(1) / lang.sum(1, keepdim=True)
-        return pooled[0].numpy().astype(np.float32)
+        return language_pool(h, hmask, mask, self.policy.config.state_last)[0].numpy().astype(np.float32)
 
     def __call__(self, obs: dict[str, Any]) -> Any:
         from echo_vla.envs.base import PolicyOutput
