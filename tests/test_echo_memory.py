@@ -192,3 +192,41 @@ def test_save_load_round_trip_and_errors(world, tmp_path):
         EchoMemory(hae, E, memory=None, config=EchoConfig(variant="cone_tree"))
     with pytest.raises(ValueError, match="latent_dim"):
         EchoMemory(HyperbolicAutoencoder(D, latent_dim=64), E)
+
+
+def test_equal_capacity_short_term_attends_over_the_buffer(world):
+    """short_term_attention: the memory slots are the newest buffered states (newest first), the same
+    attention, gate and proj as ECHO run over them, and the offline slots used in training match the online
+    buffer exactly."""
+    from echo_vla.fusion import short_term_slots
+
+    _, hae, _ = world
+    echo = EchoMemory(hae, E, config=EchoConfig(variant="short_term", k_ret=3, short_term_attention=True))
+    assert echo.config.attends_buffer and not echo.config.uses_retrieval
+    torch.nn.init.normal_(echo.injector.proj.weight, std=0.1)
+    echo.reset("t")
+    g = torch.Generator().manual_seed(3)
+    hs = torch.randn(5, 1, D, generator=g) * 3
+    online = []
+    with torch.no_grad():
+        for t in range(5):
+            res = echo.residual(hs[t], None, torch.zeros(1, 2, E))
+            slots, valid = echo.buffer_slots(1, 513)
+            online.append((slots[0].clone(), valid[0].clone()))
+            assert echo.last_trace["attention"] is not None and len(echo.last_trace["attention"]) == 4
+            assert float(res.abs().sum()) > 0
+        z = hae.encode(hs[:, 0]).float()
+    # newest first: slot 0 is the current state, slot 1 the previous one
+    torch.testing.assert_close(online[4][0][0], z[4], atol=1e-5, rtol=0)
+    torch.testing.assert_close(online[4][0][1], z[3], atol=1e-5, rtol=0)
+    assert online[0][1].tolist() == [True, False, False] and online[4][1].tolist() == [True, True, True]
+    off, off_valid = short_term_slots(z, torch.zeros(5, dtype=torch.long), torch.arange(5) * 4, 4, 64, 3)
+    for t in range(5):
+        assert off_valid[t].tolist() == online[t][1].tolist()
+        torch.testing.assert_close(off[t][off_valid[t]], online[t][0][online[t][1]], atol=1e-5, rtol=0)
+    # the Table 3 short-term variant (no attention) ignores the buffer slots entirely
+    plain = EchoMemory(hae, E, config=EchoConfig(variant="short_term", k_ret=3))
+    plain.reset("t")
+    with torch.no_grad():
+        plain.residual(hs[0], None, torch.zeros(1, 2, E))
+    assert "attention" not in plain.last_trace

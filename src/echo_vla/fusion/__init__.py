@@ -2,7 +2,14 @@
 orchestrator. See docs/fusion.md."""
 
 from echo_vla.fusion.config import RETRIEVER_OF, VARIANTS, EchoConfig
-from echo_vla.fusion.echo import EchoMemory, FusionOutput, Retrieved, pick_last, short_term_means
+from echo_vla.fusion.echo import (
+    EchoMemory,
+    FusionOutput,
+    Retrieved,
+    pick_last,
+    short_term_means,
+    short_term_slots,
+)
 from echo_vla.fusion.modules import (
     FusionGate,
     MemoryAlignment,
@@ -31,6 +38,7 @@ __all__ = [
     "pick_last",
     "prior_difference",
     "short_term_means",
+    "short_term_slots",
     "synthesis_weight",
     "tangent_mean",
 ]

@@ -39,6 +39,9 @@ class EchoConfig:
     short_term_len: int = 64  # buffer bound, in action chunks
     consolidate_on_end: bool | None = None  # None: only the echo variant consolidates after an episode
     exclude_same_episode: bool = False  # never retrieve memories recorded in the current episode
+    # short_term only: attend over the last k_ret buffer states with the same alignment, gate and proj as the
+    # retrieval variants (an equal-capacity pathway without long-term memory); False: Table 3's z_ctx = z_short
+    short_term_attention: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -57,6 +60,11 @@ class EchoConfig:
     @property
     def uses_retrieval(self) -> bool:
         return self.variant in RETRIEVER_OF
+
+    @property
+    def attends_buffer(self) -> bool:
+        """The equal-capacity short-term control: buffer states fill the memory slots."""
+        return self.variant == "short_term" and self.short_term_attention
 
     @property
     def uses_short_term(self) -> bool:

@@ -261,6 +261,19 @@ class EchoMemory(nn.Module):
         ids = [all_ids[i] for i in keep] if isinstance(all_ids, list) else [entries[i].id for i in keep]
         return z_hits, s_hits, ids, dict(res.trace) if isinstance(res.trace, dict) else {}
 
+    def buffer_slots(self, batch: int, n1: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The equal-capacity short-term control's memory slots: the last ``k_ret`` buffered states, newest
+        first, ``([B, K, n+1], valid [B, K])`` (the same layout :meth:`retrieve` returns)."""
+        K = self.config.k_ret
+        recent = list(self.buffer._items)[-K:][::-1]
+        out = torch.zeros(batch, K, n1)
+        out[..., 0] = 1.0 / self.c ** 0.5
+        valid = torch.zeros(batch, K, dtype=torch.bool)
+        for i, p in enumerate(recent):
+            out[:, i] = p
+            valid[:, i] = True
+        return out, valid
+
     # ---------------------------------------------------------------------------------------- slots
     def memory_slots(self, z: torch.Tensor, mem_z: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The K_ret + 1 tangent slots ``[B, K+1, n]`` and their validity (App. C.2, DESIGN "Memory slots").
@@ -326,9 +339,10 @@ class EchoMemory(nn.Module):
         if z_short is None:
             z_short = q
         z_mem = attn = None
-        if cfg.uses_retrieval:
+        if cfg.uses_retrieval or cfg.attends_buffer:
             if mem_z is None or mem_valid is None:
-                raise ValueError(f"variant {cfg.variant!r} needs retrieved memories (mem_z, mem_valid)")
+                what = "the buffer's states" if cfg.attends_buffer else "retrieved memories"
+                raise ValueError(f"variant {cfg.variant!r} needs {what} (mem_z, mem_valid)")
             mem_z = mem_z.float()
             # distances among the query and the two best memories, computed once: s_t (Eq. 9), rho (Eq. 6)
             d_top = self._top_dists(z, mem_z, c)
@@ -367,7 +381,7 @@ class EchoMemory(nn.Module):
         if self.variant == "vanilla":
             self.traces.append(trace)
             return torch.zeros(B, 1, suffix.shape[-1], dtype=suffix.dtype)
-        arrays = self._inference_arrays(h) if B == 1 else None
+        arrays = self._inference_arrays(h) if B == 1 and not self.config.attends_buffer else None
         if arrays is not None:
             return self._residual_np(h, h_mask, suffix, trace, arrays, t0)
         h_last, z = self.encode_state(h, h_mask)
@@ -377,7 +391,9 @@ class EchoMemory(nn.Module):
         z_short = self.buffer.mean()
         t1 = time.perf_counter()
         mem_z = mem_valid = None
-        if self.config.uses_retrieval:
+        if self.config.attends_buffer:
+            mem_z, mem_valid = self.buffer_slots(B, z.shape[-1])
+        elif self.config.uses_retrieval:
             found = self.retrieve(z)
             mem_z, mem_valid = found.z, found.valid
             trace.update(ids=found.ids[0] if B == 1 else found.ids,
@@ -611,11 +627,31 @@ def short_term_means(z: torch.Tensor, episode: torch.Tensor, step: torch.Tensor,
     """
     v = geometry.logmap0(z.float(), c=c)
     out = torch.zeros_like(v)
-    key = {(int(e), int(t)): i for i, (e, t) in enumerate(zip(episode.tolist(), step.tolist(), strict=True))}
-    for i, (e, t) in enumerate(zip(episode.tolist(), step.tolist(), strict=True)):
-        rows = [key[(e, s)] for s in range(t, -1, -stride)[:max_len] if (e, s) in key]
+    for i, rows in enumerate(_buffer_rows(episode, step, stride, max_len)):
         out[i] = v[rows].mean(dim=0)
     return out
 
 
-__all__ = ["EchoMemory", "FusionOutput", "Retrieved", "pick_last", "short_term_means", "tangent_mean"]
+def _buffer_rows(episode: torch.Tensor, step: torch.Tensor, stride: int, max_len: int) -> list[list[int]]:
+    """Per sample, the rows the online buffer would hold at its lookup, newest first."""
+    key = {(int(e), int(t)): i for i, (e, t) in enumerate(zip(episode.tolist(), step.tolist(), strict=True))}
+    return [[key[(e, s)] for s in range(t, -1, -stride)[:max_len] if (e, s) in key]
+            for e, t in zip(episode.tolist(), step.tolist(), strict=True)]
+
+
+def short_term_slots(z: torch.Tensor, episode: torch.Tensor, step: torch.Tensor, stride: int, max_len: int,
+                     k: int, c: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The equal-capacity short-term control's slots for offline samples: the ``k`` newest states the online
+    buffer would hold (:meth:`EchoMemory.buffer_slots`), ``([N, k, n+1], valid [N, k])``."""
+    out = torch.zeros(z.shape[0], k, z.shape[1])
+    out[..., 0] = 1.0 / c ** 0.5  # padding slots hold the origin (masked anyway)
+    valid = torch.zeros(z.shape[0], k, dtype=torch.bool)
+    for i, rows in enumerate(_buffer_rows(episode, step, stride, max_len)):
+        rows = rows[:k]
+        out[i, : len(rows)] = z[rows].float()
+        valid[i, : len(rows)] = True
+    return out, valid
+
+
+__all__ = ["EchoMemory", "FusionOutput", "Retrieved", "pick_last", "short_term_means", "short_term_slots",
+           "tangent_mean"]

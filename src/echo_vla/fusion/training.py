@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from echo_vla.fusion.echo import EchoMemory, short_term_means
+from echo_vla.fusion.echo import EchoMemory, short_term_means, short_term_slots
 from echo_vla.policies.base import BackboneAdapter
 from echo_vla.policies.tiny_pi0 import ChunkDataset, InstructionTable, TinyPi0, TinyPi0Adapter, split_episodes
 
@@ -87,22 +87,33 @@ def _retrieve_all(echo: EchoMemory, z: torch.Tensor, data: ChunkDataset, episode
 
 
 def train_memory_pathway(
-    echo: EchoMemory, policy: TinyPi0, episodes: list[Any], config: PathwayTrainConfig | None = None
+    echo: EchoMemory, policy: TinyPi0, episodes: list[Any], config: PathwayTrainConfig | None = None,
+    val_episodes: list[Any] | None = None,
 ) -> dict[str, Any]:
     """Train ECHO's pathway on ``episodes`` (BC targets) with ``policy`` frozen; memories come from
     ``echo.memory`` (build the bank first).
 
+    ``val_episodes``: the validation set (e.g. configurations disjoint from every episode the policy and the
+    pathway trained on); None holds out ``config.val_fraction`` of ``episodes``.
     Returns ``{"step", "train_loss", "val_loss", "base_val_loss", ...}``: ``base_val_loss`` is the frozen
     policy without ECHO on the same held-out samples, noise and flow times as ``val_loss``.
     """
     cfg = config or PathwayTrainConfig()
     episodes = list(episodes)
+    n_train = len(episodes)
+    if val_episodes is not None:
+        if not val_episodes:
+            raise ValueError("val_episodes is empty: pass None to hold out a fraction of episodes instead")
+        episodes += list(val_episodes)
     torch.manual_seed(cfg.seed)
     data = ChunkDataset.from_episodes(episodes, policy.config.chunk_size)
     episode_ids = [str((ep.get("episode_id") if isinstance(ep, dict) else getattr(ep, "episode_id", "")) or f"train-{i}")
                    for i, ep in enumerate(episodes)]
     table = InstructionTable(policy, data.instructions)
-    train_eps, val_eps = split_episodes(len(episodes), cfg.val_fraction, cfg.seed)
+    if val_episodes is not None:
+        train_eps, val_eps = list(range(n_train)), list(range(n_train, len(episodes)))
+    else:
+        train_eps, val_eps = split_episodes(len(episodes), cfg.val_fraction, cfg.seed)
     is_train = torch.isin(data.episode_index, torch.tensor(train_eps))
     train_rows, val_rows = torch.nonzero(is_train).flatten(), torch.nonzero(~is_train).flatten()
 
@@ -117,10 +128,13 @@ def train_memory_pathway(
     echo.hae.eval()
 
     z = _latents(policy, echo, data, table)
-    z_short = short_term_means(z, data.episode_index, data.step, int(cfg.stride or policy.config.chunk_size),
-                               echo.config.short_term_len, c=echo.c)
+    stride = int(cfg.stride or policy.config.chunk_size)
+    z_short = short_term_means(z, data.episode_index, data.step, stride, echo.config.short_term_len, c=echo.c)
     mem_z = valid = None
-    if echo.config.uses_retrieval:
+    if echo.config.attends_buffer:
+        mem_z, valid = short_term_slots(z, data.episode_index, data.step, stride, echo.config.short_term_len,
+                                        echo.config.k_ret, c=echo.c)
+    elif echo.config.uses_retrieval:
         mem_z, valid = _retrieve_all(echo, z, data, episode_ids)
 
     params = echo.pathway_parameters() + (list(echo.hae.parameters()) if cfg.train_hae else [])
