@@ -153,6 +153,10 @@ class DemoConfig:
     variants: tuple[str, ...] = VARIANTS
     seed: int = 0
     figures: bool = True
+    # the memory-matters benchmark (Meta-World only) runs first; the stages above are its negative control
+    memory_matters: bool | None = None  # None: on for Meta-World
+    mm_small: bool = False  # the reduced memory-matters size (with DemoConfig.small)
+    mm_overrides: tuple[str, ...] = ()  # "field=value" for MemoryMattersConfig (--set mm.field=value)
 
     def __post_init__(self) -> None:
         if self.env not in ENV_PROFILES:
@@ -172,6 +176,12 @@ class DemoConfig:
         if self.demos_per_task > len(prof.demo_states) or self.rollouts_per_task > len(prof.memory_states):
             raise ValueError(f"demos_per_task <= {len(prof.demo_states)} and rollouts_per_task <= "
                              f"{len(prof.memory_states)} keep demo, memory and evaluation goals disjoint")
+        if self.memory_matters is None:
+            self.memory_matters = self.env == "metaworld"
+        if self.memory_matters and self.env != "metaworld":
+            raise ValueError("memory_matters runs on Meta-World only (the LIBERO demo has no hidden-goal variant)")
+        if self.memory_matters:
+            self.mm_config()  # validate the overrides now, not after the first stages ran
         if self.env == "libero" and max(self.eval_episodes, self.cross_episodes) > len(prof.eval_states):
             raise ValueError(f"eval_episodes and cross_episodes <= {len(prof.eval_states)}: LIBERO evaluates on "
                              f"the held-out init states {prof.eval_states.start}-{prof.eval_states.stop - 1}")
@@ -179,6 +189,13 @@ class DemoConfig:
     @property
     def profile(self) -> EnvProfile:
         return ENV_PROFILES[self.env]
+
+    def mm_config(self) -> Any:
+        """The memory-matters benchmark's configuration (``mm_small`` and ``mm_overrides`` applied)."""
+        from .memory_matters import MemoryMattersConfig
+
+        base = MemoryMattersConfig.small() if self.mm_small else MemoryMattersConfig()
+        return base.override([*self.mm_overrides, f"seed={self.seed}"])
 
     @classmethod
     def small(cls, env: str = "metaworld") -> DemoConfig:
@@ -192,7 +209,7 @@ class DemoConfig:
         return cls(env=env, source_tasks=("reach-v3", "drawer-close-v3"), target_tasks=("drawer-open-v3",),
                    demos_per_task=6, bc_steps=150, rollouts_per_task=4, hae_steps=60, latent_dim=64,
                    hae_hidden=64, pathway_steps=20, eval_seeds=(0, 1), eval_episodes=2, cross_episodes=2,
-                   max_steps=60, figures=True)
+                   max_steps=60, figures=True, mm_small=True)
 
     def override(self, pairs: list[str]) -> DemoConfig:
         """``["bc_steps=500", "source_tasks=reach-v3,push-v3"]`` -> a new config.
@@ -205,11 +222,18 @@ class DemoConfig:
         for pair in pairs:
             key, sep, raw = pair.partition("=")
             if key.strip() == "env" and sep and raw.strip() != self.env:
-                base = DemoConfig(env=raw.strip())
+                base = DemoConfig(env=raw.strip(), memory_matters=False if raw.strip() != "metaworld" else None)
         values = asdict(base)
+        mm = list(values["mm_overrides"])
         for pair in pairs:
             key, sep, raw = pair.partition("=")
             key = key.strip().replace("-", "_")
+            if key.startswith("mm.") and sep:  # a MemoryMattersConfig field, validated in __post_init__
+                mm.append(f"{key[3:]}={raw}")
+                continue
+            if key == "memory_matters" and sep:
+                values[key] = raw.strip().lower() in ("1", "true", "yes", "on")
+                continue
             if not sep or key not in types:
                 raise ValueError(f"bad override {pair!r}: expected key=value with key one of {', '.join(types)}")
             cur = values[key]
@@ -226,6 +250,7 @@ class DemoConfig:
                 values[key] = float(raw)
             else:
                 values[key] = raw.strip() if key == "env" else raw
+        values["mm_overrides"] = tuple(mm)
         return DemoConfig(**values)
 
 
@@ -368,6 +393,17 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
     src, tgt = [prof.spec(t) for t in cfg.source_tasks], [prof.spec(t) for t in cfg.target_tasks]
     # LIBERO stages record their observation options so a change re-runs them (Meta-World keys unchanged)
     obs_key = {"env_kwargs": prof.env_kwargs} if libero else {}
+
+    # 0. memory that matters: the partially observable benchmark, first; everything below is its negative
+    #    control (fully observed: memory is not expected to help there)
+    mm_summary: dict[str, Any] | None = None
+    if cfg.memory_matters:
+        from .memory_matters import run_memory_matters
+
+        log("== memory that matters (goal hidden from the policy) ==")
+        mm_summary = run_memory_matters(cfg.mm_config(), run_dir / "memory_matters", force=force,
+                                        progress=progress, log=log)
+        log("== negative control: the fully observed benchmark (Table 3 variants, cross-task) ==")
 
     # 1. expert demonstrations ---------------------------------------------------------------------------
     def demos(d: Path) -> dict[str, Any]:
@@ -592,6 +628,10 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
         runner.run("figures", {}, figures, after=("ablation",))
 
     summary = _summary(cfg, runner, time.perf_counter() - t_start)
+    if mm_summary is not None:
+        for key in ("memory_matters", "lifelong", "retrieval_precision", "alpha_sweep"):
+            summary[key] = mm_summary[key]
+        summary["memory_matters_stages"] = mm_summary["stages"]
     write_json(run_dir / "summary.json", summary)
     (run_dir / "summary.md").write_text(summary_markdown(summary))
     return summary
@@ -615,10 +655,14 @@ def _summary(cfg: DemoConfig, runner: StageRunner, wall: float) -> dict[str, Any
     ab = runner.records["ablation"].summary
     cross = runner.records["cross_task"].summary
     keep = ("success_rate", "std", "episodes", "per_task", "mean_steps")
+
+    def row(r: dict[str, Any]) -> dict[str, Any]:
+        return {**{k: r[k] for k in keep}, "ci95": list(_ci(r))}
+
     return {
         "config": asdict(cfg),
-        "variants": {v: {k: ab[v][k] for k in keep} for v in cfg.variants if v in ab},
-        "cross_task": {v: {k: cross[v][k] for k in keep} for v in cross},
+        "variants": {v: row(ab[v]) for v in cfg.variants if v in ab},
+        "cross_task": {v: row(cross[v]) for v in cross},
         "stages": runner.timings(),
         "rollouts": runner.records["rollouts"].summary,
         "memory": runner.records["memory"].summary,
@@ -642,17 +686,37 @@ def _cpu_name() -> str:
 
 
 def summary_markdown(summary: dict[str, Any]) -> str:
-    """The table ``make demo`` prints: every variant's success with its std and number of episodes."""
-    lines = ["| variant | success (%) | std (%) | episodes |", "|---|---|---|---|"]
+    """The tables ``make demo`` prints: the memory-matters arms and lifelong curve first (when run), then the
+    fully observed negative control (every variant's success with its 95% CI, std and episode count)."""
+    lines: list[str] = []
+    if "memory_matters" in summary:
+        from .memory_matters import summary_markdown as mm_markdown
+
+        lines += [mm_markdown(summary).rstrip(), "",
+                  "Negative control: the fully observed benchmark (the policy sees the goal; memory is not "
+                  "expected to help):", ""]
+    lines += ["| variant | success (%) | 95% CI | std (%) | episodes |", "|---|---|---|---|---|"]
     for v, r in summary["variants"].items():
-        lines.append(f"| {v} | {100 * r['success_rate']:.1f} | {100 * r['std']:.1f} | {r['episodes']} |")
+        lo, hi = _ci(r)
+        lines.append(f"| {v} | {100 * r['success_rate']:.1f} | [{100 * lo:.1f}, {100 * hi:.1f}] | {100 * r['std']:.1f} "
+                     f"| {r['episodes']} |")
     lines += ["", "Cross-task (memory from source tasks only, unseen target tasks):", "",
-              "| variant | success (%) | std (%) | episodes |", "|---|---|---|---|"]
+              "| variant | success (%) | 95% CI | std (%) | episodes |", "|---|---|---|---|---|"]
     for v, r in summary["cross_task"].items():
-        lines.append(f"| {v} | {100 * r['success_rate']:.1f} | {100 * r['std']:.1f} | {r['episodes']} |")
+        lo, hi = _ci(r)
+        lines.append(f"| {v} | {100 * r['success_rate']:.1f} | [{100 * lo:.1f}, {100 * hi:.1f}] | {100 * r['std']:.1f} "
+                     f"| {r['episodes']} |")
     stages = ", ".join(f"{k} {v['seconds']:.0f}s{' (cached)' if v['cached'] else ''}" for k, v in summary["stages"].items())
     lines += ["", f"Stages: {stages}. Total {summary['wall_s']:.0f} s on {summary['machine']['processor']}."]
     return "\n".join(lines) + "\n"
+
+
+def _ci(r: dict[str, Any]) -> tuple[float, float]:
+    """95% Wilson interval of a variant row (from its success rate and episode count)."""
+    from .stats import wilson_interval
+
+    n = int(r["episodes"])
+    return wilson_interval(int(round(r["success_rate"] * n)), n)
 
 
 def load_summary(run_dir: str | Path) -> dict[str, Any]:

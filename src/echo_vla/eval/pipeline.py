@@ -33,16 +33,33 @@ def subgoal_text(ep: Episode, event: Any) -> str:
     return f"{ep.instruction}: {str(event.name).replace('_', ' ')}"
 
 
-def hae_episodes(episodes: Sequence[Episode], recon_stride: int = 5) -> list[Any]:
-    """``HierarchyEpisode`` inputs for ``hae.PairDataset``: parent, (child, text) per event, extra states."""
+PARENTS = ("instruction", "first_frame")
+
+
+def hae_episodes(episodes: Sequence[Episode], recon_stride: int = 5, parent: str = "instruction",
+                 state_children: bool = False) -> list[Any]:
+    """``HierarchyEpisode`` inputs for ``hae.PairDataset``: parent, (child, text) per event, extra states.
+
+    ``parent="instruction"``: the instruction's hidden state (DESIGN.md "Parents and children"), one parent per
+    task. ``parent="first_frame"``: the hidden state of the episode's first observation, i.e. the instruction
+    as given in this scene, one parent per configuration; the graph and entailment terms (Eq. 2-3) then pull
+    an episode's sub-goal states toward the scene they started from, which is what lets a query from that
+    scene find them (docs/eval.md, "Memory that matters").
+    ``state_children=True`` also makes every ``recon_stride``-th state of the episode a child of its parent:
+    online lookups query from every step, not only from transitions, so the hierarchy terms must cover them.
+    """
     from echo_vla.hae import HierarchyEpisode
 
+    if parent not in PARENTS:
+        raise ValueError(f"parent must be one of {', '.join(PARENTS)}, got {parent!r}")
     out = []
     for ep in episodes:
         hid = torch.from_numpy(ep.hidden)
         subs = [(hid[ev.step], subgoal_text(ep, ev)) for ev in sorted(ep.events, key=lambda e: e.step)]
-        out.append(HierarchyEpisode(torch.from_numpy(ep.instruction_hidden), subs, instruction=ep.instruction,
-                                    extra_states=hid[::recon_stride]))
+        if state_children:
+            subs += [(hid[t], f"{ep.instruction}: state {t}") for t in range(0, hid.shape[0], recon_stride)]
+        root = hid[0] if parent == "first_frame" else torch.from_numpy(ep.instruction_hidden)
+        out.append(HierarchyEpisode(root, subs, instruction=ep.instruction, extra_states=hid[::recon_stride]))
     return out
 
 

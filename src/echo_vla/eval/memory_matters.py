@@ -1,0 +1,738 @@
+"""Memory that matters: a partially observable benchmark where ECHO's long-term memory carries what the policy
+cannot see (``echo-vla demo`` runs it first; docs/eval.md "Memory that matters").
+
+**The information gap.** Meta-World reach / push / pick-place with the goal coordinates hidden from the policy
+(``MetaWorldEnv(hide_goal=True)``): no observation says where the goal is, so behaviour cloning learns an
+average motion, and the goal-blind policy rarely succeeds. What the policy *does* see identifies the
+configuration: the objects' placement at episode start (``initial_obs=True`` keeps that first frame in the
+observation; a configuration's objects and goal are drawn together). A memory of an earlier success in the
+same configuration holds the state at its sub-goal transitions, the hand and object *at the goal*: the one
+thing the policy lacks. Memory can only help through retrieval of that configuration's experience.
+
+**Configurations.** Each role draws its own 50 goal/object variations per task (``variant_seed``), so the
+policy's demos, the pathway's training demos, the validation set, the evaluated configurations and the
+wrong-memory bank never share a configuration:
+
+* ``policy``    one noisy expert demo per configuration: behaviour cloning of the goal-blind policy
+* ``pathway``   two demos per configuration: the pathway learns with memories of the *other* demo
+* ``val``       two demos per configuration: the validation loss that picks alpha_0 (never evaluated)
+* ``eval``      evaluated configurations; their bank holds one earlier demo of each (never an evaluated episode)
+* ``wrong``     as many memories of other configurations: the wrong-memory control's bank
+* ``lifelong``  the lifelong protocol's configurations (its bank starts empty)
+
+**Arms** (same episodes, same noise): ``vanilla`` (the frozen policy), ``short_term`` (the equal-capacity
+control: the same attention, gate and proj over the episode's own buffered states, no long-term memory),
+``echo`` (full ECHO on the bank with the evaluated configurations' memories), ``wrong_memory`` (ECHO's weights,
+the bank with other configurations' memories instead), ``echo_paper_alpha`` (ECHO retrained at the paper's
+alpha_0 = 0.03).
+
+**Departures from the paper, and why** (docs/architecture.md): the HAE's parents are the hidden states of an
+episode's first frame (the instruction in this scene) rather than of the instruction alone, so the graph and
+entailment terms pull a configuration's sub-goal memories toward the scene a query sees; alpha_0 is picked by
+a sweep that retrains the pathway at each value (the paper's 0.03 is reported beside it).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .results import write_json
+from .stages import StageRunner
+from .stats import paired_bootstrap_ci, paired_summary, rate_summary
+
+MM_TASKS = ("reach-v3", "push-v3", "pick-place-v3")
+# one Meta-World MT1 draw of 50 goal/object variations per role: disjoint configurations by construction
+ROLE_SEEDS = {"policy": 101, "pathway": 102, "val": 103, "eval": 104, "wrong": 105, "lifelong": 106}
+ENV_KWARGS = {"hide_goal": True, "initial_obs": True}
+STATE_DIM = 57  # 39-d observation (goal zeroed) + the 18-d first frame
+ARMS = ("vanilla", "short_term", "echo", "wrong_memory", "echo_paper_alpha")
+PAPER_ALPHA = 0.03
+
+
+@dataclass
+class MemoryMattersConfig:
+    """Sizes of the memory-matters benchmark; every field can be overridden (``--set mm.<field>=value``)."""
+
+    tasks: tuple[str, ...] = MM_TASKS
+    policy_configs: int = 50  # per task
+    pathway_configs: int = 40
+    val_configs: int = 15
+    eval_configs: int = 50
+    eval_draws: int = 2  # noise draws per evaluated configuration
+    lifelong_configs: int = 30
+    lifelong_trials: int = 5
+    demo_noise: float = 0.1  # std of the noise on the expert's executed actions (labels stay clean)
+    bc_steps: int = 2000
+    bc_batch: int = 64
+    hae_steps: int = 2000
+    hae_contrast: float = 1.0  # weight of the contrastive parent-child term (HAEConfig.contrast_weight)
+    latent_dim: int = 512
+    hae_hidden: int = 256
+    pathway_steps: int = 1200
+    alphas: tuple[float, ...] = (0.03, 0.1, 0.3, 1.0)
+    k_ret: int = 4
+    max_steps: int = 150
+    replan_every: int = 5
+    tree_leaf_capacity: int = 32
+    tree_min_split: int = 8
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("policy_configs", "pathway_configs", "val_configs", "eval_configs", "lifelong_configs"):
+            v = getattr(self, name)
+            if not 1 <= v <= 50:
+                raise ValueError(f"{name} must be in [1, 50] (one Meta-World draw has 50 variations), got {v}")
+        if self.eval_draws < 1 or self.lifelong_trials < 2:
+            raise ValueError("eval_draws must be >= 1 and lifelong_trials >= 2 (a curve needs two points)")
+        if not self.alphas or any(not 0 < a <= 1 for a in self.alphas):
+            raise ValueError(f"alphas must be non-empty values in (0, 1], got {self.alphas}")
+        if self.demo_noise < 0:
+            raise ValueError(f"demo_noise must be >= 0, got {self.demo_noise}")
+        unknown = [t for t in self.tasks if not t.endswith("-v3")]
+        if unknown or not self.tasks:
+            raise ValueError(f"tasks must be Meta-World v3 task names, got {self.tasks}")
+
+    def override(self, pairs: Sequence[str]) -> MemoryMattersConfig:
+        """``["eval_configs=20", "tasks=reach-v3,push-v3", "alphas=0.1,1"]`` -> a new config."""
+        values = asdict(self)
+        for pair in pairs:
+            key, sep, raw = pair.partition("=")
+            key = key.strip().replace("-", "_")
+            if not sep or key not in values:
+                raise ValueError(f"bad memory-matters override {pair!r}: expected key=value with key one of "
+                                 f"{', '.join(values)}")
+            cur = values[key]
+            try:
+                if isinstance(cur, tuple):
+                    items = [x.strip() for x in raw.split(",") if x.strip()]
+                    kind = type(cur[0]) if cur else str
+                    values[key] = tuple(kind(x) for x in items)
+                elif isinstance(cur, bool):
+                    values[key] = raw.strip().lower() in ("1", "true", "yes", "on")
+                else:
+                    values[key] = type(cur)(raw.strip())
+            except ValueError:
+                raise ValueError(f"bad memory-matters override {pair!r}: {raw!r} is not a {type(cur).__name__}") from None
+        return MemoryMattersConfig(**values)
+
+    @classmethod
+    def small(cls) -> MemoryMattersConfig:
+        """A reduced size for the end-to-end test."""
+        return cls(tasks=("reach-v3",), policy_configs=6, pathway_configs=4, val_configs=2, eval_configs=4,
+                   eval_draws=1, lifelong_configs=3, lifelong_trials=2, bc_steps=60, hae_steps=40, latent_dim=32,
+                   hae_hidden=32, pathway_steps=20, alphas=(0.1, 1.0), max_steps=80)
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+SEP = "__"  # episode ids are file names: no "/"
+
+
+def config_id(role: str, task: str, variant: int) -> str:
+    """A configuration's name, shared by every episode and memory recorded in it."""
+    return f"{role}{SEP}{task}{SEP}v{variant}"
+
+
+def config_of_episode(episode_id: str) -> str:
+    """``"eval__reach-v3__v3__d0"`` -> ``"eval__reach-v3__v3"`` (an episode id is its configuration + a suffix)."""
+    return episode_id.rsplit(SEP, 1)[0]
+
+
+def env_kwargs(role: str) -> dict[str, Any]:
+    return {**ENV_KWARGS, "variant_seed": ROLE_SEEDS[role]}
+
+
+class NoisyExpert:
+    """A scripted expert whose executed actions carry Gaussian noise while ``labels`` keep its clean actions
+    (DART-style demonstrations: the cloned policy sees the expert's corrections, and two demos of one
+    configuration differ)."""
+
+    def __init__(self, expert: Any, std: float, seed: int) -> None:
+        self.expert, self.std = expert, float(std)
+        self.rng = np.random.default_rng(seed)
+        self.labels: list[np.ndarray] = []
+
+    def reset(self, instruction: str) -> None:
+        self.labels = []
+        self.expert.reset(instruction)
+
+    def __call__(self, obs: dict[str, Any]) -> np.ndarray:
+        label = np.asarray(self.expert(obs), dtype=np.float32)
+        self.labels.append(label.copy())
+        noisy = label + self.rng.normal(0.0, self.std, label.shape).astype(np.float32)
+        return np.clip(noisy, -1.0, 1.0)
+
+
+def collect_role_demos(role: str, tasks: Sequence[str], n_configs: int, per_config: int, out: Path, *,
+                       noise: float, max_steps: int, seed: int) -> dict[str, Any]:
+    """Noisy expert demos of ``n_configs`` configurations per task of one role, ``per_config`` each, written
+    as episodes (``episode_id = <configuration>/d<k>``)."""
+    from echo_vla.envs import EpisodeWriter, expert_for, make_env
+    from echo_vla.envs.rollout import rollout
+
+    writer = EpisodeWriter(out)
+    stats: dict[str, Any] = {}
+    for t, task in enumerate(tasks):
+        env = make_env(f"metaworld:{task}", **env_kwargs(role))
+        try:
+            actor = NoisyExpert(expert_for(env), noise, seed=hash((role, t, seed)) % (2**31))
+            ok = 0
+            for v in range(n_configs):
+                for k in range(per_config):
+                    ep = rollout(env, actor, seed=1000 * k + v, init_state=v, max_steps=max_steps)
+                    ep.action = np.stack(actor.labels).astype(np.float32)
+                    ep.episode_id = f"{config_id(role, task, v)}{SEP}d{k}"
+                    ep.meta.update(demo_noise=noise, role=role, variant_seed=ROLE_SEEDS[role],
+                                   goal=[float(x) for x in env.goal])
+                    writer.write(ep)
+                    ok += bool(ep.success and ep.verified)
+            stats[task] = {"demos": n_configs * per_config, "verified_successes": ok}
+        finally:
+            env.close()
+    return stats
+
+
+def with_policy_hidden(policy: Any, episodes: Sequence[Any]) -> list[Any]:
+    """Verified successful episodes with the policy's hidden states along their states (teacher-forced), so
+    expert demos build memory exactly like the policy's own rollouts would."""
+    from .rollouts import TinyPi0BatchPolicy
+
+    bp = TinyPi0BatchPolicy(policy)
+    out = []
+    for ep in episodes:
+        if not (ep.success and ep.verified is True and ep.events):
+            continue
+        bp.reset(ep.instruction, int(ep.state.shape[0]))
+        ep.hidden = bp.hidden(ep.state).astype(np.float32)
+        ep.instruction_hidden = bp.instruction_hidden().astype(np.float32)
+        out.append(ep)
+    return out
+
+
+def build_bank_from(path: Path, entries: Sequence[Any], cfg: MemoryMattersConfig) -> Any:
+    """A consolidated bank (full ECHO) holding ``entries``."""
+    from echo_vla.memory import ConeTreeConfig
+
+    from .pipeline import build_bank
+
+    tree_cfg = ConeTreeConfig(leaf_capacity=cfg.tree_leaf_capacity, min_split_size=cfg.tree_min_split, seed=cfg.seed)
+    return build_bank(path, entries, consolidate=True, config=tree_cfg)
+
+
+def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_configs: dict[str, str], *, k: int,
+                        every: int, beam_width: int = 3) -> dict[str, Any]:
+    """How often retrieval from a query state finds memories of the same configuration (from another
+    episode), top-1 and among the top ``k``, overall and per stage (the sub-goal the episode heads for).
+
+    Queries are the states an online lookup would see: every ``every`` steps of each episode.
+    """
+    from echo_vla.memory import ConeTreeRetriever
+
+    retr = ConeTreeRetriever(bank, beam_width=beam_width)
+    by_stage: dict[str, dict[str, float]] = {}
+    top1 = topk = total = 0
+    with torch.no_grad():
+        for ep in episodes:
+            own = config_of_episode(ep.episode_id)
+            events = sorted(ep.events, key=lambda e: e.step)
+            steps = list(range(0, ep.state.shape[0], every))
+            z = hae.encode(torch.from_numpy(ep.hidden[steps])).float()
+            for t, q in zip(steps, z, strict=True):
+                res = retr.search(q, 2 * k)
+                ids = [e.id for e in res.entries if e.episode_id != ep.episode_id][:k]
+                configs = [entry_configs.get(i, "") for i in ids]
+                stage = next((str(e.name) for e in events if e.step >= t), "after")
+                s = by_stage.setdefault(stage, {"top1": 0, "topk": 0, "n": 0})
+                hit1 = bool(configs) and configs[0] == own
+                hitk = own in configs
+                s["top1"] += hit1
+                s["topk"] += hitk
+                s["n"] += 1
+                top1 += hit1
+                topk += hitk
+                total += 1
+    stages = {name: {"top1": v["top1"] / v["n"], "topk": v["topk"] / v["n"], "n": int(v["n"])}
+              for name, v in by_stage.items()}
+    return {"top1_same_config": top1 / max(total, 1), "topk_same_config": topk / max(total, 1), "k": k,
+            "lookups": total, "by_stage": stages}
+
+
+# ---------------------------------------------------------------------------------------------- rollouts
+def _run_arm(policy: Any, echo: Any | None, role: str, task: str, variants: Sequence[int], envs: Sequence[Any], *,
+             draw: int, cfg: MemoryMattersConfig, record: bool = False, traces: bool = False,
+             suffix: str = "d") -> tuple[list[Any], list[dict[str, Any]]]:
+    """One batch: every configuration of ``variants`` once, noise seeded by (draw, configuration) only, so
+    every arm runs exactly the same episodes."""
+    from .protocols import noise_seed
+    from .rollouts import TinyPi0BatchPolicy, run_batch
+
+    bp = TinyPi0BatchPolicy(policy, echo, seed=draw, record_traces=traces)
+    try:
+        res = run_batch(f"metaworld:{task}", list(variants), bp, replan_every=cfg.replan_every,
+                        max_steps=cfg.max_steps, record=record, policy_name="tiny_pi0", envs=envs,
+                        row_seeds=[noise_seed(draw, v) for v in variants], init_states=list(variants))
+        recorded = list(bp.traces)
+    finally:
+        bp.close()
+    for ep, v in zip(res.episodes, variants, strict=True):
+        ep.episode_id = f"{config_id(role, task, v)}{SEP}{suffix}{draw}"
+    return res.episodes, recorded
+
+
+def _make_envs(role: str, task: str, n: int) -> list[Any]:
+    from echo_vla.envs import make_env
+
+    return [make_env(f"metaworld:{task}", **env_kwargs(role)) for _ in range(n)]
+
+
+# ---------------------------------------------------------------------------------------------- pipeline
+def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: bool = False, progress: bool = True,
+                       log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or resume) the benchmark under ``run_dir`` (stages cached like the demo's); returns the
+    ``memory_matters``, ``lifelong``, ``retrieval_precision`` and ``alpha_sweep`` summaries."""
+    from echo_vla.envs import read_episodes
+
+    torch.manual_seed(cfg.seed)
+    run_dir = Path(run_dir)
+    runner = StageRunner(run_dir, force=force, log=log)
+    t_start = time.perf_counter()
+    tasks = list(cfg.tasks)
+    base = {"tasks": tasks, "noise": cfg.demo_noise, "max_steps": cfg.max_steps, "seed": cfg.seed,
+            "seeds": ROLE_SEEDS, "env": ENV_KWARGS}
+
+    # 1. expert demos per role ---------------------------------------------------------------------------
+    roles = {"policy": (cfg.policy_configs, 1), "pathway": (cfg.pathway_configs, 2), "val": (cfg.val_configs, 2),
+             "eval": (cfg.eval_configs, 1), "wrong": (cfg.eval_configs, 1)}
+
+    def demos(d: Path) -> dict[str, Any]:
+        return {role: collect_role_demos(role, tasks, n, per, d / role, noise=cfg.demo_noise,
+                                         max_steps=cfg.max_steps, seed=cfg.seed)
+                for role, (n, per) in roles.items()}
+
+    runner.run("demos", {**base, "roles": roles}, demos)
+
+    def role_eps(role: str) -> list[Any]:
+        return list(read_episodes(runner.dir("demos") / role))
+
+    # 2. the goal-blind policy ----------------------------------------------------------------------------
+    def policy_stage(d: Path) -> dict[str, Any]:
+        from echo_vla.policies.tiny_pi0 import PolicyTrainConfig, TinyPi0, train_policy
+
+        eps = [e for e in role_eps("policy") if e.success]
+        policy = TinyPi0.from_config(state_dim=STATE_DIM, action_dim=4, state_last=True)
+        hist = train_policy(policy, eps, PolicyTrainConfig(steps=cfg.bc_steps, batch_size=cfg.bc_batch,
+                                                           seed=cfg.seed, progress=progress))
+        policy.save(d / "policy")
+        write_json(d / "history.json", hist)
+        return {"episodes": len(eps), "final_val_loss": hist["val_loss"][-1] if hist["val_loss"] else None}
+
+    runner.run("policy", {"steps": cfg.bc_steps, "batch": cfg.bc_batch}, policy_stage, after=("demos",))
+    from echo_vla.policies.tiny_pi0 import TinyPi0
+
+    policy = TinyPi0.load(runner.dir("policy") / "policy").eval()
+    hidden = {role: with_policy_hidden(policy, role_eps(role)) for role in ("pathway", "val", "eval", "wrong")}
+
+    # 3. the information gap: held-out BC loss and success of goal-blind vs goal-seeing cloning -------------
+    def gap_stage(d: Path) -> dict[str, Any]:
+        return information_gap(policy, role_eps("policy"), role_eps("val"), cfg, d)
+
+    runner.run("gap", {"steps": cfg.bc_steps, "batch": cfg.bc_batch}, gap_stage, after=("policy",))
+
+    # 4. HAE: "first_frame" (after: scene parents, every lookup state a child, the contrastive term) and
+    #    "instruction" (before: the paper's objective with instruction parents) for the precision comparison
+    def hae_stage(d: Path) -> dict[str, Any]:
+        from echo_vla.hae import (
+            HAEConfig,
+            HyperbolicAutoencoder,
+            PairDataset,
+            hierarchy_metrics,
+            save_hae,
+            train_hae,
+        )
+
+        from .pipeline import hae_episodes
+
+        out = {}
+        for parent in ("first_frame", "instruction"):
+            after = parent == "first_frame"
+            pairs = PairDataset.from_episodes(hae_episodes(hidden["pathway"] + hidden["val"], parent=parent,
+                                                           recon_stride=cfg.replan_every, state_children=after))
+            torch.manual_seed(cfg.seed)
+            model = HyperbolicAutoencoder(policy.config.width, latent_dim=cfg.latent_dim, hidden_dim=cfg.hae_hidden)
+            hist = train_hae(model, pairs.parents, pairs.children,
+                             HAEConfig(max_steps=cfg.hae_steps, seed=cfg.seed, progress=progress,
+                                       norm_min_radius=0.5, norm_weight=1.0, patience=cfg.hae_steps,
+                                       contrast_weight=cfg.hae_contrast if after else 0.0),
+                             recon=pairs.recon)
+            save_hae(model, d / parent)
+            write_json(d / f"{parent}_history.json", hist.to_dict())
+            metrics = hierarchy_metrics(model, pairs.parents, pairs.children)
+            out[parent] = {"pairs": len(pairs), "metrics": {k: float(v) for k, v in metrics.items()}}
+        return out
+
+    runner.run("hae", {"steps": cfg.hae_steps, "latent": cfg.latent_dim, "hidden": cfg.hae_hidden,
+                       "contrast": cfg.hae_contrast}, hae_stage, after=("policy",))
+    from echo_vla.hae import load_hae
+
+    haes = {p: load_hae(runner.dir("hae") / p) for p in ("first_frame", "instruction")}
+    hae = haes["first_frame"]
+
+    # 5. banks: the training experience (pathway + val configurations), the evaluated configurations' memories,
+    #    and as many memories of other configurations (the wrong-memory control) -------------------------------
+    from .pipeline import memory_entries
+
+    horizon = policy.config.chunk_size
+
+    def bank_entries(model: Any) -> dict[str, list[Any]]:
+        return {role: memory_entries(model, hidden[role], horizon) for role in ("pathway", "val", "eval", "wrong")}
+
+    def memory_stage(d: Path) -> dict[str, Any]:
+        out = {}
+        for parent, model in haes.items():
+            ent = bank_entries(model)
+            for name, entries in (("train", ent["pathway"] + ent["val"]), ("eval", ent["eval"]),
+                                  ("wrong", ent["wrong"])):
+                if parent == "instruction" and name != "train":
+                    continue  # the "before" HAE only serves the retrieval-precision comparison
+                bank = build_bank_from(d / f"{parent}_{name}", entries, cfg)
+                out[f"{parent}_{name}"] = {**bank.tree.stats(), "entries": len(bank.tree)}
+                bank.close()
+        return out
+
+    runner.run("memory", {"leaf": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split}, memory_stage,
+               after=("hae",))
+
+    def open_bank(name: str, parent: str = "first_frame") -> Any:
+        from echo_vla.memory.store import MemoryBank
+
+        return MemoryBank.open(runner.dir("memory") / f"{parent}_{name}")
+
+    # 6. retrieval precision on the validation demos (other demo of the same configuration = relevant) ----
+    def precision_stage(d: Path) -> dict[str, Any]:
+        out = {}
+        for label, parent in (("before", "instruction"), ("after", "first_frame")):
+            bank = open_bank("train", parent)
+            try:
+                configs = _bank_configs(bank)
+                out[label] = {"parent": parent, **retrieval_precision(haes[parent], bank, hidden["val"], configs,
+                                                                       k=cfg.k_ret, every=cfg.replan_every)}
+            finally:
+                bank.close()
+        return out
+
+    runner.run("precision", {"k": cfg.k_ret, "every": cfg.replan_every}, precision_stage, after=("memory",))
+
+    # 7. pathway: one ECHO per alpha_0 (retrained), the equal-capacity short-term control at the chosen one ---
+    def pathway_stage(d: Path) -> dict[str, Any]:
+        from echo_vla.fusion.training import train_memory_pathway
+
+        train_eps, val_eps = hidden["pathway"], hidden["val"]
+        sweep = {}
+        bank = open_bank("train")
+        try:
+            for a in cfg.alphas:
+                echo = _echo(hae, policy, bank, "echo", a, cfg)
+                hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
+                echo.save(d / f"echo_alpha{a:g}")
+                write_json(d / f"echo_alpha{a:g}" / "history.json", hist)
+                sweep[f"{a:g}"] = {"alpha_0": a, "val_loss": hist["val_loss"][-1], "base_val_loss": hist["base_val_loss"]}
+                log(f"  echo alpha_0={a:g}: pathway val loss {hist['val_loss'][-1]:.4f} "
+                    f"(frozen base {hist['base_val_loss']:.4f})")
+        finally:
+            bank.close()
+        chosen = min(sweep.values(), key=lambda r: r["val_loss"])["alpha_0"]
+        echo = _echo(hae, policy, None, "short_term", chosen, cfg)
+        hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
+        echo.save(d / "short_term")
+        write_json(d / "short_term" / "history.json", hist)
+        log(f"  short_term alpha_0={chosen:g}: pathway val loss {hist['val_loss'][-1]:.4f}")
+        return {"sweep": sweep, "chosen_alpha": chosen,
+                "short_term": {"alpha_0": chosen, "val_loss": hist["val_loss"][-1]}}
+
+    runner.run("pathway", {"steps": cfg.pathway_steps, "alphas": cfg.alphas, "k": cfg.k_ret}, pathway_stage,
+               after=("memory",))
+    chosen = float(runner.records["pathway"].summary["chosen_alpha"])
+    paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
+
+    def load_echo(name: str, memory: Any) -> Any:
+        from echo_vla.fusion import EchoMemory
+
+        e = EchoMemory.load(runner.dir("pathway") / name, hae, memory=memory)
+        e.config.consolidate_on_end = False
+        return e
+
+    # 8. the paired evaluation -------------------------------------------------------------------------------
+    def eval_stage(d: Path) -> dict[str, Any]:
+        banks = {"eval": open_bank("eval"), "wrong": open_bank("wrong")}
+        arms = {"vanilla": lambda: None, "short_term": lambda: load_echo("short_term", None),
+                "echo": lambda: load_echo(f"echo_alpha{chosen:g}", banks["eval"]),
+                "wrong_memory": lambda: load_echo(f"echo_alpha{chosen:g}", banks["wrong"]),
+                "echo_paper_alpha": lambda: load_echo(f"echo_alpha{paper_alpha:g}", banks["eval"])}
+        outcomes: dict[str, list[bool]] = {a: [] for a in arms}
+        keys: list[str] = []
+        lookups: list[dict[str, Any]] = []
+        configs = _bank_configs(banks["eval"])
+        try:
+            for task in tasks:
+                variants = list(range(cfg.eval_configs))
+                envs = _make_envs("eval", task, len(variants))
+                try:
+                    for draw in range(cfg.eval_draws):
+                        keys += [config_id("eval", task, v) for v in variants]
+                        for arm, make in arms.items():
+                            eps, tr = _run_arm(policy, make(), "eval", task, variants, envs, draw=draw, cfg=cfg,
+                                               traces=arm == "echo")
+                            outcomes[arm] += [bool(e.success) for e in eps]
+                            for t in tr:
+                                own = config_id("eval", task, variants[t["row"]])
+                                got = [configs.get(i, "") for i in (t.get("ids") or [])]
+                                lookups.append({"step": t["step"], "top1": bool(got) and got[0] == own,
+                                                "topk": own in got})
+                finally:
+                    for env in envs:
+                        env.close()
+        finally:
+            for b in banks.values():
+                b.close()
+        write_json(d / "outcomes.json", {"configs": keys, "arms": outcomes})
+        groups = [hash(k) % (2**31) for k in keys]
+        summary = {"protocol": _PROTOCOL, "tasks": tasks, "configs_per_task": cfg.eval_configs,
+                   "draws": cfg.eval_draws, "alpha_0": chosen, "paper_alpha_0": paper_alpha,
+                   "arms": {a: rate_summary(o) for a, o in outcomes.items()},
+                   "paired": {f"echo_vs_{a}": paired_summary(outcomes["echo"], outcomes[a], groups)
+                              for a in arms if a != "echo"},
+                   "online_retrieval": _online_precision(lookups)}
+        return summary
+
+    runner.run("eval", {"configs": cfg.eval_configs, "draws": cfg.eval_draws, "alpha": chosen}, eval_stage,
+               after=("pathway",))
+
+    # 9. lifelong: memory grows while the robot works ----------------------------------------------------------
+    def lifelong_stage(d: Path) -> dict[str, Any]:
+        return run_lifelong(policy, hae, lambda name, mem: load_echo(name, mem), d, cfg, chosen)
+
+    runner.run("lifelong", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen},
+               lifelong_stage, after=("pathway",))
+
+    sweep = runner.records["pathway"].summary["sweep"]
+    return {
+        "memory_matters": {**runner.records["eval"].summary, "information_gap": runner.records["gap"].summary},
+        "lifelong": runner.records["lifelong"].summary,
+        "retrieval_precision": runner.records["precision"].summary,
+        "alpha_sweep": {"alphas": [sweep[k]["alpha_0"] for k in sweep],
+                        "val_loss": [sweep[k]["val_loss"] for k in sweep],
+                        "base_val_loss": next(iter(sweep.values()))["base_val_loss"],
+                        "chosen": chosen, "paper": PAPER_ALPHA, "selected_by": "pathway validation loss (val configurations)"},
+        "stages": runner.timings(),
+        "wall_s": round(time.perf_counter() - t_start, 1),
+        "config": asdict(cfg),
+    }
+
+
+_PROTOCOL = ("Meta-World, goal hidden from the policy; per task 'eval_configs' configurations never seen in "
+             "training, 'draws' noise draws each, every arm on the same episodes; memory of each evaluated "
+             "configuration: one earlier expert demo")
+
+
+def _ptc(cfg: MemoryMattersConfig) -> Any:
+    from echo_vla.fusion.training import PathwayTrainConfig
+
+    return PathwayTrainConfig(steps=cfg.pathway_steps, seed=cfg.seed, stride=cfg.replan_every, eval_every=200)
+
+
+def _echo(hae: Any, policy: Any, bank: Any, variant: str, alpha: float, cfg: MemoryMattersConfig) -> Any:
+    from echo_vla.fusion import EchoConfig, EchoMemory
+
+    ec = EchoConfig(variant=variant, k_ret=cfg.k_ret, alpha_0=alpha, latent_dim=cfg.latent_dim,
+                    consolidate_on_end=False, exclude_same_episode=True,
+                    short_term_attention=variant == "short_term")
+    return EchoMemory(hae, policy.config.expert_width, memory=bank, config=ec)
+
+
+def _bank_configs(bank: Any) -> dict[str, str]:
+    """entry id -> configuration, for every entry in the bank's tree."""
+    table = bank.tree.table
+    ids, eps = table.ids.to_list(), table.episode_id.to_list()
+    return {i: config_of_episode(e) for i, e in zip(ids, eps, strict=True)}
+
+
+def _online_precision(lookups: list[dict[str, Any]]) -> dict[str, Any]:
+    """Retrieval precision of the echo arm's own lookups during evaluation, overall and by step."""
+    if not lookups:
+        return {"top1_same_config": 0.0, "topk_same_config": 0.0, "lookups": 0, "by_step": {}}
+    bins = ((0, 25), (25, 50), (50, 100), (100, 10**9))
+    by = {}
+    for lo, hi in bins:
+        sel = [x for x in lookups if lo <= x["step"] < hi]
+        if sel:
+            by[f"{lo}-{hi if hi < 10**9 else 'end'}"] = {"top1": float(np.mean([x["top1"] for x in sel])),
+                                                         "topk": float(np.mean([x["topk"] for x in sel])),
+                                                         "n": len(sel)}
+    return {"top1_same_config": float(np.mean([x["top1"] for x in lookups])),
+            "topk_same_config": float(np.mean([x["topk"] for x in lookups])), "lookups": len(lookups), "by_step": by}
+
+
+def information_gap(policy: Any, policy_eps: Sequence[Any], val_eps: Sequence[Any], cfg: MemoryMattersConfig,
+                    out: Path) -> dict[str, Any]:
+    """What hiding the goal costs: held-out behaviour-cloning loss (on the val configurations) of the
+    goal-blind ``policy`` and of one cloned from the same demos with the goal visible (same steps), and the
+    success of each on the evaluated configurations (one noise draw)."""
+    from echo_vla.policies.tiny_pi0 import (
+        ChunkDataset,
+        InstructionTable,
+        PolicyTrainConfig,
+        TinyPi0,
+        evaluate_flow_loss,
+        train_policy,
+    )
+
+    def visible(eps: Sequence[Any]) -> list[Any]:
+        out_eps = []
+        for ep in eps:
+            e = copy.copy(ep)
+            e.state = ep.state.copy()
+            e.state[:, 36:39] = _goal_of(ep)
+            out_eps.append(e)
+        return out_eps
+
+    torch.manual_seed(cfg.seed)
+    seeing = TinyPi0.from_config(state_dim=STATE_DIM, action_dim=4, state_last=True)
+    train_policy(seeing, visible([e for e in policy_eps if e.success]),
+                 PolicyTrainConfig(steps=cfg.bc_steps, batch_size=cfg.bc_batch, seed=cfg.seed))
+    seeing.save(out / "goal_visible_policy")
+    result: dict[str, Any] = {}
+    for name, pol, eps in (("hidden", policy, list(val_eps)), ("visible", seeing, visible(val_eps))):
+        data = ChunkDataset.from_episodes(eps, pol.config.chunk_size)
+        table = InstructionTable(pol, data.instructions)
+        result[f"{name}_val_loss"] = evaluate_flow_loss(pol, data, table, torch.arange(len(data)))
+    for name, pol, hide in (("hidden", policy, True), ("visible", seeing, False)):
+        wins: list[bool] = []
+        for task in cfg.tasks:
+            from echo_vla.envs import make_env
+
+            kw = {**env_kwargs("eval"), "hide_goal": hide}
+            envs = [make_env(f"metaworld:{task}", **kw) for _ in range(cfg.eval_configs)]
+            try:
+                eps, _ = _run_arm(pol, None, "eval", task, list(range(cfg.eval_configs)), envs, draw=0, cfg=cfg)
+                wins += [bool(e.success) for e in eps]
+            finally:
+                for env in envs:
+                    env.close()
+        result[f"{name}_success"] = rate_summary(wins)
+    return result
+
+
+def _goal_of(ep: Any) -> np.ndarray:
+    """The goal the episode's configuration hid (recorded in its metadata at collection)."""
+    goal = ep.meta.get("goal")
+    if goal is None:
+        raise ValueError(f"episode {ep.episode_id} has no recorded goal")
+    return np.asarray(goal, dtype=np.float32)
+
+
+def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], out: Path,
+                 cfg: MemoryMattersConfig, alpha: float) -> dict[str, Any]:
+    """The lifelong protocol: the robot attempts each configuration ``lifelong_trials`` times; after each
+    round, its verified successes are committed to the bank and consolidated (the robot's idle time), so
+    trial k can use the memories of trials 1..k-1. The bank starts empty: on trial 1 ECHO finds nothing and
+    injects nothing. Vanilla and the short-term control run the same episodes: the flat lines."""
+    from echo_vla.memory import ConeTreeConfig
+    from echo_vla.memory.store import MemoryBank
+
+    from .pipeline import memory_entries, usable
+
+    tree_cfg = ConeTreeConfig(leaf_capacity=cfg.tree_leaf_capacity, min_split_size=cfg.tree_min_split, seed=cfg.seed)
+    bank = MemoryBank.create(out / "bank", int(cfg.latent_dim) + 1, config=tree_cfg)
+    start_entries = len(bank.tree)
+    arms = {"vanilla": lambda: None, "short_term": lambda: load_echo("short_term", None),
+            "echo": lambda: load_echo(f"echo_alpha{alpha:g}", bank)}
+    outcomes: dict[str, list[list[bool]]] = {a: [[] for _ in range(cfg.lifelong_trials)] for a in arms}
+    committed: list[int] = []
+    configs: list[str] = []
+    try:
+        envs_by_task = {t: _make_envs("lifelong", t, cfg.lifelong_configs) for t in cfg.tasks}
+        try:
+            variants = list(range(cfg.lifelong_configs))
+            for trial in range(cfg.lifelong_trials):
+                added = 0
+                for task, envs in envs_by_task.items():
+                    if trial == 0:
+                        configs += [config_id("lifelong", task, v) for v in variants]
+                    for arm, make in arms.items():
+                        eps, _ = _run_arm(policy, make(), "lifelong", task, variants, envs, draw=trial, cfg=cfg,
+                                          record=arm == "echo", suffix="trial")
+                        outcomes[arm][trial] += [bool(e.success) for e in eps]
+                        if arm == "echo":
+                            good = usable(eps)
+                            for ep in good:  # the online loop: pool, then commit after the consistency check
+                                bank.append_many(memory_entries(hae, [ep], policy.config.chunk_size))
+                                bank.commit(ep.episode_id)
+                            added += len(good)
+                report = bank.consolidate()  # idle time between rounds
+                committed.append(added)
+                del report
+        finally:
+            for envs in envs_by_task.values():
+                for env in envs:
+                    env.close()
+        final_entries = len(bank.tree)
+    finally:
+        bank.close()
+    summary: dict[str, Any] = {"arms": {}, "trials": cfg.lifelong_trials, "configs": len(configs),
+                               "start_entries": start_entries, "final_entries": final_entries,
+                               "committed_per_trial": committed}
+    for arm, rows in outcomes.items():
+        rates = [rate_summary(r) for r in rows]
+        summary["arms"][arm] = {"success_by_trial": [r["success_rate"] for r in rates],
+                                "ci95_by_trial": [r["ci95"] for r in rates], "episodes": sum(len(r) for r in rows)}
+    first, last = outcomes["echo"][0], outcomes["echo"][-1]
+    lo, hi = paired_bootstrap_ci(last, first)
+    summary["echo_last_minus_first"] = {"diff": float(np.mean(last) - np.mean(first)), "ci95": [lo, hi],
+                                        **{k: v for k, v in paired_summary(last, first).items()
+                                           if k in ("wins", "losses", "p_value")}}
+    pooled = {a: [x for r in rows[1:] for x in r] for a, rows in outcomes.items()}
+    summary["paired_trials_2_on"] = {f"echo_vs_{a}": paired_summary(pooled["echo"], pooled[a])
+                                     for a in arms if a != "echo"}
+    write_json(out / "outcomes.json", {"configs": configs, "arms": outcomes})
+    return summary
+
+
+def summary_markdown(mm: dict[str, Any]) -> str:
+    """The result table of the memory-matters protocol, printed first by ``make demo``."""
+    m = mm["memory_matters"]
+    lines = [f"Memory that matters ({', '.join(m['tasks'])}; goal hidden; {m['configs_per_task']} unseen "
+             f"configurations x {m['draws']} noise draws per task; alpha_0 = {m['alpha_0']:g}):", "",
+             "| arm | success (%) | 95% CI | episodes | vs echo: wins / losses | p (McNemar) |",
+             "|---|---|---|---|---|---|"]
+    for arm, r in m["arms"].items():
+        p = m["paired"].get(f"echo_vs_{arm}")
+        cmp = f"{p['wins']} / {p['losses']} | {p['p_value']:.2g}" if p else "- | -"
+        lines.append(f"| {arm} | {100 * r['success_rate']:.1f} | [{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}] "
+                     f"| {r['episodes']} | {cmp} |")
+    life = mm["lifelong"]
+    lines += ["", f"Lifelong ({life['configs']} configurations, {life['trials']} trials each, memory committed and "
+                  "consolidated between trials): success by trial (%)", "",
+              "| arm | " + " | ".join(f"trial {i + 1}" for i in range(life["trials"])) + " |",
+              "|---|" + "---|" * life["trials"]]
+    for arm, r in life["arms"].items():
+        lines.append(f"| {arm} | " + " | ".join(f"{100 * x:.1f}" for x in r["success_by_trial"]) + " |")
+    d = life["echo_last_minus_first"]
+    lines.append(f"\nECHO last - first trial: {100 * d['diff']:+.1f} points, 95% CI [{100 * d['ci95'][0]:+.1f}, "
+                 f"{100 * d['ci95'][1]:+.1f}], McNemar p = {d['p_value']:.2g}.")
+    return "\n".join(lines) + "\n"
+
+
+def load_outcomes(path: str | Path) -> dict[str, Any]:
+    return json.loads(Path(path).read_text())
+
+
+__all__ = ["MemoryMattersConfig", "run_memory_matters", "retrieval_precision", "information_gap", "run_lifelong",
+           "summary_markdown", "NoisyExpert", "config_id", "config_of_episode", "MM_TASKS", "ARMS", "ROLE_SEEDS"]

@@ -1,0 +1,99 @@
+"""The memory-matters protocol (goal hidden from the policy) end to end at reduced size, and its pieces."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from echo_vla.eval.memory_matters import (
+    ARMS,
+    ROLE_SEEDS,
+    MemoryMattersConfig,
+    config_id,
+    config_of_episode,
+    run_memory_matters,
+    summary_markdown,
+)
+
+
+def test_config_names_and_roles_are_disjoint():
+    assert len(set(ROLE_SEEDS.values())) == len(ROLE_SEEDS)  # one MT1 draw per role
+    cid = config_id("eval", "reach-v3", 7)
+    assert config_of_episode(f"{cid}__d1") == cid and config_of_episode(f"{cid}__trial0") == cid
+    cfg = MemoryMattersConfig().override(["eval_configs=20", "tasks=reach-v3,push-v3", "alphas=0.1,1"])
+    assert cfg.eval_configs == 20 and cfg.tasks == ("reach-v3", "push-v3") and cfg.alphas == (0.1, 1.0)
+    with pytest.raises(ValueError, match="bad memory-matters override"):
+        MemoryMattersConfig().override(["nonsense=1"])
+    with pytest.raises(ValueError, match="is not a int"):
+        MemoryMattersConfig().override(["eval_configs=many"])
+    with pytest.raises(ValueError, match=r"\[1, 50\]"):
+        MemoryMattersConfig(eval_configs=60)
+    with pytest.raises(ValueError, match="alphas"):
+        MemoryMattersConfig(alphas=(0.0,))
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
+    pytest.importorskip("metaworld")
+    cfg = MemoryMattersConfig.small()
+    lines: list[str] = []
+    out = run_memory_matters(cfg, tmp_path / "mm", progress=False, log=lines.append)
+    mm = out["memory_matters"]
+    n = len(cfg.tasks) * cfg.eval_configs * cfg.eval_draws
+    assert set(mm["arms"]) == set(ARMS)
+    for r in mm["arms"].values():
+        assert r["episodes"] == n and 0.0 <= r["success_rate"] <= 1.0
+        assert r["ci95"][0] <= r["success_rate"] <= r["ci95"][1]
+    assert set(mm["paired"]) == {f"echo_vs_{a}" for a in ARMS if a != "echo"}
+    for p in mm["paired"].values():
+        assert p["wins"] + p["losses"] <= n and 0.0 <= p["p_value"] <= 1.0
+    # every arm ran the same episodes (paired): the saved outcomes share one list of configurations
+    saved = json.loads((tmp_path / "mm" / "eval" / "outcomes.json").read_text())
+    assert len(saved["configs"]) == n and all(len(v) == n for v in saved["arms"].values())
+    assert all(c.startswith("eval__") for c in saved["configs"])
+    # the information gap was measured (goal-blind vs goal-seeing cloning on the same demos)
+    gap = mm["information_gap"]
+    assert np.isfinite(gap["hidden_val_loss"]) and np.isfinite(gap["visible_val_loss"])
+    assert gap["hidden_success"]["episodes"] == len(cfg.tasks) * cfg.eval_configs
+    # retrieval precision before/after, with per-stage rows
+    prec = out["retrieval_precision"]
+    assert prec["before"]["parent"] == "instruction" and prec["after"]["parent"] == "first_frame"
+    for side in prec.values():
+        assert 0.0 <= side["top1_same_config"] <= side["topk_same_config"] <= 1.0 and side["lookups"] > 0
+        assert sum(s["n"] for s in side["by_stage"].values()) == side["lookups"]
+    # alpha_0 chosen by the retrained sweep, the paper's value reported beside it
+    sweep = out["alpha_sweep"]
+    assert sweep["alphas"] == list(cfg.alphas) and sweep["chosen"] in cfg.alphas and sweep["paper"] == 0.03
+    assert sweep["chosen"] == sweep["alphas"][int(np.argmin(sweep["val_loss"]))]
+    # lifelong: the bank grows by exactly the verified successes committed between rounds
+    life = out["lifelong"]
+    assert set(life["arms"]) == {"vanilla", "short_term", "echo"}
+    for r in life["arms"].values():
+        assert len(r["success_by_trial"]) == cfg.lifelong_trials
+        assert r["episodes"] == cfg.lifelong_trials * cfg.lifelong_configs * len(cfg.tasks)
+    assert len(life["committed_per_trial"]) == cfg.lifelong_trials
+    assert life["final_entries"] >= life["start_entries"]
+    assert (life["final_entries"] > life["start_entries"]) == (sum(life["committed_per_trial"]) > 0)
+    table = summary_markdown(out)
+    assert "| echo |" in table and "Lifelong" in table
+    # the evaluation banks were read-only: evaluating committed nothing
+    from echo_vla.memory.store import MemoryBank
+
+    for name in ("first_frame_eval", "first_frame_wrong"):
+        bank = MemoryBank.open(tmp_path / "mm" / "memory" / name)
+        try:
+            assert bank.pending() == 0 and len(bank.tree) == out_entries(tmp_path, name)
+            assert not any(config_of_episode(e).startswith("lifelong") for e in bank.tree.table.episode_id.to_list())
+        finally:
+            bank.close()
+    again = run_memory_matters(cfg, tmp_path / "mm", progress=False, log=lines.append)
+    assert all(s["cached"] for s in again["stages"].values())
+    assert again["memory_matters"]["arms"] == mm["arms"]
+
+
+def out_entries(tmp_path, name: str) -> int:
+    stage = json.loads((tmp_path / "mm" / "memory" / "stage.json").read_text())
+    return int(stage["summary"][name]["entries"])
