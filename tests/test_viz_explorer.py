@@ -192,10 +192,65 @@ def test_explorer_in_headless_chromium(browser: DevTools, tmp_path: Path) -> Non
     listed = cdp.js("Array.from(document.querySelectorAll('#entries td.instruction')).map(td => td.textContent)")
     assert target in listed
 
+
+    # The selected leaf also holds the searched instruction: it must still read as selected (solid black,
+    # drawn last), while the other matches keep the dashed red outline.
+    cdp.page("Input.dispatchMouseEvent", {"type": "mouseMoved", "x": 1, "y": 1})  # no cell under the pointer
+    leaf_id = cdp.js("document.querySelector('#chart .cell.selected').dataset.nodeId")
+    styles = cdp.js(STYLES)
+    assert styles[leaf_id]["cls"] == ["cell", "selected", "match"] and styles[leaf_id]["last"]
+    assert (styles[leaf_id]["stroke"], styles[leaf_id]["dash"]) == ("rgb(0, 0, 0)", "none")
+    others = [v for k, v in styles.items() if k != leaf_id and "match" in v["cls"]]
+    plain = [v for v in styles.values() if v["cls"] == ["cell"]]
+    assert others and plain
+    assert all(v["stroke"] == "rgb(214, 39, 40)" and v["dash"] != "none" for v in others)
+    assert all(v["stroke"] == "rgb(255, 255, 255)" for v in plain)
+    assert_table_reads_cleanly(cdp)
     ARTIFACTS.mkdir(exist_ok=True)
     shot = cdp.page("Page.captureScreenshot", {"format": "png"})
     out = ARTIFACTS / "viz_explorer.png"
     out.write_bytes(base64.b64decode(shot["data"]))
     assert out.stat().st_size > 10_000
+
+    # A 700 px window: the panel moves under the chart, which keeps (nearly) the window's width.
+    cdp.page("Emulation.setDeviceMetricsOverride", {"width": 700, "height": 900, "deviceScaleFactor": 1, "mobile": False})
+    cdp.js("window.dispatchEvent(new Event('resize'))")
+    chart_w = cdp.js("document.getElementById('chart').getBoundingClientRect().width")
+    panel = cdp.js("(() => { const c = document.getElementById('chart').getBoundingClientRect(), "
+                   "p = document.getElementById('panel').getBoundingClientRect(); return [p.top - c.bottom, p.width]; })()")
+    assert chart_w >= 640 and panel[0] >= 0 and panel[1] >= 640
+    assert cdp.js("Math.max(...Array.from(document.querySelectorAll('#chart .cell rect')).map(r => "
+                  "r.getBoundingClientRect().right))") <= 700
+    assert_table_reads_cleanly(cdp)
+    shot = cdp.page("Page.captureScreenshot", {"format": "png"})
+    (ARTIFACTS / "viz_explorer_700px.png").write_bytes(base64.b64decode(shot["data"]))
     assert cdp.errors() == []
+
+
+# Per drawn cell: its classes, the computed stroke of its rect, and whether it is the last one drawn.
+STYLES = """(() => { const out = {}, cells = Array.from(document.querySelectorAll('#chart .cell'));
+  cells.forEach((g, i) => { const cs = getComputedStyle(g.querySelector('rect'));
+    out[g.dataset.nodeId] = {cls: Array.from(g.classList), stroke: cs.stroke, dash: cs.strokeDasharray,
+                             last: i === cells.length - 1}; });
+  return out; })()"""
+
+# For each cell of the entries table: how far its text runs past the cell (the text's own extent, measured
+# with a Range), and the gaps between the header texts.
+TABLE_EXTENTS = """(() => { const over = [], gaps = [];
+  document.querySelectorAll('#entries th, #entries td').forEach(c => {
+    const r = document.createRange(); r.selectNodeContents(c);
+    const t = r.getBoundingClientRect(), b = c.getBoundingClientRect();
+    if (t.width) over.push([c.textContent, Math.max(t.right - b.right, b.left - t.left)]); });
+  const th = Array.from(document.querySelectorAll('#entries th')).map(c => {
+    const r = document.createRange(); r.selectNodeContents(c); return r.getBoundingClientRect(); });
+  for (let i = 1; i < th.length; i++) gaps.push(th[i].left - th[i - 1].right);
+  return [over, gaps]; })()"""
+
+
+def assert_table_reads_cleanly(cdp: DevTools) -> None:
+    """No text of the entries table crosses its cell's border; header texts keep >= 6 px apart."""
+    over, gaps = cdp.js(TABLE_EXTENTS)
+    assert len(over) > 10
+    assert [t for t, o in over if o > 0.5] == []
+    assert min(gaps) >= 6, gaps
 

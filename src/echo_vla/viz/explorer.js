@@ -20,6 +20,15 @@
     if (text !== undefined && text !== null) e.textContent = String(text);
     return e;
   }
+  function cell(attrs, text) { // a table cell whose text may break after _ : - / . (<wbr>, not in textContent)
+    var td = el("td", attrs);
+    String(text).split(/([_:\-\/.])/).forEach(function (part, i) {
+      if (!part) return;
+      td.appendChild(document.createTextNode(part));
+      if (i % 2) td.appendChild(document.createElement("wbr"));
+    });
+    return td;
+  }
   function svgEl(tag, attrs) {
     var e = document.createElementNS(SVG_NS, tag);
     Object.keys(attrs).forEach(function (k) { e.setAttribute(k, attrs[k]); });
@@ -52,6 +61,7 @@
     while (svg.firstChild) svg.removeChild(svg.firstChild);
     var scale = f.size > 0 ? width / f.size : 0;
     var lo = f.x, hi = f.x + f.size;
+    var last = null;  // the selected cell is drawn last so that no neighbour's stroke covers its outline
     nodes.forEach(function (n) {
       if (n.d < f.d || n.d > deepest || n.size <= 0) return;
       if (n.x < lo - 1e-9 || n.x + n.size > hi + 1e-9) return;
@@ -75,8 +85,9 @@
         g.appendChild(text);
       }
       g.addEventListener("click", function (ev) { ev.stopPropagation(); onNodeClick(n); });
-      svg.appendChild(g);
+      if (state.selected === n) last = g; else svg.appendChild(g);
     });
+    if (last) svg.appendChild(last);
     renderBreadcrumb();
   }
 
@@ -150,11 +161,11 @@
     table.appendChild(head);
     rows.forEach(function (r) {
       var tr = el("tr", { "class": "entry", "data-entry-id": E.id[r] });
-      tr.appendChild(el("td", { "class": "instruction" }, S.instruction[E.ins[r]]));
-      tr.appendChild(el("td", { "class": "subgoal" }, S.subgoal[E.sg[r]]));
-      tr.appendChild(el("td", null, S.source[E.src[r]]));
+      tr.appendChild(cell({ "class": "instruction" }, S.instruction[E.ins[r]]));
+      tr.appendChild(cell({ "class": "subgoal" }, S.subgoal[E.sg[r]]));
+      tr.appendChild(cell({ "class": "source" }, S.source[E.src[r]]));
       tr.appendChild(el("td", { "class": "num" }, E.cnt[r]));
-      tr.appendChild(el("td", { "class": "id", title: E.id[r] }, E.id[r]));
+      tr.appendChild(cell({ "class": "id", title: E.id[r] }, E.id[r]));
       table.appendChild(tr);
     });
     panel.appendChild(table);
