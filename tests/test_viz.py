@@ -369,7 +369,8 @@ def test_render_figures_from_a_bank_and_a_run(snap, traces, tmp_path):
     assert saved["data"]["depth_stats"] == depth_statistics(snap).as_dict()
     assert saved["data"]["alpha_sweep"]["points"][2] == {"alpha_0": 0.03, "success_rate": 0.7, "std": 0.05,
                                                          "episodes": 20}
-    assert (out / "retrieval_trace.md").read_text().startswith("| Step |")
+    md = (out / "retrieval_trace.md").read_text()
+    assert md.startswith("Retrieval trace of episode ep") and "\n\n| Step |" in md
     bare = render_figures(snap, tmp_path / "bare")
     assert set(bare["skipped"]) == {"visits", "trace_table", "alpha_sweep", "latency"}
     assert set(bare["files"]) == {"icicle", "depth_stats", "poincare"}

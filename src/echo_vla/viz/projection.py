@@ -9,7 +9,9 @@ r"""A hyperbolic-aware 2-D view of the memory: tangent-space PCA at the Lorentzi
    ``sqrt(c)`` onto the unit disk.
 
 Distances from the centroid are kept exactly for points whose tangent vectors lie in the PCA plane, and
-shrink for the rest (the projection is a contraction of the tangent space).
+shrink for the rest (the projection is a contraction of the tangent space). ``scale`` multiplies the 2-D
+tangent vectors before step 3's ``Exp_0``: the picture of the same configuration in a disk whose distances
+are all ``scale`` times longer (a zoom that keeps the disk conformal; figures say the factor).
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ class PoincareProjection:
     components: np.ndarray
     explained: np.ndarray  # fraction of the squared tangent norm each of the two directions carries
     c: float = 1.0
+    scale: float = 1.0  # radial zoom: hyperbolic distances from the centroid are drawn multiplied by this
 
     def tangent(self, z: np.ndarray) -> np.ndarray:
         """Step 2: ``PT_{mu -> o}(Log_mu(z))`` as ``[..., n]`` space coordinates (float64)."""
@@ -60,13 +63,14 @@ class PoincareProjection:
         return v[..., 1:].numpy()
 
     def transform(self, z: np.ndarray) -> np.ndarray:
-        """Lorentz points ``[N, n+1]`` -> unit-disk coordinates ``[N, 2]``."""
+        """Lorentz points ``[N, n+1]`` -> unit-disk coordinates ``[N, 2]`` (distances from the centroid
+        times :attr:`scale`)."""
         z = np.asarray(z, dtype=np.float64)
         if z.ndim != 2 or z.shape[1] != self.mu.shape[0]:
             raise ValueError(f"points must be [N, {self.mu.shape[0]}], got shape {z.shape}")
         if z.shape[0] == 0:
             return np.zeros((0, 2))
-        y = self.tangent(z) @ self.components
+        y = self.tangent(z) @ self.components * self.scale
         x2 = expmap0(torch.as_tensor(y), c=self.c).numpy()
         return lorentz_to_poincare(x2, c=self.c) * math.sqrt(self.c)
 

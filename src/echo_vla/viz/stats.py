@@ -18,6 +18,7 @@ from .tree import TreeSnapshot
 __all__ = [
     "IcicleCell",
     "icicle_layout",
+    "node_captions",
     "DepthStats",
     "depth_statistics",
     "VisitStats",
@@ -37,6 +38,33 @@ class IcicleCell:
     label: str
     is_leaf: bool
     truncated: bool  # the node has children below the drawn depth
+    n_tasks: int = 0  # distinct tasks among the subtree's memories
+    caption: str = ""  # what the figure prints (node_captions), and a shorter form where it does not fit
+    short: str = ""
+
+
+def node_captions(tree: TreeSnapshot, node_id: str,
+                  tasks: Sequence[tuple[str, int]] | None = None) -> tuple[str, str]:
+    """What a figure prints for a node, honest about what it holds, as (caption, shorter caption).
+
+    Over several tasks: ``"all 7 tasks"`` at the root, ``"2 tasks: open the door, close the drawer"``
+    elsewhere (short: ``"2 tasks mixed"``). Over one task: the node's label (its most frequent sub-goal);
+    the short form drops a leading ``"<task>: "`` where the parent holds that task only (the parent's
+    caption and the colour already name it), and the long form too in that case."""
+    node = tree.nodes[node_id]
+    tasks = tree.task_counts(node_id) if tasks is None else tasks
+    if len(tasks) > 1:
+        if node.parent is None:
+            return f"all {len(tasks)} tasks", f"all {len(tasks)} tasks"
+        names = ", ".join(t for t, _ in tasks[:3]) + (f" +{len(tasks) - 3} more" if len(tasks) > 3 else "")
+        return f"{len(tasks)} tasks: {names}", f"{len(tasks)} tasks mixed"
+    label = tree.display_label(node_id)
+    if tasks and label.startswith(tasks[0][0] + ": ") and len(label) > len(tasks[0][0]) + 2:
+        rest = label[len(tasks[0][0]) + 2:]
+        if node.parent is not None and len(tree.task_counts(node.parent)) == 1:
+            return rest, rest
+        return label, rest
+    return label, label
 
 
 def icicle_layout(tree: TreeSnapshot, *, max_depth: int | None = None, weighted: bool = False) -> list[IcicleCell]:
@@ -54,7 +82,9 @@ def icicle_layout(tree: TreeSnapshot, *, max_depth: int | None = None, weighted:
         node = tree.nodes[nid]
         width = float(node.weight if weighted else node.size)
         cut = max_depth is not None and node.depth >= max_depth and bool(node.children)
-        cells.append(IcicleCell(nid, node.depth, x0, width, tree.display_label(nid), node.is_leaf, cut))
+        tasks = tree.task_counts(nid)
+        cells.append(IcicleCell(nid, node.depth, x0, width, tree.display_label(nid), node.is_leaf, cut,
+                                len(tasks), *node_captions(tree, nid, tasks)))
         if cut:
             continue
         x = x0
@@ -128,15 +158,22 @@ class VisitStats:
     mean_per_query: list[float]
     reach_fraction: list[float]  # fraction of queries that visited at least one node at that depth
     n_queries: int
+    # with the tree: its node count per depth, and the fraction of queries that scored every one of them
+    # (the search pruned nothing there)
+    n_nodes: list[int] | None = None
+    all_fraction: list[float] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, list) else v) for k, v in self.__dict__.items()}
 
 
-def visits_per_depth(traces: Iterable[Mapping[str, Any]]) -> VisitStats:
-    """Count visited nodes per depth over the search traces (``trace["visited"][d]`` = nodes at depth ``d``)."""
+def visits_per_depth(traces: Iterable[Mapping[str, Any]], tree: TreeSnapshot | None = None) -> VisitStats:
+    """Count visited nodes per depth over the search traces (``trace["visited"][d]`` = nodes at depth ``d``).
+    With ``tree``, also how many nodes each depth has and how often a query scored all of them."""
     totals: Counter[int] = Counter()
     reached: Counter[int] = Counter()
+    full: Counter[int] = Counter()
+    per_depth = Counter(n.depth for n in tree.nodes.values()) if tree is not None else None
     n = 0
     for i, tr in enumerate(traces):
         visited = tr.get("visited")
@@ -150,6 +187,8 @@ def visits_per_depth(traces: Iterable[Mapping[str, Any]]) -> VisitStats:
             totals[d] += len(ids)
             if ids:
                 reached[d] += 1
+            if per_depth is not None and per_depth[d] and len(set(ids)) == per_depth[d]:
+                full[d] += 1
     depths = list(range(max(totals) + 1)) if totals else []
     return VisitStats(
         depth=depths,
@@ -157,6 +196,8 @@ def visits_per_depth(traces: Iterable[Mapping[str, Any]]) -> VisitStats:
         mean_per_query=[totals[d] / n if n else 0.0 for d in depths],
         reach_fraction=[reached[d] / n if n else 0.0 for d in depths],
         n_queries=n,
+        n_nodes=None if per_depth is None else [int(per_depth[d]) for d in depths],
+        all_fraction=None if per_depth is None else [full[d] / n if n else 0.0 for d in depths],
     )
 
 

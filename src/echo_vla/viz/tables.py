@@ -8,7 +8,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["TraceRow", "trace_table", "trace_table_markdown", "trace_table_csv", "default_episode"]
+__all__ = ["TraceRow", "trace_table", "trace_table_markdown", "trace_table_csv", "default_episode", "keyframe_rule",
+           "memory_text"]
 
 
 @dataclass
@@ -50,12 +51,20 @@ def _keyframe_records(traces: Sequence[Mapping[str, Any]]) -> list[tuple[Mapping
 
 
 def default_episode(traces: Sequence[Mapping[str, Any]]) -> str | None:
-    """The episode App. D.3 would show: the first (in file order) whose records say ``success``, else the
-    first one; None for no traces."""
+    """The episode App. D.3 would show: a trace over an episode's stages, so the successful episode (its
+    records say ``success``) with the most keyframes, the first in file order among equals; where none
+    succeeded, the same over all episodes. None for no traces."""
+    if not traces:
+        return None
+    order: dict[str, int] = {}
     for t in traces:
-        if t.get("success") is True:
-            return str(t["episode"])
-    return str(traces[0]["episode"]) if traces else None
+        order.setdefault(str(t["episode"]), len(order))
+    rows: dict[str, int] = dict.fromkeys(order, 0)
+    for t, _ in _keyframe_records(traces):
+        rows[str(t["episode"])] += 1
+    won = {str(t["episode"]) for t in traces if t.get("success") is True}
+    pool = [e for e in order if e in won] or list(order)
+    return max(pool, key=lambda e: (rows[e], -order[e]))
 
 
 def trace_table(traces: Sequence[Mapping[str, Any]], *, k: int = 3, episode: str | None = None) -> list[TraceRow]:
@@ -89,6 +98,25 @@ def trace_table(traces: Sequence[Mapping[str, Any]], *, k: int = 3, episode: str
     return rows
 
 
+def keyframe_rule(traces: Sequence[Mapping[str, Any]]) -> str:
+    """How :func:`trace_table` picks its rows for these traces, in words (the note under the table)."""
+    if any("keyframe" in t for t in traces):
+        return "Keyframes: the steps the run marks as keyframes."
+    if any("subgoal" in t for t in traces):
+        return "Keyframes: the first step of every stretch with the same sub-goal being executed."
+    return ("Keyframes: the steps where the top-1 retrieved memory's sub-goal changes (the run records no "
+            "executed sub-goal), so the keyframe column is that memory's sub-goal.")
+
+
+def memory_text(hit: Mapping[str, Any]) -> str:
+    """A retrieved memory in one phrase: its sub-goal where that already names the task (``"<task>: ..."``),
+    else instruction / sub-goal, else whichever it has."""
+    ins, sg = str(hit.get("instruction", "")), str(hit.get("subgoal", ""))
+    if sg and (not ins or sg.startswith(ins)):
+        return sg
+    return f"{ins} / {sg}" if ins and sg else ins
+
+
 def _md(text: str) -> str:
     return text.replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
 
@@ -103,7 +131,7 @@ def trace_table_markdown(rows: Sequence[TraceRow], *, k: int = 3) -> str:
         for j in range(k):
             if j < len(r.hits):
                 h = r.hits[j]
-                cells.append(f"{_md(h['instruction'])} <br> ID: {_md(h['id'])}")
+                cells.append(f"{_md(memory_text(h))} <br> ID: {_md(h['id'])}")
             else:
                 cells.append("")
         cells.append(" / ".join(f"{h['score']:.2f}" for h in r.hits))

@@ -175,6 +175,16 @@ class TreeSnapshot:
                 tally[sg] += int(self.entries.count[row])
         return tally.most_common(k)
 
+    def task_of(self, row: int) -> str:
+        """The task an entry belongs to: its instruction (one per task in LIBERO and Meta-World), else its
+        source, else ``"(no task)"``."""
+        return self.entries.instruction[row] or self.entries.source[row] or "(no task)"
+
+    def task_counts(self, node_id: str) -> list[tuple[str, int]]:
+        """The tasks of the subtree's memories with their memory counts, largest first (ties by name)."""
+        tally = Counter(self.task_of(r) for r in self.subtree_rows(node_id))
+        return sorted(tally.items(), key=lambda kv: (-kv[1], kv[0]))
+
     def display_label(self, node_id: str) -> str:
         """The node's own label, or its most frequent sub-goal when the tree gave it none."""
         node = self.nodes[node_id]
