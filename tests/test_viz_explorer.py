@@ -254,3 +254,78 @@ def assert_table_reads_cleanly(cdp: DevTools) -> None:
     assert [t for t, o in over if o > 0.5] == []
     assert min(gaps) >= 6, gaps
 
+
+
+# ---------------------------------------------------------------------------------------------- run report
+def _demo_run(run: Path) -> dict:
+    """A demo run folder as `echo-vla demo` leaves it: summary.json with every result section, the bank
+    figures of a real tree with real search traces, then the result figures and report.html."""
+    from echo_vla.viz.adapter import snapshot_from_tree
+    from echo_vla.viz.demo import demo_traces, demo_tree
+    from echo_vla.viz.report import render_figures, write_demo_figures
+    from test_viz_results import synthetic_summary
+
+    tree = demo_tree(300, seed=0)
+    (run / "ablation").mkdir(parents=True)
+    with (run / "ablation" / "traces.jsonl").open("w") as fh:
+        for rec in demo_traces(tree, 24, seed=1):
+            fh.write(json.dumps(rec) + "\n")
+    summary = synthetic_summary()
+    (run / "summary.json").write_text(json.dumps(summary))
+    render_figures(snapshot_from_tree(tree), run / "figures", run=run / "ablation")
+    written = write_demo_figures(run, summary)
+    assert written[-1] == run / "report.html"
+    return summary
+
+
+def test_report_in_headless_chromium(browser: DevTools, tmp_path: Path) -> None:
+    summary = _demo_run(tmp_path / "run")
+    page = tmp_path / "run" / "report.html"
+    text = page.read_text()
+    assert "http://" not in text and "https://" not in text and "src=\"data:image/png;base64," in text
+    figs = tmp_path / "run" / "figures"
+    pngs = sorted(p.name for p in figs.glob("*.png"))
+    cdp = browser
+    cdp.events.clear()
+    for domain in ("Runtime", "Log", "Page", "Network"):
+        cdp.page(f"{domain}.enable")
+    cdp.page("Emulation.setDeviceMetricsOverride", {"width": 1400, "height": 900, "deviceScaleFactor": 1, "mobile": False})
+    cdp.page("Page.navigate", {"url": page.as_uri()})
+    cdp.wait_event("Page.loadEventFired")
+    # Every figure of the run is on the page, decoded; nothing was fetched but the page and its data URIs.
+    shown = cdp.js("Array.from(document.querySelectorAll('figure')).map(f => [f.dataset.figure, "
+                   "f.querySelector('img').complete && f.querySelector('img').naturalWidth > 0])")
+    assert sorted(f"{name}.png" for name, _ in shown) == pngs and all(ok for _, ok in shown)
+    assert len(pngs) == 11  # 4 of the tree and its searches, 7 of the results
+    urls = [ev["params"]["request"]["url"] for ev in cdp.events if ev["method"] == "Network.requestWillBeSent"]
+    assert urls and all(u == page.as_uri() or u.startswith("data:") for u in urls), urls
+    assert cdp.js("document.querySelectorAll('[data-skipped]').length") == 0
+    # The tables carry the numbers: every variant with its Wilson interval and episodes, the arms, the trials.
+    tables = cdp.js("Array.from(document.querySelectorAll('table')).map(t => Array.from(t.rows).map(r => "
+                    "Array.from(r.cells).map(c => c.textContent)))")
+    variants = next(t for t in tables if t[0][:3] == ["variant", "success", "95% CI"])
+    from echo_vla.viz.results import wilson_interval
+
+    lo, hi = wilson_interval(0.8952, 105)
+    assert variants[1:][2] == ["echo", "89.5%", f"{100 * lo:.1f}% - {100 * hi:.1f}%", "105", "2.0%", "70.0"]
+    assert [r[0] for r in variants[1:]] == list(summary["variants"])
+    arms = [t for t in tables if t[0][0] == "variant" and t[1:] and t[-1][0] == "echo" and t[-1][1] == "70.0%"]
+    assert arms and arms[0][-1][2] == "60.0% - 78.0%"  # the run's own interval
+    lifelong = next(t for t in tables if t[0][0] == "trial")
+    assert len(lifelong) == 5 and lifelong[4][2] == "75.0% (55.0% - 90.0%)"
+    trace = next(t for t in tables if "semantic keyframe" in t[0])
+    assert len(trace) - 1 == 4  # one row per sub-goal stage of the episode (4 stages of 2 steps)
+    # Nothing wider than the window, at 1400 px and at 700 px.
+    assert cdp.js("document.documentElement.scrollWidth") <= 1400
+    ARTIFACTS.mkdir(exist_ok=True)
+    height = cdp.js("document.documentElement.scrollHeight")
+    shot = cdp.page("Page.captureScreenshot", {"format": "png", "captureBeyondViewport": True,
+                                               "clip": {"x": 0, "y": 0, "width": 1400, "height": height, "scale": 0.5}})
+    (ARTIFACTS / "viz_report.png").write_bytes(base64.b64decode(shot["data"]))
+    cdp.page("Emulation.setDeviceMetricsOverride", {"width": 700, "height": 900, "deviceScaleFactor": 1, "mobile": False})
+    assert cdp.js("document.documentElement.scrollWidth") <= 700
+    widest = cdp.js("Math.max(...Array.from(document.querySelectorAll('img')).map(i => i.getBoundingClientRect().right))")
+    assert widest <= 700
+    shot = cdp.page("Page.captureScreenshot", {"format": "png"})
+    (ARTIFACTS / "viz_report_700px.png").write_bytes(base64.b64decode(shot["data"]))
+    assert cdp.errors() == []

@@ -1,5 +1,6 @@
-"""``echo-vla viz``, ``echo-vla explore``, ``echo-vla sweep-alpha``: the paper's figures from a memory bank
-and an eval run, a browsable HTML page of the tree, and the alpha_0 sweep (docs/viz.md)."""
+"""``echo-vla viz``, ``echo-vla explore``, ``echo-vla sweep-alpha``, ``echo-vla report``: the paper's figures
+from a memory bank and an eval run, a browsable HTML page of the tree, the alpha_0 sweep, and one report
+page of a demo run (docs/viz.md)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ def register(app: typer.Typer) -> None:
     app.command(name="viz")(viz_cmd)
     app.command(name="explore")(explore_cmd)
     app.command(name="sweep-alpha")(sweep_alpha_cmd)
+    app.command(name="report")(report_cmd)
 
 
 def _fail(msg: str) -> None:
@@ -42,7 +44,9 @@ def viz_cmd(
         None, "--latency", help=f"Benchmark rows for the latency figure [default: {DEFAULT_LATENCY} if present]."
     ),
     max_depth: int = typer.Option(5, "--max-depth", min=0, help="Deepest band of the icicle."),
-    disk_depth: int = typer.Option(3, "--disk-depth", min=0, help="Deepest tree nodes drawn on the Poincaré disk."),
+    disk_depth: int | None = typer.Option(
+        None, "--disk-depth", min=0, help="Deepest tree nodes drawn on the Poincaré disk [default: --max-depth]."
+    ),
     max_points: int = typer.Option(3000, "--max-points", min=1, help="Memories drawn on the Poincaré disk."),
     chosen_alpha: float | None = typer.Option(
         None, "--chosen-alpha", help="alpha_0 to star when the sweep does not name one [default: 0.03]."
@@ -78,6 +82,31 @@ def viz_cmd(
     for name, why in summary["skipped"].items():
         typer.echo(f"  {name:<15} skipped: {why}")
     typer.echo(f"data behind the figures: {out / 'figures.json'}")
+
+
+def report_cmd(
+    run_dir: Path = typer.Argument(..., help="A demo run folder (summary.json, figures/)."),
+    out: Path | None = typer.Option(None, "--out", help="HTML file to write [default: RUN_DIR/report.html]."),
+) -> None:
+    """Draw the result figures of a demo run (success with 95% CIs, memory matters, lifelong, retrieval
+    precision, alpha_0 sweep, latency) into RUN_DIR/figures and write one self-contained report.html."""
+    from echo_vla.viz.html_report import write_report
+    from echo_vla.viz.report import render_result_figures
+
+    summary_path = run_dir / "summary.json"
+    try:
+        if not summary_path.is_file():
+            raise ValueError(f"no summary.json in {run_dir} (run `echo-vla demo --out {run_dir}` first)")
+        summary = json.loads(summary_path.read_text())
+        res = render_result_figures(summary, run_dir / "figures", run_dir=run_dir)
+        path = write_report(run_dir, summary=summary, out=out)
+    except ValueError as exc:
+        _fail(str(exc))
+    for name, fname in res["files"].items():
+        typer.echo(f"  {name:<20} {run_dir / 'figures' / fname}")
+    for name, why in res["skipped"].items():
+        typer.echo(f"  {name:<20} skipped: {why}")
+    typer.echo(f"{path} ({path.stat().st_size / 1024:.0f} KiB)")
 
 
 def explore_cmd(

@@ -1,8 +1,10 @@
 """Analysis and visualization of a memory bank and of eval runs (Fig. 5, App. D). See docs/viz.md.
 
-The data side (:mod:`.tree`, :mod:`.stats`, :mod:`.runs`, :mod:`.tables`, :mod:`.projection`,
-:mod:`.explorer`) needs numpy and torch only; the PNG figures (:mod:`.figures`, :mod:`.report`) need
-matplotlib (the ``viz`` extra) and are imported on first use.
+The data side (:mod:`.tree`, :mod:`.stats`, :mod:`.runs`, :mod:`.results`, :mod:`.tables`,
+:mod:`.projection`, :mod:`.explorer`) needs numpy and torch only; the PNG figures (:mod:`.figures`,
+:mod:`.report`) and the run report page (:mod:`.html_report`) need matplotlib (the ``viz`` extra) and are
+imported on first use. ``echo-vla demo`` ends with :func:`write_demo_figures` (result figures, then
+``report.html``).
 """
 
 from __future__ import annotations
@@ -43,12 +45,18 @@ __all__ = [
     "render_explorer",
     "write_explorer",
     "render_figures",
+    "render_result_figures",
+    "write_demo_figures",
+    "write_report",
 ]
+
+_LAZY = {"render_figures": "report", "render_result_figures": "report", "write_demo_figures": "report",
+         "write_report": "html_report"}
 
 
 def __getattr__(name: str):
-    if name == "render_figures":
-        from .report import render_figures
+    if name in _LAZY:  # these need matplotlib: imported on first use
+        from importlib import import_module
 
-        return render_figures
+        return getattr(import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(name)
