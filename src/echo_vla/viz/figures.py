@@ -63,11 +63,29 @@ MIXED = (0.62, 0.62, 0.66)  # nodes over several tasks
 LABEL_PT = 7.0  # node labels
 
 
+OTHER = (0.5, 0.5, 0.5)  # tasks past the palette's 18 colours
+
+
 def task_colours(tree: TreeSnapshot) -> dict[str, tuple]:
-    """One colour per task (largest first), the same in every figure; past 20 tasks the rest share grey."""
+    """One colour per task (largest first), the same in every figure; past 18 tasks the rest share grey."""
     tasks = [t for t, _ in tree.task_counts(tree.root)]
-    cmap = plt.get_cmap("tab10" if len(tasks) <= 10 else "tab20")
-    return {t: (cmap(i % cmap.N)[:3] if i < cmap.N else (0.5, 0.5, 0.5)) for i, t in enumerate(tasks)}
+    # the palettes without their greys, which would read as "several tasks" or "other tasks"
+    palette = ([c for i, c in enumerate(plt.get_cmap("tab10").colors) if i != 7] if len(tasks) <= 9 else
+               [c for i, c in enumerate(plt.get_cmap("tab20").colors) if i not in (14, 15)])
+    return {t: (tuple(palette[i][:3]) if i < len(palette) else OTHER) for i, t in enumerate(tasks)}
+
+
+def _task_legend(tree: TreeSnapshot, colours: Mapping[str, tuple], counts: Mapping[str, int]) -> tuple[list, list]:
+    """Legend handles and names: one per coloured task (with its memory count), then one for the
+    tasks that share grey."""
+    own = [t for t in counts if colours.get(t, OTHER) != OTHER]
+    rest = [t for t in counts if colours.get(t, OTHER) == OTHER]
+    handles = [Rectangle((0, 0), 1, 1, facecolor=colours[t], edgecolor="white") for t in own]
+    names = [f"{t} ({counts[t]})" for t in own]
+    if rest:
+        handles.append(Rectangle((0, 0), 1, 1, facecolor=OTHER, edgecolor="white"))
+        names.append(f"{len(rest)} other tasks ({sum(counts[t] for t in rest)})")
+    return handles, names
 
 
 def _lighter(rgb: Sequence[float], depth: int) -> tuple:
@@ -161,10 +179,9 @@ def plot_icicle(tree: TreeSnapshot, cells: Sequence[IcicleCell], *, title: str |
             labels.key[cell.node_id] = len(labels.key) + 1
         else:
             labels.unlabelled.append(cell.node_id)
-    tasks = list(colours)
-    n_leg = len(tasks) + (1 if any(c.n_tasks > 1 for c in drawn) else 0) + (1 if any(c.truncated for c in drawn) else 0)
+    n_leg = min(len(colours), 19) + (1 if any(c.n_tasks > 1 for c in drawn) else 0) + (1 if any(c.truncated for c in drawn) else 0)
     leg_cols = 2 if n_leg > 4 else 1
-    leg_in = 0.2 * math.ceil(n_leg / leg_cols) + 0.35
+    leg_in = 0.175 * math.ceil(n_leg / leg_cols) + 0.35
     by_id = {c.node_id: c for c in drawn}
 
     def full(nid: str) -> str:  # the key has room for the task too
@@ -210,8 +227,7 @@ def plot_icicle(tree: TreeSnapshot, cells: Sequence[IcicleCell], *, title: str |
     for side in ("top", "right", "left"):
         ax.spines[side].set_visible(False)
     sizes = dict(tree.task_counts(tree.root))
-    handles = [Rectangle((0, 0), 1, 1, facecolor=colours[t], edgecolor="white") for t in tasks]
-    names = [f"{t} ({sizes[t]})" for t in tasks]
+    handles, names = _task_legend(tree, colours, sizes)
     if any(c.n_tasks > 1 for c in drawn):
         handles.append(Rectangle((0, 0), 1, 1, facecolor=MIXED, edgecolor="white"))
         names.append("several tasks (the caption says how many)")
@@ -479,32 +495,35 @@ def plot_lifelong(curves: Sequence[LifelongCurve], *, dpi: float = DPI) -> Figur
 
 def plot_retrieval_precision(rp: RetrievalPrecision, *, dpi: float = DPI) -> Figure:
     """How often the top-1 / top-k retrieved memories come from the query's own configuration, per stage of
-    the episode, one bar per phase (before / after); lookups per stage under the stage name."""
+    the episode, one bar per phase (before / after); lookups per stage under the stage name, "n/a" where a
+    phase has no lookups at a stage, the all-stages value of each phase in the panel's title."""
     stages = rp.stages
-    fig, axes = plt.subplots(1, 2, figsize=(max(7.0, 1.3 * len(stages) * 2 + 2), 4.4), dpi=dpi, sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(max(7.0, 1.3 * len(stages) * 2 + 2), 4.6), dpi=dpi, sharey=True)
     width = 0.8 / max(1, len(rp.phases))
     colours = {"before": "#a1c9f4", "after": "#4c72b0"}
-    for ax, metric, values in ((axes[0], "top-1", rp.top1), (axes[1], "top-k", rp.topk)):
+    for ax, metric, values, overall in ((axes[0], "top-1", rp.top1, rp.overall_top1),
+                                        (axes[1], "top-k", rp.topk, rp.overall_topk)):
         x = np.arange(len(stages))
         for j, ph in enumerate(rp.phases):
             v = np.array([np.nan if y is None else y for y in values[ph]], dtype=float)
             off = (j - (len(rp.phases) - 1) / 2) * width
-            overall = (rp.overall_top1 if metric == "top-1" else rp.overall_topk)[ph]
-            ax.bar(x + off, v, width=width * 0.95, color=colours.get(ph, plt.get_cmap("tab10")(j)),
-                   label=ph + ("" if overall is None else f" (all stages {overall:.0%})"))
+            ax.bar(x + off, v, width=width * 0.95, color=colours.get(ph, plt.get_cmap("tab10")(j)), label=ph)
             for xi, yi in zip(x + off, v, strict=True):
-                if np.isfinite(yi):
-                    ax.text(xi, yi + 0.01, f"{yi:.0%}", ha="center", va="bottom", fontsize=6.5)
+                ax.text(xi, (yi if np.isfinite(yi) else 0) + 0.01, f"{yi:.0%}" if np.isfinite(yi) else "n/a",
+                        ha="center", va="bottom", fontsize=6.5, color="black" if np.isfinite(yi) else "0.5")
         n = [max(rp.n[ph][i] for ph in rp.phases) for i in range(len(stages))]
         ax.set_xticks(x, [f"{s}\n(n={k})" for s, k in zip(stages, n, strict=True)], fontsize=7.5)
-        ax.set_ylim(0, 1.12)
-        ax.set_title(f"{metric} from the query's configuration", fontsize=9)
-        ax.legend(fontsize=7, loc="upper right")
+        ax.set_ylim(0, 1.08)
+        alls = ", ".join(f"{ph} {overall[ph]:.0%}" for ph in rp.phases if overall[ph] is not None)
+        ax.set_title(f"{metric} from the query's configuration" + (f"\nall stages: {alls}" if alls else ""),
+                     fontsize=9)
         for side in ("top", "right"):
             ax.spines[side].set_visible(False)
     axes[0].set_ylabel("fraction of lookups")
     fig.suptitle("Retrieval precision by stage", fontsize=10)
-    fig.tight_layout()
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=len(rp.phases), fontsize=8,
+               frameon=False)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     return fig
 
 
@@ -652,13 +671,12 @@ def plot_poincare(tree: TreeSnapshot, view: DiskView, *, dpi: float = DPI) -> Fi
     ok = np.isfinite(links).all(axis=(1, 2))
     ax.add_collection(LineCollection(links[ok], colors="0.75", linewidths=0.3, alpha=0.5, zorder=1))
     ax.add_collection(LineCollection(view.edges, colors="0.25", linewidths=0.9, zorder=2))
-    task_handles = []
-    for t in sorted(counts, key=lambda t: -counts[t]):  # biggest first, so small tasks are drawn on top
+    order = sorted(counts, key=lambda t: (-counts[t], t))
+    for t in order:  # biggest first, so small tasks are drawn on top
         m = np.array([x == t for x in view.entry_task])
         # memories above the diamonds: a leaf's centroid often sits on its memories
-        h = ax.scatter(view.entry_xy[m, 0], view.entry_xy[m, 1], s=11, color=colours.get(t, (0.5, 0.5, 0.5)),
-                       zorder=5, alpha=0.9, edgecolors="white", linewidths=0.3)
-        task_handles.append((h, f"{t} ({counts[t]})"))
+        ax.scatter(view.entry_xy[m, 0], view.entry_xy[m, 1], s=11, color=colours.get(t, OTHER),
+                   zorder=5, alpha=0.9, edgecolors="white", linewidths=0.3)
     sizes = np.array([tree.nodes[n].size for n in view.node_ids], dtype=float)
     depth = np.array([tree.nodes[n].depth for n in view.node_ids])
     shades = plt.get_cmap("Greys")
@@ -673,18 +691,20 @@ def plot_poincare(tree: TreeSnapshot, view: DiskView, *, dpi: float = DPI) -> Fi
     ev = proj.explained
     nodes = nodes_caption(len(view.node_ids), view.n_nodes_total or len(tree), view.max_depth)
     x_text = 7.35 / 11.0
-    fig.text(x_text, 0.975, f"Memory on the Poincaré disk\n{len(view.entry_rows)} memories, {nodes}", fontsize=11,
-             va="top", ha="left")
-    fig.text(x_text, 0.895,
+    n_all = tree.n_memories
+    drawn = f"{len(view.entry_rows)} memories" if len(view.entry_rows) == n_all else \
+        f"{len(view.entry_rows)} of {n_all} memories (a seeded sample)"
+    fig.text(x_text, 0.975, f"Memory on the Poincaré disk\n{drawn}\n{nodes}", fontsize=11, va="top", ha="left",
+             linespacing=1.3)
+    fig.text(x_text, 0.86,
              f"tangent PCA at the Lorentzian centroid (the plane keeps {100 * ev.sum():.0f}%\n"
              f"of the squared tangent norm); radial zoom x{s:.2g}: a memory at\n"
              f"distance d from the centroid is drawn at |p| = tanh({s:.2g} d / 2).\n"
              "Dotted circles: distance d from the centroid in the drawn plane.", fontsize=7.5, va="top", ha="left", color="0.25")
-    handles = [h for h, _ in task_handles[:20]]
-    names = [n for _, n in task_handles[:20]]
-    fig.legend(handles, names, loc="upper left", bbox_to_anchor=(x_text - 0.01, 0.77), fontsize=7.5,
-                     markerscale=1.6, title=f"task (memories drawn){'' if len(task_handles) <= 20 else ', top 20'}",
-                     title_fontsize=8, frameon=False, alignment="left")
+    handles, names = _task_legend(tree, colours, {t: counts[t] for t in order})
+    fig.legend(handles, names, loc="upper left", bbox_to_anchor=(x_text - 0.01, 0.745), fontsize=7.5,
+               title="task (memories drawn)", title_fontsize=8, frameon=False, alignment="left",
+               handlelength=1.0, handleheight=0.7)
     from matplotlib.lines import Line2D
 
     node_handles = [Line2D([], [], marker="D", linestyle="none", markersize=6, markerfacecolor=shade[d],
