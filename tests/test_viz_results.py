@@ -444,7 +444,7 @@ def test_poincare_view_uses_the_disk_and_counts_what_the_icicle_counts(snap):
     assert [t.get_text() for t in legends[1].get_texts()] == [f"depth {d}" + (" (root)" if d == 0 else "")
                                                               for d in depths]
     title = fig.texts[0].get_text()
-    assert title.split("\n")[1:] == [f"{len(view.entry_rows)} memories", f"{len(snap)} nodes"]
+    assert title.split("\n")[1] == f"{len(view.entry_rows)} memories, {len(snap)} nodes"
     assert f"x{view.projection.scale:.2g}" in fig.texts[1].get_text()
     assert text_problems(fig) == []
     plt.close(fig)

@@ -694,7 +694,8 @@ def plot_poincare(tree: TreeSnapshot, view: DiskView, *, dpi: float = DPI) -> Fi
     n_all = tree.n_memories
     drawn = f"{len(view.entry_rows)} memories" if len(view.entry_rows) == n_all else \
         f"{len(view.entry_rows)} of {n_all} memories (a seeded sample)"
-    fig.text(x_text, 0.975, f"Memory on the Poincaré disk\n{drawn}\n{nodes}", fontsize=11, va="top", ha="left",
+    counts_line = f"{drawn}, {nodes}" if len(drawn) + len(nodes) < 42 else f"{drawn}\n{nodes}"  # fits the column
+    fig.text(x_text, 0.975, f"Memory on the Poincaré disk\n{counts_line}", fontsize=11, va="top", ha="left",
              linespacing=1.3)
     fig.text(x_text, 0.86,
              f"tangent PCA at the Lorentzian centroid (the plane keeps {100 * ev.sum():.0f}%\n"
