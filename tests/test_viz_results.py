@@ -510,3 +510,37 @@ def test_disk_fill_must_be_inside_the_disk(snap):
     with pytest.raises(ValueError, match="fill"):
         poincare_view(snap, fill=1.0)
     assert math.isfinite(poincare_view(snap, max_points=50).projection.scale)
+
+
+# ---------------------------------------------------------------------------------------------- report page
+def test_report_page_without_figures_or_sections(tmp_path):
+    from echo_vla.viz.html_report import render_report
+
+    run = tmp_path / "run"
+    run.mkdir()
+    page = render_report(run, synthetic_summary(full=False))
+    assert "<img" not in page and "http" not in page
+    for name in ("memory_matters", "lifelong", "retrieval_precision", "alpha_sweep", "icicle", "latency"):
+        assert f'data-skipped="{name}"' in page
+    assert "<td>echo</td><td class=\"num\">89.5%</td>" in page  # the tables need no figure
+    evil = synthetic_summary(full=False)
+    evil["variants"] = {"<script>alert(1)</script>": {"success_rate": 0.5, "episodes": 4}}
+    assert "<script>alert" not in render_report(run, evil)
+
+
+def test_cli_report(tmp_path):
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "summary.json").write_text(json.dumps(synthetic_summary()))
+    res = CliRunner().invoke(app, ["report", str(run)])
+    assert res.exit_code == 0, res.output
+    assert "memory_matters" in res.output and (run / "figures" / "memory_matters.png").read_bytes()[:8] == PNG
+    page = (run / "report.html").read_text()
+    assert page.count('<figure data-figure="') == len(json.loads((run / "figures" / "results_figures.json")
+                                                                 .read_text())["files"])
+    res = CliRunner().invoke(app, ["report", str(tmp_path / "nothing")])
+    assert res.exit_code == 2 and "no summary.json" in res.output

@@ -75,7 +75,7 @@ def task_colours(tree: TreeSnapshot) -> dict[str, tuple]:
     return {t: (tuple(palette[i][:3]) if i < len(palette) else OTHER) for i, t in enumerate(tasks)}
 
 
-def _task_legend(tree: TreeSnapshot, colours: Mapping[str, tuple], counts: Mapping[str, int]) -> tuple[list, list]:
+def _task_legend(colours: Mapping[str, tuple], counts: Mapping[str, int]) -> tuple[list, list]:
     """Legend handles and names: one per coloured task (with its memory count), then one for the
     tasks that share grey."""
     own = [t for t in counts if colours.get(t, OTHER) != OTHER]
@@ -227,7 +227,7 @@ def plot_icicle(tree: TreeSnapshot, cells: Sequence[IcicleCell], *, title: str |
     for side in ("top", "right", "left"):
         ax.spines[side].set_visible(False)
     sizes = dict(tree.task_counts(tree.root))
-    handles, names = _task_legend(tree, colours, sizes)
+    handles, names = _task_legend(colours, sizes)
     if any(c.n_tasks > 1 for c in drawn):
         handles.append(Rectangle((0, 0), 1, 1, facecolor=MIXED, edgecolor="white"))
         names.append("several tasks (the caption says how many)")
@@ -702,7 +702,7 @@ def plot_poincare(tree: TreeSnapshot, view: DiskView, *, dpi: float = DPI) -> Fi
              f"of the squared tangent norm); radial zoom x{s:.2g}: a memory at\n"
              f"distance d from the centroid is drawn at |p| = tanh({s:.2g} d / 2).\n"
              "Dotted circles: distance d from the centroid in the drawn plane.", fontsize=7.5, va="top", ha="left", color="0.25")
-    handles, names = _task_legend(tree, colours, {t: counts[t] for t in order})
+    handles, names = _task_legend(colours, {t: counts[t] for t in order})
     fig.legend(handles, names, loc="upper left", bbox_to_anchor=(x_text - 0.01, 0.745), fontsize=7.5,
                title="task (memories drawn)", title_fontsize=8, frameon=False, alignment="left",
                handlelength=1.0, handleheight=0.7)

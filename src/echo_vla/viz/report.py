@@ -149,10 +149,6 @@ def render_figures(
 
 
 # ---------------------------------------------------------------------------------------------- run results
-RESULT_FIGURES = ("variants", "cross_task", "memory_matters", "lifelong", "retrieval_precision", "alpha_sweep",
-                  "latency")
-
-
 def default_latency() -> Path | None:
     """``benchmarks/results/retrieval.json`` of the working directory, else of the source checkout this
     package runs from (an editable install), else None."""
