@@ -127,6 +127,11 @@ def test_demo_pipeline_end_to_end_at_reduced_size(tmp_path):
     assert saved["variants"] == summary["variants"]
     assert (run / "summary.md").read_text().count("|") > 20
     assert (run / "figures" / "icicle.png").stat().st_size > 1000
+    # the memory-matters benchmark ran first (in its own process) and its tables lead the printed summary
+    assert set(saved["memory_matters"]["arms"]) >= {"vanilla", "short_term", "echo", "wrong_memory"}
+    assert saved["lifelong"]["arms"]["echo"]["success_by_trial"] and "alpha_sweep" in saved
+    assert (run / "summary.md").read_text().startswith("Memory that matters")
+    assert (run / "report.html").stat().st_size > 10_000
     # the retrieval traces of the echo variant are in the format the figures read
     first = json.loads((run / "ablation" / "traces.jsonl").read_text().splitlines()[0])
     assert first["topk"] and all(math.isfinite(h["score"]) for h in first["topk"])
@@ -137,3 +142,14 @@ def test_demo_pipeline_end_to_end_at_reduced_size(tmp_path):
     assert all(s["cached"] for s in again["stages"].values())
     assert again["variants"] == summary["variants"]
     assert np.isfinite(summary["wall_s"])
+
+
+def test_alpha_sweep_refuses_to_sweep_without_retraining():
+    """Changing alpha_0 under a proj trained for another value measures a mis-scaled residual: the sweep
+    retrains the pathway at every value and needs the episodes to do it on."""
+    from echo_vla.eval.stack import run_alpha_sweep
+
+    with pytest.raises(ValueError, match="retrains the pathway"):
+        run_alpha_sweep([0.03, 0.3], tasks=["metaworld:reach-v3"], policy="nowhere")
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        run_alpha_sweep([2.0], tasks=["metaworld:reach-v3"], policy="nowhere", train_episodes="x")

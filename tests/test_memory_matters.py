@@ -67,7 +67,9 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     # alpha_0 chosen by the retrained sweep, the paper's value reported beside it
     sweep = out["alpha_sweep"]
     assert sweep["alphas"] == list(cfg.alphas) and sweep["chosen"] in cfg.alphas and sweep["paper"] == 0.03
-    assert sweep["chosen"] == sweep["alphas"][int(np.argmin(sweep["val_loss"]))]
+    rates = sweep["arms"]["echo"]["success_rate"]
+    best = max(range(len(rates)), key=lambda i: (rates[i], -sweep["val_loss"][i]))
+    assert sweep["chosen"] == sweep["alphas"][best]
     # lifelong: the bank grows by exactly the verified successes committed between rounds
     life = out["lifelong"]
     assert set(life["arms"]) == {"vanilla", "short_term", "echo"}

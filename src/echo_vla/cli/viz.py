@@ -153,6 +153,11 @@ def sweep_alpha_cmd(
     from_json: Path | None = typer.Option(
         None, "--from-json", help="Plot an existing sweep JSON instead of running the eval."
     ),
+    train_episodes: Path | None = typer.Option(
+        None, "--train-episodes", help="Episodes the pathway is retrained on at every alpha_0 (proj learns the "
+        "residual's scale), e.g. runs/demo/demos/episodes; required unless --from-json."
+    ),
+    pathway_steps: int = typer.Option(400, "--pathway-steps", min=1, help="Pathway training steps per alpha_0."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
 ) -> None:
     """Evaluate at several alpha_0 values (echo_vla.eval.run_alpha_sweep) and plot success vs alpha_0
@@ -177,7 +182,7 @@ def sweep_alpha_cmd(
                 tasks=[t.strip() for t in tasks.split(",") if t.strip()],
                 policy=policy, hae=hae, memory=memory, pathway=pathway, variant=variant, episodes=episodes,
                 seeds=[int(v) for v in seeds.split(",") if v.strip()], max_steps=max_steps, out=out,
-                progress=not quiet,
+                progress=not quiet, train_episodes=train_episodes, pathway_steps=pathway_steps,
             )
             sweep = parse_sweep(points, "run_alpha_sweep result")
         if sweep.chosen is None:

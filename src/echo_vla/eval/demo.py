@@ -157,6 +157,9 @@ class DemoConfig:
     memory_matters: bool | None = None  # None: on for Meta-World
     mm_small: bool = False  # the reduced memory-matters size (with DemoConfig.small)
     mm_overrides: tuple[str, ...] = ()  # "field=value" for MemoryMattersConfig (--set mm.field=value)
+    # run the memory-matters benchmark in a second process while this one runs the negative control (the two
+    # share nothing; each is single-threaded, so two cores finish both in the time of the longer one)
+    parallel: bool = True
 
     def __post_init__(self) -> None:
         if self.env not in ENV_PROFILES:
@@ -379,9 +382,6 @@ def _demo_memory_episodes(policy: Any, episodes: list[Any]) -> list[Any]:
 def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo", *, force: bool = False,
              progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run (or resume) the demo pipeline; returns the summary also written to ``run_dir/summary.json``."""
-    from echo_vla.envs import EpisodeWriter, make_env, read_episodes
-    from echo_vla.envs.rollout import collect
-
     cfg = config or DemoConfig()
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(1)  # a tiny policy is overhead-bound: one thread is fastest and steadiest
@@ -397,13 +397,61 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
     # 0. memory that matters: the partially observable benchmark, first; everything below is its negative
     #    control (fully observed: memory is not expected to help there)
     mm_summary: dict[str, Any] | None = None
+    mm_future = None
+    pool = None
     if cfg.memory_matters:
         from .memory_matters import run_memory_matters
 
-        log("== memory that matters (goal hidden from the policy) ==")
-        mm_summary = run_memory_matters(cfg.mm_config(), run_dir / "memory_matters", force=force,
-                                        progress=progress, log=log)
+        if cfg.parallel:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            log("== memory that matters (goal hidden from the policy): in a second process ==")
+            pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+            mm_future = pool.submit(_memory_matters_worker, cfg.mm_config(), str(run_dir / "memory_matters"), force)
+        else:
+            log("== memory that matters (goal hidden from the policy) ==")
+            mm_summary = run_memory_matters(cfg.mm_config(), run_dir / "memory_matters", force=force,
+                                            progress=progress, log=log)
         log("== negative control: the fully observed benchmark (Table 3 variants, cross-task) ==")
+    try:
+        summary = _run_control(cfg, runner, run_dir, prof, libero, src, tgt, obs_key, progress, log, t_start)
+    finally:
+        if mm_future is not None:
+            if mm_future.exception() is None:
+                mm_summary = mm_future.result()
+            pool.shutdown()
+    if mm_future is not None and mm_future.exception() is not None:
+        raise RuntimeError("the memory-matters benchmark failed in its worker process") from mm_future.exception()
+    if mm_summary is not None:
+        for key in ("memory_matters", "lifelong", "retrieval_precision", "alpha_sweep"):
+            summary[key] = mm_summary[key]
+        summary["memory_matters_stages"] = mm_summary["stages"]
+        summary["wall_s"] = round(time.perf_counter() - t_start, 1)
+    write_json(run_dir / "summary.json", summary)
+    (run_dir / "summary.md").write_text(summary_markdown(summary))
+    if cfg.figures:  # the result figures (CIs, memory matters, lifelong, precision, alpha sweep) and report.html
+        from echo_vla.viz.report import write_demo_figures
+
+        write_demo_figures(run_dir, summary)
+    return summary
+
+
+def _memory_matters_worker(mm_cfg: Any, run_dir: str, force: bool) -> dict[str, Any]:
+    """The memory-matters benchmark in a spawned process (one torch thread, prefixed log lines)."""
+    from .memory_matters import run_memory_matters
+
+    torch.set_num_threads(1)
+    return run_memory_matters(mm_cfg, run_dir, force=force, progress=False,
+                              log=lambda line: print(f"[memory matters] {line}", flush=True))
+
+
+def _run_control(cfg: DemoConfig, runner: StageRunner, run_dir: Path, prof: EnvProfile, libero: bool, src: list[str],
+                 tgt: list[str], obs_key: dict[str, Any], progress: bool, log: Callable[[str], None],
+                 t_start: float) -> dict[str, Any]:
+    """The fully observed pipeline (stages 1-9); returns its summary."""
+    from echo_vla.envs import EpisodeWriter, make_env, read_episodes
+    from echo_vla.envs.rollout import collect
 
     # 1. expert demonstrations ---------------------------------------------------------------------------
     def demos(d: Path) -> dict[str, Any]:
@@ -625,16 +673,9 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
                 bank.close()
             return {"files": info.get("files", {}), "skipped": info.get("skipped", {})}
 
-        runner.run("figures", {}, figures, after=("ablation",))
+        runner.run("figures", {"viz": 2}, figures, after=("ablation",))
 
-    summary = _summary(cfg, runner, time.perf_counter() - t_start)
-    if mm_summary is not None:
-        for key in ("memory_matters", "lifelong", "retrieval_precision", "alpha_sweep"):
-            summary[key] = mm_summary[key]
-        summary["memory_matters_stages"] = mm_summary["stages"]
-    write_json(run_dir / "summary.json", summary)
-    (run_dir / "summary.md").write_text(summary_markdown(summary))
-    return summary
+    return _summary(cfg, runner, time.perf_counter() - t_start)
 
 
 def _load_policy(path: Path):

@@ -443,12 +443,17 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                 hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
                 echo.save(d / f"echo_alpha{a:g}")
                 write_json(d / f"echo_alpha{a:g}" / "history.json", hist)
-                sweep[f"{a:g}"] = {"alpha_0": a, "val_loss": hist["val_loss"][-1], "base_val_loss": hist["base_val_loss"]}
-                log(f"  echo alpha_0={a:g}: pathway val loss {hist['val_loss'][-1]:.4f} "
-                    f"(frozen base {hist['base_val_loss']:.4f})")
+                echo.eval()
+                echo.config.exclude_same_episode = False  # a rollout is never in the bank
+                wins = _rollout_successes(policy, echo, "val", cfg)
+                sweep[f"{a:g}"] = {"alpha_0": a, "val_loss": hist["val_loss"][-1], "base_val_loss": hist["base_val_loss"],
+                                   **rate_summary(wins)}
+                log(f"  echo alpha_0={a:g}: pathway val loss {hist['val_loss'][-1]:.4f} (frozen base "
+                    f"{hist['base_val_loss']:.4f}), success on the val configurations {100 * np.mean(wins):.1f}%")
         finally:
             bank.close()
-        chosen = min(sweep.values(), key=lambda r: r["val_loss"])["alpha_0"]
+        # the validation configurations' success decides (never the evaluated ones); the loss breaks ties
+        chosen = max(sweep.values(), key=lambda r: (r["success_rate"], -r["val_loss"]))["alpha_0"]
         echo = _echo(hae, policy, None, "short_term", chosen, cfg)
         hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
         echo.save(d / "short_term")
@@ -528,9 +533,14 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
         "lifelong": runner.records["lifelong"].summary,
         "retrieval_precision": runner.records["precision"].summary,
         "alpha_sweep": {"alphas": [sweep[k]["alpha_0"] for k in sweep],
+                        "arms": {"echo": {"success_rate": [sweep[k]["success_rate"] for k in sweep],
+                                          "ci95": [sweep[k]["ci95"] for k in sweep],
+                                          "episodes": next(iter(sweep.values()))["episodes"]}},
                         "val_loss": [sweep[k]["val_loss"] for k in sweep],
                         "base_val_loss": next(iter(sweep.values()))["base_val_loss"],
-                        "chosen": chosen, "paper": PAPER_ALPHA, "selected_by": "pathway validation loss (val configurations)"},
+                        "chosen": chosen, "paper": PAPER_ALPHA,
+                        "selected_by": "success on the validation configurations (pathway retrained per alpha_0; "
+                                       "ties: lower validation loss)"},
         "stages": runner.timings(),
         "wall_s": round(time.perf_counter() - t_start, 1),
         "config": asdict(cfg),
@@ -540,6 +550,22 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
 _PROTOCOL = ("Meta-World, goal hidden from the policy; per task 'eval_configs' configurations never seen in "
              "training, 'draws' noise draws each, every arm on the same episodes; memory of each evaluated "
              "configuration: one earlier expert demo")
+
+
+def _rollout_successes(policy: Any, echo: Any, role: str, cfg: MemoryMattersConfig) -> list[bool]:
+    """One rollout per configuration of ``role`` per noise draw (``eval_draws``), every task."""
+    n = {"val": cfg.val_configs, "eval": cfg.eval_configs}[role]
+    wins: list[bool] = []
+    for task in cfg.tasks:
+        envs = _make_envs(role, task, n)
+        try:
+            for draw in range(cfg.eval_draws):
+                eps, _ = _run_arm(policy, echo, role, task, list(range(n)), envs, draw=draw, cfg=cfg)
+                wins += [bool(e.success) for e in eps]
+        finally:
+            for env in envs:
+                env.close()
+    return wins
 
 
 def _ptc(cfg: MemoryMattersConfig) -> Any:
@@ -692,7 +718,8 @@ def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], ou
     for arm, rows in outcomes.items():
         rates = [rate_summary(r) for r in rows]
         summary["arms"][arm] = {"success_by_trial": [r["success_rate"] for r in rates],
-                                "ci95_by_trial": [r["ci95"] for r in rates], "episodes": sum(len(r) for r in rows)}
+                                "ci95_by_trial": [r["ci95"] for r in rates], "episodes": sum(len(r) for r in rows),
+                                "episodes_per_trial": len(rows[0])}
     first, last = outcomes["echo"][0], outcomes["echo"][-1]
     lo, hi = paired_bootstrap_ci(last, first)
     summary["echo_last_minus_first"] = {"diff": float(np.mean(last) - np.mean(first)), "ci95": [lo, hi],

@@ -156,7 +156,8 @@ def lifelong_curves(summary: Mapping[str, Any]) -> list[LifelongCurve]:
         rates = [float(r) for r in rec.get("success_by_trial") or []]
         if not rates:
             raise ValueError(f"{where}: no success_by_trial")
-        n = int(rec.get("episodes", 0))
+        # "episodes" of a lifelong arm counts every trial; the band of one trial rests on one trial's episodes
+        n = int(rec.get("episodes_per_trial") or rec.get("episodes", 0) // max(len(rates), 1))
         cis = rec.get("ci95_by_trial")
         if cis is not None and len(cis) != len(rates):
             raise ValueError(f"{where}: {len(cis)} intervals for {len(rates)} trials")
