@@ -228,15 +228,16 @@ def build_bank_from(path: Path, entries: Sequence[Any], cfg: MemoryMattersConfig
 
 
 def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_configs: dict[str, str], *, k: int,
-                        every: int, beam_width: int = 3) -> dict[str, Any]:
+                        every: int, beam_width: int = 3, rank: str = "distance") -> dict[str, Any]:
     """How often retrieval from a query state finds memories of the same configuration (from another
     episode), top-1 and among the top ``k``, overall and per stage (the sub-goal the episode heads for).
 
-    Queries are the states an online lookup would see: every ``every`` steps of each episode.
+    Queries are the states an online lookup would see: every ``every`` steps of each episode. ``rank``: the
+    cone tree's ranking ("phi", "distance"), or "exact" for exact Lorentz kNN over the bank.
     """
-    from echo_vla.memory import ConeTreeRetriever
+    from echo_vla.memory import ConeTreeRetriever, HyperbolicKNN
 
-    retr = ConeTreeRetriever(bank, beam_width=beam_width)
+    retr = HyperbolicKNN(bank) if rank == "exact" else ConeTreeRetriever(bank, beam_width=beam_width, rank=rank)
     by_stage: dict[str, dict[str, float]] = {}
     top1 = topk = total = 0
     with torch.no_grad():
@@ -415,20 +416,27 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
 
         return MemoryBank.open(runner.dir("memory") / f"{parent}_{name}")
 
-    # 6. retrieval precision on the validation demos (other demo of the same configuration = relevant) ----
+    # 6. retrieval precision on the validation demos (other demo of the same configuration = relevant):
+    #    before = the paper's HAE objective and phi ranking, after = what the benchmark runs; the rows between
+    #    attribute the change to the HAE and to the ranking ------------------------------------------------
     def precision_stage(d: Path) -> dict[str, Any]:
         out = {}
-        for label, parent in (("before", "instruction"), ("after", "first_frame")):
+        rows = (("before", "instruction", "phi"), ("instruction_hae_distance", "instruction", "distance"),
+                ("first_frame_hae_phi", "first_frame", "phi"), ("after", "first_frame", "distance"),
+                ("first_frame_hae_exact", "first_frame", "exact"))
+        for label, parent, rank in rows:
             bank = open_bank("train", parent)
             try:
                 configs = _bank_configs(bank)
-                out[label] = {"parent": parent, **retrieval_precision(haes[parent], bank, hidden["val"], configs,
-                                                                       k=cfg.k_ret, every=cfg.replan_every)}
+                out[label] = {"parent": parent, "rank": rank,
+                              **retrieval_precision(haes[parent], bank, hidden["val"], configs, k=cfg.k_ret,
+                                                    every=cfg.replan_every, rank=rank)}
             finally:
                 bank.close()
         return out
 
-    runner.run("precision", {"k": cfg.k_ret, "every": cfg.replan_every}, precision_stage, after=("memory",))
+    runner.run("precision", {"k": cfg.k_ret, "every": cfg.replan_every, "rows": 5}, precision_stage,
+               after=("memory",))
 
     # 7. pathway: one ECHO per alpha_0 (retrained), the equal-capacity short-term control at the chosen one ---
     def pathway_stage(d: Path) -> dict[str, Any]:
@@ -462,8 +470,8 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
         return {"sweep": sweep, "chosen_alpha": chosen,
                 "short_term": {"alpha_0": chosen, "val_loss": hist["val_loss"][-1]}}
 
-    runner.run("pathway", {"steps": cfg.pathway_steps, "alphas": cfg.alphas, "k": cfg.k_ret}, pathway_stage,
-               after=("memory",))
+    runner.run("pathway", {"steps": cfg.pathway_steps, "alphas": cfg.alphas, "k": cfg.k_ret, "rank": "distance",
+                           "select": "val_success"}, pathway_stage, after=("memory",))
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
     paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
 

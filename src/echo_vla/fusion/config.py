@@ -31,6 +31,11 @@ class EchoConfig:
     variant: str = "echo"
     k_ret: int = 4  # retrieved memories (K_ret); the paper does not state a value
     beam_width: int = 3  # App. C.1
+    # how the cone-tree beam ranks a node's children: "distance" (Lorentz distance to the child's centroid) or
+    # the paper's "phi" (exterior angle, contained children first, App. C.1). Distance is the default: on the
+    # memory-matters benchmark phi found a memory of the query's own configuration in 35% of lookups (top-1)
+    # and distance in 92%, exact kNN in 95% (docs/eval.md "Memory that matters")
+    rank: str = "distance"
     alpha_0: float = 0.03  # App. D.2
     synthesis: bool = True  # one synthesised slot (Eq. 6); a learned null slot when off
     latent_dim: int = 512  # n (App. A.2); must match the HAE
@@ -50,6 +55,8 @@ class EchoConfig:
             raise ValueError(f"k_ret must be >= 1, got {self.k_ret}")
         if self.beam_width < 1:
             raise ValueError(f"beam_width must be >= 1, got {self.beam_width}")
+        if self.rank not in ("phi", "distance"):
+            raise ValueError(f"rank must be 'phi' or 'distance', got {self.rank!r}")
         if not 0.0 <= self.alpha_0 <= 1.0:
             raise ValueError(f"alpha_0 must be in [0, 1], got {self.alpha_0}")
         if self.latent_dim % self.heads:
@@ -83,6 +90,8 @@ class EchoConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EchoConfig:
+        # a pathway saved before ``rank`` existed searched with the paper's phi ranking
+        data = {"rank": "phi", **data}
         unknown = set(data) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"unknown EchoConfig keys: {sorted(unknown)}")

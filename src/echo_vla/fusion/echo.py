@@ -190,7 +190,8 @@ class EchoMemory(nn.Module):
         if self._retriever is None or self._retriever_key != key:
             if kind == "cone_tree":
                 # a bank as source: the retriever reads the bank's current tree on every search
-                self._retriever = ConeTreeRetriever(self.memory, beam_width=self.config.beam_width)
+                self._retriever = ConeTreeRetriever(self.memory, beam_width=self.config.beam_width,
+                                                    rank=self.config.rank)
             elif kind == "hyperbolic":
                 self._retriever = HyperbolicKNN(self.memory)
             else:
