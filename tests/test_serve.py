@@ -105,6 +105,41 @@ def test_codec_rejects(frame, needle):
     assert needle in str(err.value)
 
 
+def test_hostile_containers_are_refused_before_anything_is_built():
+    """Defect 1: millions of empty maps in one frame took GBs and seconds; now the header walk refuses them."""
+    import tracemalloc
+
+    n = 2 * 2**20
+    hostile = b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n  # array32 of 2M empty maps
+    many = b"\xdc" + (1000).to_bytes(2, "big") + (b"\x9f" + b"\x80" * 15) * 1000  # 1000 small arrays, 16000 items
+    tracemalloc.start()
+    try:
+        with pytest.raises(ProtocolError, match="more than 10000 msgpack elements .*array of 2097152 elements"):
+            unpack(hostile)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2**20  # nothing the size of the frame's contents was allocated
+    with pytest.raises(ProtocolError, match="more than 10000 msgpack elements"):
+        unpack(many)
+    with pytest.raises(ProtocolError, match="deeper than 16 levels"):
+        unpack(b"\x91" * 17 + b"\x00")
+    assert unpack(b"\x91" * 16 + b"\x00") == [[[[[[[[[[[[[[[[0]]]]]]]]]]]]]]]]
+    with pytest.raises(ProtocolError, match="declares 100 elements but only 3 bytes"):
+        unpack(b"\xdc\x00\x64\x01\x02\x03")  # a count larger than the frame could hold
+    with pytest.raises(ProtocolError, match="extension types"):
+        unpack(msgpack.packb(msgpack.ExtType(1, b"x")))
+    assert unpack(openpi_pack(libero_obs(0)))["prompt"] == "put the bowl on the plate"
+
+
+def test_hostile_frame_gets_an_error_and_the_connection_stays_usable(server):
+    n = 2**20
+    with PolicyClient(server.url) as client:
+        with pytest.raises(ServerError, match="more than 10000 msgpack elements"):
+            client.send_raw(b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n)
+        assert client.infer(libero_obs(0))["step"] == 0
+
+
 def test_codec_refuses_to_send_object_arrays():
     with pytest.raises(ValueError, match="dtype object"):
         pack({"x": np.array([object()])})
