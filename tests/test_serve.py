@@ -243,6 +243,32 @@ def test_api_key(service):
         assert srv.server.stats["rejected"] == 2
 
 
+def test_idle_connections_are_closed_and_free_their_slots(service):
+    """Defect 2: quiet connections held every slot for good; now they time out and the limit is a setting."""
+    config = ServerConfig(port=0, max_connections=3, idle_timeout_s=1.0)
+    with BackgroundServer(service, config) as srv:
+        idle = [PolicyClient(srv.url) for _ in range(2)]
+        with PolicyClient(srv.url) as busy:
+            with pytest.raises(InvalidStatus) as err:  # the limit holds while the idle ones are still open
+                PolicyClient(srv.url)
+            assert err.value.response.status_code == 503
+            assert b"too many connections (limit 3)" in err.value.response.body
+            for k in range(30):  # a client that keeps sending is never timed out (0.05 s gaps)
+                assert busy.infer(libero_obs(k))["step"] == k
+                time.sleep(0.05)
+            deadline = time.monotonic() + 30
+            while srv.server.stats["idle_closed"] < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert srv.server.stats["idle_closed"] == 2
+            assert busy.infer(libero_obs(0))["step"] == 30
+            for client in idle:
+                with pytest.raises(ConnectionClosed) as closed:
+                    client._ws.recv()
+                assert closed.value.rcvd.code == 1000 and "idle timeout" in closed.value.rcvd.reason
+            with PolicyClient(srv.url) as late:  # the freed slots take new robots
+                assert late.infer(libero_obs(1))["step"] == 0
+
+
 # ------------------------------------------------------------------------------------------- episodes
 def test_episode_boundaries_commit_and_discard(server, service):
     with PolicyClient(server.url) as client:

@@ -57,6 +57,10 @@ def serve(
         None, "--api-key-env", help="Name of an environment variable holding the API key clients must send "
         "as 'Authorization: Api-Key <key>'."),
     max_message_mb: float = typer.Option(16.0, "--max-message-mb", help="Largest accepted message, in MiB."),
+    max_connections: int = typer.Option(64, "--max-connections", min=1, help="Open connections allowed at once; "
+                                        "further clients get HTTP 503 'too many connections (limit N)'."),
+    idle_timeout_s: float = typer.Option(120.0, "--idle-timeout-s", help="Close a connection that sends no "
+                                         "message for this many seconds (frees its slot); 0 disables."),
     workers: int = typer.Option(16, "--workers", min=1, help="Request worker threads (about one per robot)."),
     torch_threads: int = typer.Option(
         1, "--torch-threads", min=1, help="Intra-op threads for the policy. One is fastest for small per-request "
@@ -78,6 +82,8 @@ def serve(
         api_key = os.environ.get(api_key_env)
         if not api_key:
             raise typer.BadParameter(f"environment variable {api_key_env} is not set or empty", param_hint="--api-key-env")
+    if idle_timeout_s < 0:
+        raise typer.BadParameter("must be >= 0 (0 disables the idle timeout)", param_hint="--idle-timeout-s")
     if max_message_mb <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--max-message-mb")
     if host not in ("127.0.0.1", "localhost", "::1") and not api_key:
@@ -91,7 +97,8 @@ def serve(
         raise typer.BadParameter("choose 'gripper' or 'client'", param_hint="--judge")
     service = _load_service(policy, memory, hae, pathway, variant, judge, seed)
     config = ServerConfig(host=host, port=port, api_key=api_key, max_message_bytes=int(max_message_mb * 2**20),
-                          workers=workers)
+                          workers=workers, max_connections=max_connections,
+                          idle_timeout_s=idle_timeout_s or None)
     server = PolicyServer(service, config)
     meta = service.metadata()
 

@@ -180,8 +180,8 @@ def scan(data: bytes, max_items: int = MAX_ITEMS, max_depth: int = MAX_DEPTH,
             raise ProtocolError(f"malformed msgpack: a msgpack {kind} declares {count} elements but only {n - pos} "
                                 "bytes are left")
         if items + elements > max_items:
-            raise ProtocolError(f"message holds more than {max_items} msgpack elements (the limit): a {kind} of "
-                                f"{count} elements at byte {pos} brings it to {items + elements}")
+            raise ProtocolError(f"message holds more than {max_items} msgpack elements (the limit): "
+                                f"{'an' if kind == 'array' else 'a'} {kind} of {count} elements at byte {pos} brings it to {items + elements}")
         if elements:
             if len(pending) > max_depth:  # pending[0] is the frame itself, not a container
                 raise ProtocolError(f"message nests containers deeper than {max_depth} levels")

@@ -46,7 +46,10 @@ class ServerConfig:
     port: int = 8000
     api_key: str | None = None
     max_message_bytes: int = 16 * 2**20  # two 224x224x3 uint8 images are ~0.3 MB
-    max_connections: int = 64
+    max_connections: int = 64  # further clients get HTTP 503 "too many connections"
+    # A connection that sends nothing for this long is closed (1000, "idle timeout"), so clients that
+    # connect and go quiet cannot hold every slot; None disables it. Pings do not count as messages.
+    idle_timeout_s: float | None = 120.0
     workers: int = 16  # threads mostly wait on the batcher; one per robot keeps batches full
     shutdown_timeout_s: float = 10.0
 
@@ -65,7 +68,7 @@ class PolicyServer:
         self._stopping: asyncio.Event | None = None
         self._open: set[ServerConnection] = set()
         self._busy: set[ServerConnection] = set()
-        self.stats = {"connections": 0, "requests": 0, "errors": 0, "rejected": 0}
+        self.stats = {"connections": 0, "requests": 0, "errors": 0, "rejected": 0, "idle_closed": 0}
 
     # --- HTTP side: health and authentication -------------------------------------------------------
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
@@ -119,7 +122,15 @@ class PolicyServer:
         log.info("%s: connected", session.label)
         try:
             await conn.send(self._metadata)
-            async for raw in conn:
+            while True:
+                try:
+                    # recv() is cancellation-safe: a timeout loses no message
+                    raw = await asyncio.wait_for(conn.recv(), self.config.idle_timeout_s)
+                except asyncio.TimeoutError:  # noqa: UP041 - distinct from TimeoutError before Python 3.11
+                    self.stats["idle_closed"] += 1
+                    log.info("%s: idle for %.0f s, closing", session.label, self.config.idle_timeout_s)
+                    await conn.close(1000, f"idle timeout: no message for {self.config.idle_timeout_s:g} s")
+                    break
                 received = time.perf_counter()
                 self._busy.add(conn)
                 if self._stopping.is_set():
