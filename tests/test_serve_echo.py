@@ -326,3 +326,49 @@ def test_echo_variant_consolidates_in_the_background(tmp_path):
         # the next episode retrieves from the consolidated tree
         client.infer(wire(9, "put the bowl on the plate"))
         assert service.metadata()["memory"]["tree"] == counts["tree"]
+
+
+def test_overflowing_state_is_refused_by_name_and_changes_nothing(tmp_path):
+    """Defect 4: 1e300 / 3e38 state slipped past validation, failed as "v contains NaN or Inf", and, sent with
+    a new prompt, still ended the running episode (its memories discarded)."""
+    policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    with BackgroundServer(service, ServerConfig(port=0)) as srv, PolicyClient(srv.url) as client:
+        first = client.infer(dict(wire(0), subgoal="grasp bowl"))
+        for bad in (np.full(8, 1e300), np.full(8, 3e38, np.float32), np.full(8, -2e4)):
+            with pytest.raises(ServerError, match=r"'observation/state' holds a value of magnitude \S+, beyond the "
+                                                  r"limit of 10000"):
+                client.infer(dict(wire(1, "open the drawer"), **{"observation/state": bad}))  # a new prompt, too
+        assert bank.counts()["pool"] == 1  # the running episode's memory is still pending
+        second = client.infer(wire(1))
+        assert second["episode_id"] == first["episode_id"] and second["step"] == 1
+        assert client.end_episode(True)["committed"] == 1
+
+
+def test_a_new_episode_whose_first_request_fails_leaves_the_running_one(tmp_path):
+    """Defect 4, second half: a policy failure after validation on a new prompt changes nothing either."""
+    policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    real = service.batcher.run_batch
+
+    def flaky(batch):
+        if any(r.prompt == "explode" for r in batch):
+            raise RuntimeError("simulated model failure")
+        return real(batch)
+
+    service.batcher.run_batch = flaky
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        with PolicyClient(srv.url) as clean:  # the same episode without the failure in the middle
+            want = [clean.infer(wire(k))["actions"] for k in range(3)]
+        with PolicyClient(srv.url) as client:
+            got = [client.infer(dict(wire(0), subgoal="grasp bowl"))["actions"]]
+            with pytest.raises(ServerError, match="internal error: RuntimeError: simulated model failure"):
+                client.infer(wire(1, "explode"))
+            for k in (1, 2):
+                reply = client.infer(wire(k))
+                assert reply["step"] == k
+                got.append(reply["actions"])
+            summary = client.end_episode(True)
+    assert summary["committed"] == 1 and summary["steps"] == 3
+    for g, w in zip(got, want, strict=True):  # the noise stream and the short-term buffer were untouched
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)

@@ -37,7 +37,7 @@ import torch
 
 from echo_vla.policies.base import BackboneAdapter
 from echo_vla.policies.tiny_pi0 import TinyPi0, TinyPi0Adapter
-from echo_vla.serve.spec import ArraySpec, ObservationSpec
+from echo_vla.serve.spec import STATE_MAX_ABS, ArraySpec, ObservationSpec
 
 __all__ = ["Batcher", "EchoPolicyService", "EchoSession", "STATE_KEY", "IMAGE_KEYS", "SUBGOAL_KEY"]
 
@@ -245,7 +245,8 @@ class EchoPolicyService:
         # The wire carries the cameras (openpi's LIBERO client always sends them); this policy reads
         # proprioception and language only, so the frames are checked when present but not required.
         self.spec = ObservationSpec(
-            arrays={IMAGE_KEYS[0]: image, IMAGE_KEYS[1]: image, STATE_KEY: ArraySpec((cfg.state_dim,), kinds="fi")},
+            arrays={IMAGE_KEYS[0]: image, IMAGE_KEYS[1]: image,
+                    STATE_KEY: ArraySpec((cfg.state_dim,), kinds="fi", max_abs=STATE_MAX_ABS)},
             text=("prompt",),
             optional=frozenset(IMAGE_KEYS),
         )
@@ -414,6 +415,36 @@ class EchoSession:
         self.echo.buffer._items = deque(items, maxlen=self.echo.buffer.max_len)
         del self.echo.traces[n_traces:]
         self.echo._lookups = lookups
+
+    # --- SuspendableSession: a new episode replaces this one only once its first request succeeded ----
+    def suspend_episode(self) -> dict[str, Any]:
+        state: dict[str, Any] = {"episode_key": self.episode_key, "prompt": self.prompt, "steps": self.steps,
+                                 "recorded": self.recorded, "tracker": self.tracker,
+                                 "generator": self.generator.get_state()}
+        if self.echo is not None:
+            e = self.echo
+            state["echo"] = (e.instruction, e.episode_id, e.source_name, list(e.buffer._items), e.traces, e.pending,
+                             e._lookups)
+            e.traces, e.pending = [], []  # reset() rebinds them too; the suspended episode keeps its own lists
+        self.episode_key, self.prompt, self.tracker, self.recorded = None, None, None, []
+        return state
+
+    def resume_episode(self, state: dict[str, Any]) -> None:
+        self.episode_key, self.prompt, self.steps = state["episode_key"], state["prompt"], state["steps"]
+        self.recorded, self.tracker = state["recorded"], state["tracker"]
+        self.generator.set_state(state["generator"])
+        if self.echo is not None:
+            e = self.echo
+            e.instruction, e.episode_id, e.source_name, items, e.traces, e.pending, e._lookups = state["echo"]
+            e.buffer._items = deque(items)
+
+    def end_suspended(self, state: dict[str, Any], success: bool) -> dict[str, Any]:
+        current = self.suspend_episode()
+        self.resume_episode(state)
+        try:
+            return self.end_episode(success)
+        finally:
+            self.resume_episode(current)
 
     # --- ServedPolicy ----------------------------------------------------------------------------------
     def start_episode(self, episode_key: str, prompt: str) -> None:

@@ -15,7 +15,7 @@ import numpy as np
 
 from echo_vla.serve.spec import ObservationSpec
 
-__all__ = ["ServedPolicy", "PolicyService", "EpisodeSummary"]
+__all__ = ["ServedPolicy", "SuspendableSession", "PolicyService", "EpisodeSummary"]
 
 EpisodeSummary = dict[str, Any]
 
@@ -41,6 +41,22 @@ class ServedPolicy(Protocol):
         Returns a JSON-able summary, e.g. ``{"committed": 3, "discarded": 0}``.
         """
         ...
+
+
+class SuspendableSession(Protocol):
+    """Optional: lets a new episode replace the running one only once its first request has succeeded.
+
+    ``suspend_episode()`` detaches the running episode's state without ending it (its pending memories stay
+    pending) and returns it; ``resume_episode(state)`` puts it back (the new episode's first request failed);
+    ``end_suspended(state, success)`` ends it for good once the new one is running. A session without these
+    methods has its running episode ended before the new one starts.
+    """
+
+    def suspend_episode(self) -> Any: ...
+
+    def resume_episode(self, state: Any) -> None: ...
+
+    def end_suspended(self, state: Any, success: bool) -> EpisodeSummary: ...
 
 
 @runtime_checkable

@@ -88,6 +88,22 @@ class LinearSession:
         self.step += 1
         return actions
 
+    def suspend_episode(self) -> tuple:
+        state = (self.episode_key, self.pending, self.step)
+        self.episode_key, self.pending, self.step = None, [], 0
+        return state
+
+    def resume_episode(self, state: tuple) -> None:
+        self.episode_key, self.pending, self.step = state
+
+    def end_suspended(self, state: tuple, success: bool) -> dict[str, Any]:
+        current = self.suspend_episode()
+        self.resume_episode(state)
+        try:
+            return self.end_episode(success)
+        finally:
+            self.resume_episode(current)
+
     def end_episode(self, success: bool) -> dict[str, Any]:
         n = len(self.pending)
         if success:

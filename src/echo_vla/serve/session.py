@@ -102,6 +102,45 @@ class Session:
         self.episode_key, self.client_episode_id, self.prompt, self.step = key, client_episode_id, prompt, 0
         log.info("%s: episode %s started: %r", self.label, key, prompt)
 
+    def _begin(self, prompt: str, client_episode_id: str | None) -> tuple:
+        """Start a new episode while keeping the running one restorable until the first request succeeds.
+
+        Returns what :meth:`_roll_back` / :meth:`_finish_switch` need. A policy without ``suspend_episode``
+        has its running episode ended (as failed) right here, as before.
+        """
+        fields = (self.episode_key, self.client_episode_id, self.prompt, self.step, self.episodes)
+        suspended: Any = None
+        if self.episode_key is not None:
+            if hasattr(self.policy, "suspend_episode"):
+                suspended = self.policy.suspend_episode()
+            else:
+                self.end(False)
+                fields = None
+        self._start(prompt, client_episode_id)
+        return fields, suspended
+
+    def _roll_back(self, switch: tuple) -> None:
+        """The new episode's first request failed: drop it and resume the previous one as it was."""
+        fields, suspended = switch
+        self.policy.end_episode(False)  # it recorded nothing: its only request failed
+        if fields is None:
+            self.episode_key = self.client_episode_id = self.prompt = None
+            return
+        self.episode_key, self.client_episode_id, self.prompt, self.step, self.episodes = fields
+        if suspended is not None:
+            self.policy.resume_episode(suspended)
+        log.info("%s: new episode refused by its first request; episode %s continues", self.label, self.episode_key)
+
+    def _finish_switch(self, switch: tuple) -> dict[str, Any] | None:
+        """The new episode is running: end the suspended one (implicitly, so as unsuccessful)."""
+        fields, suspended = switch
+        if fields is None or fields[0] is None:
+            return None
+        summary = dict(self.policy.end_suspended(suspended, False) or {}) if suspended is not None else {}
+        summary.update(episode_id=fields[0], success=False, steps=fields[3])
+        log.info("%s: episode %s ended: %s", self.label, fields[0], summary)
+        return summary
+
     def end(self, success: bool) -> dict[str, Any]:
         """End the current episode (no-op summary when none is running)."""
         if self.episode_key is None:
@@ -137,12 +176,17 @@ class Session:
                 or (client_episode_id is not None and client_episode_id != self.client_episode_id)
                 or prompt != self.prompt
             )
-            if new_episode:
-                self.end(False)
-                self._start(prompt, client_episode_id)
+            switch = self._begin(prompt, client_episode_id) if new_episode else None
             t_infer = time.perf_counter()
-            actions = _check_actions(self.policy.infer(obs))
+            try:
+                actions = _check_actions(self.policy.infer(obs))
+            except BaseException:
+                if switch is not None:
+                    self._roll_back(switch)
+                raise
             infer_ms = 1e3 * (time.perf_counter() - t_infer)
+            if switch is not None:
+                self._finish_switch(switch)
             reply = {"actions": actions, "episode_id": self.episode_key, "step": self.step}
             reply["server_timing"] = {"infer_ms": infer_ms}
             self.step += 1

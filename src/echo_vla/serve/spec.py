@@ -9,10 +9,12 @@ import numpy as np
 
 from echo_vla.serve.codec import ProtocolError
 
-__all__ = ["ArraySpec", "ObservationSpec", "libero_spec", "CONTROL_KEYS"]
+__all__ = ["ArraySpec", "ObservationSpec", "libero_spec", "CONTROL_KEYS", "STATE_MAX_ABS"]
 
 # Keys the server reads itself; they never reach the policy.
 CONTROL_KEYS = ("reset", "episode_id", "episode_end", "subgoal")
+# Proprioceptive state beyond this magnitude is refused (joint angles, poses and gripper widths are O(1-10)).
+STATE_MAX_ABS = 1e4
 
 
 @dataclass(frozen=True)
@@ -27,6 +29,9 @@ class ArraySpec:
     kinds: str = "f"
     cast: str | None = "float32"
     itemsize: int | None = None  # e.g. 1 for uint8 images: a uint16 image is an error, not a silent cast
+    # Largest accepted magnitude. A finite value can still overflow later (3e38 float32 state squared, or
+    # normalised by a std below 1), so proprioceptive state gets a bound far above any real joint or pose.
+    max_abs: float | None = None
 
     def check(self, key: str, value: Any) -> np.ndarray:
         if not isinstance(value, np.ndarray):
@@ -37,7 +42,16 @@ class ArraySpec:
             raise ProtocolError(f"{key!r} has shape {list(value.shape)}, expected {self.shape_text()}")
         if value.dtype.kind == "f" and not np.isfinite(value).all():
             raise ProtocolError(f"{key!r} holds NaN or infinite values")
-        return value.astype(self.cast, copy=False) if self.cast else value
+        peak = float(np.abs(value, dtype=np.float64).max(initial=0)) if value.dtype.kind in "fi" and self.max_abs is not None else 0.0
+        if self.max_abs is not None and peak > self.max_abs:
+            raise ProtocolError(f"{key!r} holds a value of magnitude {peak:.3g}, beyond the limit of {self.max_abs:g}")
+        if not self.cast:
+            return value
+        out = value.astype(self.cast, copy=False)
+        if out.dtype.kind == "f" and value.dtype.kind == "f" and not np.isfinite(out).all():  # 1e300 -> inf
+            raise ProtocolError(f"{key!r} holds values that overflow {self.cast} (largest magnitude "
+                                f"{float(np.abs(value).max()):.3g})")
+        return out
 
     def shape_text(self) -> str:
         return "[" + ", ".join("*" if s is None else str(s) for s in self.shape) + "]"
@@ -100,7 +114,7 @@ def libero_spec(image_size: int = 224, state_dim: int = 8) -> ObservationSpec:
         arrays={
             "observation/image": image,
             "observation/wrist_image": image,
-            "observation/state": ArraySpec((state_dim,), kinds="fi", cast="float32"),
+            "observation/state": ArraySpec((state_dim,), kinds="fi", cast="float32", max_abs=STATE_MAX_ABS),
         },
         text=("prompt",),
     )
