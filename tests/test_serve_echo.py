@@ -372,3 +372,21 @@ def test_a_new_episode_whose_first_request_fails_leaves_the_running_one(tmp_path
     assert summary["committed"] == 1 and summary["steps"] == 3
     for g, w in zip(got, want, strict=True):  # the noise stream and the short-term buffer were untouched
         np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+
+
+def test_handshake_metadata_reports_the_current_bank(tmp_path):
+    """Defect 5: the memory counts in the metadata were fixed at server start."""
+    policy, echo, bank = echo_parts(tmp_path, variant="echo", prefill=8)
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        with PolicyClient(srv.url) as client:
+            start = client.metadata["memory"]
+            assert (start["entries"], start["version"]) == (8, 1)
+            for k in range(3):
+                client.infer(dict(wire(k), subgoal=f"step {k}"))
+            assert client.end_episode(True)["committed"] == 3
+            assert service.consolidator.wait(timeout=30)
+        with PolicyClient(srv.url) as later:
+            now = later.metadata["memory"]
+    assert now["version"] == 2 and now["committed"] == 0 and now["pool"] == 0
+    assert now["entries"] == now["tree"] == 11  # 8 prefilled + 3 committed by this server

@@ -62,7 +62,7 @@ class PolicyServer:
         self.config = config or ServerConfig()
         self.port: int | None = None
         self._spec = service.observation_spec()
-        self._metadata = codec.pack(dict(service.metadata()))
+        codec.pack(dict(service.metadata()))  # fail at start, not on the first connection, if it cannot be sent
         self._executor = ThreadPoolExecutor(max_workers=self.config.workers, thread_name_prefix="echo-serve")
         self._server: Server | None = None
         self._stopping: asyncio.Event | None = None
@@ -96,6 +96,9 @@ class PolicyServer:
         return None
 
     # --- one websocket connection --------------------------------------------------------------------
+    def _pack_metadata(self) -> bytes:
+        return codec.pack(dict(self.service.metadata()))
+
     def _respond(self, session: Session, raw: bytes | str) -> bytes | str:
         """Worker thread: one frame in, one frame out (binary reply or text error)."""
         try:
@@ -116,12 +119,14 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         # Opening a session builds per-robot state (an EchoMemory view): off the loop, like inference.
         policy = await loop.run_in_executor(self._executor, self.service.open_session)
+        # built per connection: the memory counts and version move as robots commit and the bank consolidates
+        metadata = await loop.run_in_executor(self._executor, self._pack_metadata)
         session = Session(policy, self._spec, label=f"{conn.remote_address}")
         self._open.add(conn)
         self.stats["connections"] += 1
         log.info("%s: connected", session.label)
         try:
-            await conn.send(self._metadata)
+            await conn.send(metadata)
             while True:
                 try:
                     # recv() is cancellation-safe: a timeout loses no message
