@@ -209,3 +209,92 @@ def test_corrupt_pool_row_is_refused(tmp_path):
         bank.consolidate()
     assert bank.counts() == {"pool": 0, "committed": 5, "tree": 0}  # nothing was lost or half-applied
     bank.close()
+
+
+def _bank_with_pool(path):
+    """40 entries in the tree, 50 committed awaiting consolidation, 50 in the pool."""
+    _bank_with_tree(path)
+    with MemoryBank.open(path) as bank:
+        bank.discard("b")
+        bank.append_many([entry(i, "c") for i in range(100, 150)])
+        bank.commit("c")
+        bank.append_many([entry(i, "d") for i in range(150, 200)])
+        assert bank.counts() == {"pool": 50, "committed": 50, "tree": 40}
+    return path
+
+
+def test_deleted_pool_is_refused_never_recreated(tmp_path):
+    """Defect 6: open silently made a new, empty pool; 50 committed and 50 pooled entries vanished."""
+    p = _bank_with_pool(tmp_path / "b")
+    for name in ("pool.sqlite", "pool.sqlite-wal", "pool.sqlite-shm"):
+        (p / name).unlink(missing_ok=True)
+    before = sorted(x.name for x in p.iterdir())
+    for opener in (lambda: MemoryBank.open(p), lambda: MemoryBank(p, dim=DIM)):
+        with pytest.raises(ValueError, match=r"pool.sqlite is missing.*never recreated silently.*Restore "
+                                             r"pool.sqlite .* from a backup.*tree version 1.*echo-vla memory new-pool"):
+            opener()
+    assert sorted(x.name for x in p.iterdir()) == before  # nothing was created
+    with MemoryBank.open(p, new_pool=True) as bank:  # the explicit way on, keeping the tree
+        assert bank.counts() == {"pool": 0, "committed": 0, "tree": 40}
+    with MemoryBank.open(p) as bank:
+        assert bank.counts()["tree"] == 40
+
+
+def test_a_creation_that_crashed_before_bank_json_can_be_retried(tmp_path):
+    p = tmp_path / "b"
+    p.mkdir()
+    (p / ".lock").touch()
+    db = sqlite3.connect(p / "pool.sqlite")  # the pool is created first, bank.json last
+    db.execute(f"PRAGMA application_id = {0x4543484F}")
+    db.commit()
+    db.close()
+    with MemoryBank(p, dim=DIM) as bank:
+        assert bank.counts() == {"pool": 0, "committed": 0, "tree": 0}
+
+
+def test_corrupt_pool_row_is_refused_at_open(tmp_path):
+    """Defect 7: a bad CRC passed open and inspect, then every consolidation failed."""
+    p = _bank_with_pool(tmp_path / "b")
+    db = sqlite3.connect(p / "pool.sqlite")
+    db.execute("UPDATE entries SET z = ? WHERE id = 'id120'", (np.ones(DIM, np.float32).tobytes(),))
+    db.commit()
+    db.close()
+    raw = (p / "pool.sqlite").read_bytes()
+    with pytest.raises(ValueError, match=r"pool entry 'id120' \(episode 'c', committed\) in .*pool.sqlite is corrupt: "
+                                         r"its CRC does not match.*DELETE FROM entries WHERE id = 'id120'"):
+        MemoryBank.open(p)
+    assert (p / "pool.sqlite").read_bytes() == raw  # refused, not repaired behind the user's back
+    db = sqlite3.connect(p / "pool.sqlite")  # the fix the message spells out
+    db.execute("DELETE FROM entries WHERE id = 'id120'")
+    db.commit()
+    db.close()
+    with MemoryBank.open(p) as bank:
+        assert bank.counts() == {"pool": 50, "committed": 49, "tree": 40}
+        assert bank.consolidate().drained == 49
+
+
+def test_memory_cli_reports_bank_problems_in_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    runner = CliRunner()
+    p = _bank_with_pool(tmp_path / "b")
+    db = sqlite3.connect(p / "pool.sqlite")
+    db.execute("UPDATE entries SET crc = crc + 1 WHERE id = 'id101'")
+    db.commit()
+    db.close()
+    for args in (["memory", "consolidate", str(p)], ["memory", "inspect", str(p)]):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 1 and res.exception is None or isinstance(res.exception, SystemExit)
+        lines = res.output.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in res.output, res.output
+        assert lines[0].startswith(f"echo-vla memory {args[1]}: error: pool entry 'id101'") and "corrupt" in lines[0]
+    q = _bank_with_tree(tmp_path / "q")
+    (q / "pool.sqlite").unlink()
+    res = runner.invoke(app, ["memory", "consolidate", str(q)])
+    assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1 and "is missing" in res.output
+    res = runner.invoke(app, ["memory", "new-pool", str(q)])
+    assert res.exit_code == 0 and "new empty pool; tree version 1 with 40 entries kept" in res.output
+    res = runner.invoke(app, ["memory", "new-pool", str(q)])
+    assert res.exit_code == 1 and "only replaces a missing pool" in res.output

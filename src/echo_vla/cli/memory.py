@@ -15,6 +15,21 @@ def register(app: typer.Typer) -> None:
     app.add_typer(memory_app, name="memory")
 
 
+def _fail(command: str, exc: Exception) -> None:
+    """A bank problem is the user's to fix: one line on stderr, exit code 1, no traceback."""
+    typer.echo(f"echo-vla memory {command}: error: {exc}", err=True)
+    raise typer.Exit(code=1)
+
+
+def _open_bank(command: str, bank_dir: Path, **kwargs):
+    from echo_vla.memory import MemoryBank
+
+    try:
+        return MemoryBank.open(bank_dir, **kwargs)
+    except ValueError as exc:
+        _fail(command, exc)
+
+
 def _load_vectors(path: Path):
     import numpy as np
 
@@ -78,7 +93,7 @@ def build(
     try:
         bank = MemoryBank(bank_dir, dim=dim, config=config)
     except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
+        _fail("build", exc)
     with bank:
         typer.echo(f"consolidating {len(table)} memories into {bank_dir} ...")
         rep = bank.add_to_tree(table)
@@ -90,19 +105,32 @@ def build(
 @memory_app.command("consolidate")
 def consolidate(bank_dir: Path = typer.Argument(..., help="Bank directory.")) -> None:
     """Drain committed pool entries into a new tree version (App. B.3)."""
-    from echo_vla.memory import MemoryBank
-
-    try:
-        bank = MemoryBank.open(bank_dir)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
+    bank = _open_bank("consolidate", bank_dir)
     with bank:
         before = bank.counts()
-        rep = bank.consolidate()
+        try:
+            rep = bank.consolidate()
+        except ValueError as exc:  # e.g. a pool row that went bad while the bank was open
+            _fail("consolidate", exc)
         out = {"version": rep.version, "drained": rep.drained, "entries_before": rep.entries_before,
                "entries_after": rep.entries_after, "nodes": rep.nodes, "depth": rep.depth,
                "seconds": round(rep.seconds, 3), "pool_before": before, "pool_after": bank.counts()}
     typer.echo(json.dumps(out))
+
+
+@memory_app.command("new-pool")
+def new_pool(bank_dir: Path = typer.Argument(..., help="Bank directory whose pool.sqlite is missing.")) -> None:
+    """Give a bank whose pool.sqlite was lost a new, empty pool (keeps the consolidated tree).
+
+    Only for a bank that `MemoryBank.open` refuses because its pool is missing, after a backup of the pool
+    turned out not to exist: the lost pool's pending and committed entries cannot come back.
+    """
+    if (bank_dir / "pool.sqlite").exists():
+        _fail("new-pool", ValueError(f"{bank_dir / 'pool.sqlite'} exists; this command only replaces a missing pool"))
+    bank = _open_bank("new-pool", bank_dir, new_pool=True)
+    with bank:
+        typer.echo(f"{bank_dir}: new empty pool; tree version {bank.version} with {len(bank)} entries kept; "
+                   f"counts {json.dumps(bank.counts())}")
 
 
 @memory_app.command("inspect")
@@ -112,13 +140,8 @@ def inspect(
     as_json: bool = typer.Option(False, "--json", help="Print the whole tree as JSON (tree.to_dict())."),
 ) -> None:
     """Print a bank's counts, tree statistics and its top levels with their sub-goal labels."""
-    from echo_vla.memory import MemoryBank
-
     t0 = time.perf_counter()
-    try:
-        bank = MemoryBank.open(bank_dir)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
+    bank = _open_bank("inspect", bank_dir)
     opened = time.perf_counter() - t0
     with bank:
         tree = bank.tree
@@ -153,15 +176,11 @@ def search(
     """Search a bank and print the hits with their similarity and the beam's path."""
     import torch
 
-    from echo_vla.memory import MemoryBank
     from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
 
     if (like is None) == (not synthetic):
         raise typer.BadParameter("give exactly one of --like ID or --synthetic")
-    try:
-        bank = MemoryBank.open(bank_dir)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
+    bank = _open_bank("search", bank_dir)
     with bank:
         if like is not None:
             e = bank.get(like)

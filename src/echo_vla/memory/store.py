@@ -47,6 +47,7 @@ BANK_FORMAT = "echo-vla-memory-bank"
 TREE_FORMAT = "echo-vla-memory-tree"
 FORMAT_VERSION = 1
 _APP_ID = 0x4543484F  # 'ECHO'
+_POOL_FILES = ("pool.sqlite", "pool.sqlite-wal", "pool.sqlite-shm", "pool.sqlite-journal")
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS entries (
@@ -142,7 +143,8 @@ class MemoryBank:
     """
 
     def __init__(self, path: str | os.PathLike, dim: int | None = None, *, c: float = 1.0,
-                 config: ConeTreeConfig | None = None, create: bool = True, verify: bool = True) -> None:
+                 config: ConeTreeConfig | None = None, create: bool = True, verify: bool = True,
+                 new_pool: bool = False) -> None:
         self.path = Path(path)
         self._db_lock = threading.RLock()
         self._consolidate_lock = threading.Lock()
@@ -155,7 +157,7 @@ class MemoryBank:
             if int(dim) < 2:
                 raise ValueError(f"dim must be >= 2 (time coordinate + space), got {dim}")
             # leftovers of a creation that crashed before bank.json landed are not a foreign directory
-            leftovers = {".lock", "bank.json.tmp"}
+            leftovers = {".lock", "bank.json.tmp", *_POOL_FILES}
             if self.path.exists() and any(p.name not in leftovers for p in self.path.iterdir()):
                 raise ValueError(f"{self.path} exists, is not empty and holds no memory bank")
             self.path.mkdir(parents=True, exist_ok=True)
@@ -163,6 +165,11 @@ class MemoryBank:
             if cfg.c != c:
                 raise ValueError(f"config.c={cfg.c} differs from c={c}")
             self._lock_file()
+            try:  # the pool first: a bank.json always has its pool, so a missing pool is never "new"
+                self._open_db(create=True).close()
+            except Exception:
+                self._unlock()
+                raise
             _atomic_write_text(meta_path, json.dumps({
                 "format": BANK_FORMAT, "format_version": FORMAT_VERSION, "dim": int(dim), "c": float(c),
                 "tree_config": cfg.to_dict(), "created": time.time()}, indent=1))
@@ -185,20 +192,28 @@ class MemoryBank:
         self._drained_ids = StringColumn.from_list([])
         self._tree_ids: set[str] | None = None  # ids ever consolidated (built on first use)
         try:
-            self._db = self._open_db()
+            self._db = self._open_db(create=False, new_pool=new_pool)
+            if verify:
+                self._verify_pool_rows()
             self._version, self._tree = self._load_current(verify)
             self._finish_interrupted()
             self._remove_stale_snapshots()
         except Exception:
+            if getattr(self, "_db", None) is not None:
+                self._db.close()
             self._unlock()
             raise
         self._closed = False
 
     # ------------------------------------------------------------------ open / create / close
     @classmethod
-    def open(cls, path: str | os.PathLike, *, verify: bool = True) -> MemoryBank:
-        """Open an existing bank (refuses a missing, foreign, corrupt or newer-format one)."""
-        return cls(path, create=False, verify=verify)
+    def open(cls, path: str | os.PathLike, *, verify: bool = True, new_pool: bool = False) -> MemoryBank:
+        """Open an existing bank (refuses a missing, foreign, corrupt or newer-format one).
+
+        A bank whose ``pool.sqlite`` is gone is refused too; ``new_pool=True`` is the explicit way to go on
+        with the consolidated tree and an empty pool (the lost pool's entries stay lost).
+        """
+        return cls(path, create=False, verify=verify, new_pool=new_pool)
 
     @classmethod
     def create(cls, path: str | os.PathLike, dim: int, *, c: float = 1.0,
@@ -246,9 +261,30 @@ class MemoryBank:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _open_db(self) -> sqlite3.Connection:
+    def _missing_pool(self, db_path: Path) -> ValueError:
+        try:
+            version = f"tree version {int(_read_json(self.path / 'CURRENT', 'tree pointer CURRENT')['version'])}"
+        except (ValueError, KeyError, TypeError):
+            version = "no consolidated tree yet"
+        return ValueError(
+            f"{db_path} is missing: this bank's pool (entries not yet consolidated: pending and committed ones) "
+            f"is gone, and it is never recreated silently. Restore pool.sqlite (with pool.sqlite-wal, if it had "
+            f"one) from a backup and open the bank again; or, to go on with the consolidated tree only ({version}) "
+            f"and an empty pool, accepting that the pool's entries are lost, run: echo-vla memory new-pool "
+            f"{self.path}  (Python: MemoryBank.open(path, new_pool=True))")
+
+    def _open_db(self, create: bool, new_pool: bool = False) -> sqlite3.Connection:
         db_path = self.path / "pool.sqlite"
         fresh = not db_path.exists()
+        if create and not fresh and db_path.stat().st_size == 0:
+            fresh = True  # a creation killed between connect and its first write leaves an empty file
+        if fresh and not (create or new_pool):
+            raise self._missing_pool(db_path)
+        if fresh and new_pool:
+            # a WAL left without its database must not be replayed into the new one; keep it, aside
+            for extra in ("pool.sqlite-wal", "pool.sqlite-shm"):
+                if (self.path / extra).exists():
+                    os.replace(self.path / extra, self.path / f"{extra}.orphaned-{int(time.time())}")
         db = sqlite3.connect(db_path, check_same_thread=False, isolation_level=None, timeout=30.0)
         try:
             if fresh:
@@ -266,6 +302,8 @@ class MemoryBank:
             check = db.execute("PRAGMA quick_check").fetchone()[0]
             if check != "ok":
                 raise ValueError(f"{db_path} failed SQLite's integrity check: {check}")
+            if create and not fresh and db.execute("SELECT COUNT(*) FROM entries").fetchone()[0]:
+                raise ValueError(f"{db_path} holds entries but {self.path} has no bank.json: not a new bank")
         except sqlite3.DatabaseError as exc:
             db.close()
             raise ValueError(f"{db_path} is not a valid SQLite database: {exc}") from None
@@ -273,6 +311,28 @@ class MemoryBank:
             db.close()
             raise
         return db
+
+    def _verify_pool_rows(self) -> None:
+        """Check every pool row's CRC (and blob sizes) now, so a corrupt row is refused at open instead of
+        failing every later consolidation."""
+        db_path = self.path / "pool.sqlite"
+        with self._db_lock:
+            rows = self._db.execute("SELECT id, episode_id, state, z, actions, act_h, act_w, crc FROM entries")
+            bad = next(((r, p) for r in rows if (p := self._row_problem(r)) is not None), None)
+        if bad is not None:
+            (eid, ep, state, *_), problem = bad
+            raise ValueError(
+                f"pool entry {eid!r} (episode {ep!r}, {state}) in {db_path} is corrupt: {problem}. Nothing was "
+                f"changed. Restore pool.sqlite from a backup, or drop that one entry and open again: sqlite3 "
+                f"{db_path} \"DELETE FROM entries WHERE id = '{eid}'\"")
+
+    def _row_problem(self, row: tuple) -> str | None:
+        eid, ep, state, zb, ab, h, w, crc = row
+        if _crc(zb, ab) != crc:
+            return "its CRC does not match its stored vector and actions"
+        if len(zb) != 4 * self.dim or len(ab) != 4 * h * w:
+            return f"its blobs have {len(zb)} and {len(ab)} bytes, expected {4 * self.dim} and {4 * h * w}"
+        return None
 
     # ------------------------------------------------------------------ snapshots
     def _load_current(self, verify: bool) -> tuple[int, ConeTree]:
