@@ -128,3 +128,19 @@ def test_not_an_episode_directory(tmp_path):
     (tmp_path / "index.json").write_text(json.dumps({"format": "other", "episodes": []}))
     with pytest.raises(ValueError, match="index"):
         EpisodeWriter(tmp_path)
+
+
+def test_collect_with_an_unknown_task_is_one_line_and_writes_nothing(tmp_path):
+    """Defect 8: a 45-line traceback, and ``episodes/`` and ``index.json`` left behind."""
+    pytest.importorskip("metaworld")
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    out = tmp_path / "runs" / "c"
+    res = CliRunner().invoke(app, ["collect", "--env", "metaworld:nonexistent-v3", "--out", str(out), "-n", "1"])
+    assert res.exit_code == 1, res.output
+    lines = [ln for ln in res.output.strip().splitlines() if not ln.startswith("collect:")]  # tqdm's bar
+    assert len(lines) == 1 and "Traceback" not in res.output, res.output
+    assert lines[0].startswith("echo-vla collect: error: --env metaworld:nonexistent-v3: unknown Meta-World task")
+    assert not out.exists()

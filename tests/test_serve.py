@@ -373,3 +373,27 @@ def test_remote_policy_replays_chunks(server, service):
     assert summary["committed"] == 3 and summary["steps"] == 3
     policy.close()
 
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+@pytest.mark.parametrize("race", [False, True])
+def test_serve_on_a_busy_port_is_one_line(monkeypatch, race):
+    """Defect 8: ``echo-vla serve --port <busy>`` printed a 62-line traceback."""
+    import socket
+
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    if race:  # the port is taken after the early check, while the model loads: the bind itself reports it
+        monkeypatch.setattr("echo_vla.serve.server.check_port_free", lambda host, port: None)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        res = CliRunner().invoke(app, ["serve", "--policy", "linear", "--port", str(port)])
+    assert res.exit_code == 1, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.output, res.output
+    assert lines[0].startswith(f"echo-vla serve: error: cannot listen on 127.0.0.1:{port}: ")
+    assert "in use" in lines[0] and "--port 0" in lines[0]

@@ -27,6 +27,7 @@ def register(app: typer.Typer) -> None:
 
         os.environ.setdefault("MUJOCO_GL", "egl")
         from echo_vla.envs import expand_env_specs
+        from echo_vla.envs.rollout import EnvSpecError
         from echo_vla.envs.rollout import collect as run_collect
         from echo_vla.envs.rollout import load_policy_factory
 
@@ -38,8 +39,12 @@ def register(app: typer.Typer) -> None:
         if judge == "vlm" and not render:
             raise typer.BadParameter("--judge vlm needs --render (the VLM judges camera frames)")
         kwargs = {"base_url": vlm_url, "model": vlm_model} if judge == "vlm" else None
-        summary = run_collect(specs, episodes, out, seed=seed, policy_factory=factory, judge=judge, render=render,
-                              max_steps=max_steps or None, judge_kwargs=kwargs)
+        try:
+            summary = run_collect(specs, episodes, out, seed=seed, policy_factory=factory, judge=judge,
+                                  render=render, max_steps=max_steps or None, judge_kwargs=kwargs)
+        except EnvSpecError as exc:  # a user error: one line, and no half-made output directory
+            typer.echo(f"echo-vla collect: error: {exc}", err=True)
+            raise typer.Exit(code=1) from None
         for spec, row in summary["tasks"].items():
             typer.echo(f"{spec:40s} success {row['success']}/{row['episodes']}  verified {row['verified']}  "
                        f"{row['steps_per_s']:.0f} steps/s")

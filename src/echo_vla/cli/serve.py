@@ -13,6 +13,12 @@ def register(app: typer.Typer) -> None:
     app.command(name="serve")(serve)
 
 
+def _fail(message: str) -> None:
+    """A user error: one line on stderr, exit code 1, no traceback."""
+    typer.echo(f"echo-vla serve: error: {message}", err=True)
+    raise typer.Exit(code=1)
+
+
 def _load_service(policy: str, memory: Path | None, hae: Path | None, pathway: Path | None, variant: str,
                   judge: str, seed: int):
     if policy == "linear":
@@ -75,7 +81,7 @@ def serve(
     """
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)
-    from echo_vla.serve.server import PolicyServer, ServerConfig
+    from echo_vla.serve.server import ListenError, PolicyServer, ServerConfig, check_port_free
 
     api_key = None
     if api_key_env:
@@ -95,6 +101,10 @@ def serve(
         torch.set_num_threads(torch_threads)
     if judge not in ("gripper", "client"):
         raise typer.BadParameter("choose 'gripper' or 'client'", param_hint="--judge")
+    try:  # before loading the model: a busy port is known in a millisecond
+        check_port_free(host, port)
+    except ListenError as exc:
+        _fail(str(exc))
     service = _load_service(policy, memory, hae, pathway, variant, judge, seed)
     config = ServerConfig(host=host, port=port, api_key=api_key, max_message_bytes=int(max_message_mb * 2**20),
                           workers=workers, max_connections=max_connections,
@@ -109,6 +119,10 @@ def serve(
         typer.echo(f"echo-vla serve: listening on ws://{host}:{bound} (policy {meta.get('policy')}, horizon "
                    f"{meta.get('action_horizon')}, action_dim {meta.get('action_dim')}, memory {bank_text})")
 
-    server.run(on_ready=ready)
+    try:
+        server.run(on_ready=ready)
+    except ListenError as exc:  # taken while the model loaded
+        service.close()
+        _fail(str(exc))
     typer.echo(f"echo-vla serve: stopped after {server.stats['requests']} requests "
                f"({server.stats['errors']} errors, {server.stats['connections']} connections)")

@@ -115,6 +115,34 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-")
 
 
+class EnvSpecError(ValueError):
+    """An environment spec that names no environment (unknown task or suite); nothing was written."""
+
+
+def _check_spec(spec: str) -> None:
+    """Cheap checks of a spec's task or suite name (no simulator is built); make_env does the rest."""
+    from . import parse_env_spec
+
+    try:
+        kind, name, _ = parse_env_spec(spec)
+    except ValueError as exc:
+        raise EnvSpecError(str(exc)) from None
+    if kind == "libero":
+        from .libero import SUITES
+
+        if name not in SUITES:
+            raise EnvSpecError(f"--env {spec}: unknown LIBERO suite {name!r}; one of {', '.join(SUITES)}")
+        return
+    try:
+        import metaworld
+    except ImportError:
+        return  # make_env says what to install
+    if name not in metaworld.MT1.ENV_NAMES:
+        from .metaworld import MT10
+
+        raise EnvSpecError(f"--env {spec}: unknown Meta-World task {name!r}; e.g. {', '.join(MT10[:4])}, ...")
+
+
 def collect(specs: Sequence[str], episodes: int, out: str | Path, *, seed: int = 0,
             policy_factory: PolicyFactory | None = None, judge: str = "oracle", render: bool = False,
             progress: bool = True, max_steps: int | None = None, judge_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -126,11 +154,16 @@ def collect(specs: Sequence[str], episodes: int, out: str | Path, *, seed: int =
 
     from . import expert_for, make_env
 
-    writer = EpisodeWriter(out)
+    for spec in specs:  # refuse an unknown task before anything is written or shown
+        _check_spec(spec)
+    writer: EpisodeWriter | None = None  # created with the first episode: a bad spec leaves no directory behind
     summary: dict[str, Any] = {"seed": seed, "episodes_per_task": episodes, "judge": judge, "tasks": {}}
     bar = tqdm(total=len(specs) * episodes, desc="collect", unit="ep", disable=not progress)
     for spec in specs:
-        env = make_env(spec, render=render)
+        try:
+            env = make_env(spec, render=render)
+        except ValueError as exc:
+            raise EnvSpecError(f"--env {spec}: {exc}") from None
         try:
             policy = policy_factory(env) if policy_factory else expert_for(env)
             pname = getattr(policy, "name", type(policy).__name__) if policy_factory else "expert"
@@ -143,6 +176,8 @@ def collect(specs: Sequence[str], episodes: int, out: str | Path, *, seed: int =
                              max_steps=max_steps, privileged=policy_factory is None)
                 ep.episode_id = f"{_slug(spec)}-seed{ep_seed}"
                 n = 1
+                if writer is None:
+                    writer = EpisodeWriter(out)
                 while writer.has(ep.episode_id):
                     n += 1  # appending to an existing directory with the same seeds
                     ep.episode_id = f"{_slug(spec)}-seed{ep_seed}-{n}"
@@ -161,6 +196,7 @@ def collect(specs: Sequence[str], episodes: int, out: str | Path, *, seed: int =
     bar.close()
     rates = [t["success_rate"] for t in summary["tasks"].values()]
     summary["mean_success_rate"] = float(np.mean(rates)) if rates else 0.0
+    Path(out).mkdir(parents=True, exist_ok=True)
     tmp = Path(out) / ".summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2) + "\n")
     tmp.replace(Path(out) / "summary.json")

@@ -11,9 +11,11 @@ while one request computes and a client that reads slowly only stalls its own co
 from __future__ import annotations
 
 import asyncio
+import errno
 import hmac
 import logging
 import signal
+import socket
 import time
 import traceback
 from collections.abc import Callable
@@ -31,11 +33,38 @@ from echo_vla.serve.codec import ProtocolError
 from echo_vla.serve.protocol import PolicyService
 from echo_vla.serve.session import Session
 
-__all__ = ["ServerConfig", "PolicyServer", "BackgroundServer"]
+__all__ = ["ServerConfig", "PolicyServer", "BackgroundServer", "ListenError", "check_port_free"]
 
 log = logging.getLogger("echo_vla.serve")
 
 SHUTDOWN_REASON = "server shutting down"
+
+
+class ListenError(OSError):
+    """The server could not bind its address (port in use, no permission, unknown host)."""
+
+
+def _listen_error(host: str, port: int, exc: OSError) -> ListenError:
+    reason = exc.strerror or str(exc)
+    hint = " (another server is using it: pick another --port, or --port 0 for a free one)" \
+        if exc.errno == errno.EADDRINUSE else ""
+    err = ListenError(f"cannot listen on {host}:{port}: {reason}{hint}")
+    err.errno = exc.errno
+    return err
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Raise :class:`ListenError` now if ``host:port`` cannot be bound (checked again when serving starts)."""
+    if port == 0:
+        return
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        family, _, _, _, addr = infos[0]
+        with socket.socket(family, socket.SOCK_STREAM) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio's server does
+            sock.bind(addr)
+    except OSError as exc:
+        raise _listen_error(host, port, exc) from None
 
 
 @dataclass
@@ -168,15 +197,18 @@ class PolicyServer:
     async def start(self) -> int:
         """Bind and start accepting; returns the bound port (useful with port 0)."""
         self._stopping = asyncio.Event()
-        self._server = await serve(
-            self._handler,
-            self.config.host,
-            self.config.port,
-            process_request=self._process_request,
-            compression=None,
-            max_size=self.config.max_message_bytes,
-            server_header="echo-vla",
-        )
+        try:
+            self._server = await serve(
+                self._handler,
+                self.config.host,
+                self.config.port,
+                process_request=self._process_request,
+                compression=None,
+                max_size=self.config.max_message_bytes,
+                server_header="echo-vla",
+            )
+        except OSError as exc:
+            raise _listen_error(self.config.host, self.config.port, exc) from None
         self.port = self._server.sockets[0].getsockname()[1]
         log.info("serving on ws://%s:%d", self.config.host, self.port)
         return self.port
