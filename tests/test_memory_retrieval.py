@@ -167,3 +167,39 @@ def test_distance_ranking_ablation_agrees_across_backends(tree, queries):
     assert same >= len(queries) - 1
     with pytest.raises(ValueError, match="rank"):
         ConeTreeRetriever(tree, rank="nope")
+
+
+NO_SCIPY = r'''
+import sys, warnings
+sys.modules["scipy"] = None  # as in a fresh venv with echo-vla[fast] before scipy was declared
+import numpy as np
+from echo_vla.memory import ConeTreeConfig
+from echo_vla.memory.retrieval import ConeTreeRetriever
+from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+from echo_vla.memory.tree import ConeTree
+
+z = synthetic_memories(300, SyntheticConfig(dim=17), seed=0)[0]
+tree = ConeTree.build(z, ConeTreeConfig(leaf_capacity=32, min_split_size=8))
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    auto = ConeTreeRetriever(tree)
+    hits = auto.search(z[5], 4)
+ref = ConeTreeRetriever(tree, backend="numpy").search(z[5], 4)
+print(auto.backend, hits.entries.ids == ref.entries.ids, hits.entries.ids[0] == tree.table.ids[np.argmin(
+    np.abs(tree.table.z - z[5]).sum(1))], [str(w.message) for w in caught if "numba" in str(w.message)][:1])
+'''
+
+
+def test_search_falls_back_to_numpy_without_scipy(tmp_path):
+    """Defect 9: without scipy the first search failed ("scipy 0.16+ is required") instead of falling back."""
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("numba")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))  # cold: the kernel must compile
+    done = subprocess.run([sys.executable, "-c", NO_SCIPY], capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    backend, same, found, warned = done.stdout.strip().splitlines()[-1].split(" ", 3)
+    assert (backend, same, found) == ("numpy", "True", "True")
+    assert "cannot be built" in warned and "scipy" in warned and "searching with numpy" in warned

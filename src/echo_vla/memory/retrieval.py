@@ -21,7 +21,11 @@ from .entry import EntryList, EntryTable, SearchResult
 from .lorentz_np import dist_rows
 from .tree import ConeTree
 
-__all__ = ["Retriever", "ConeTreeRetriever", "HyperbolicKNN", "EuclideanKNN"]
+__all__ = ["Retriever", "ConeTreeRetriever", "HyperbolicKNN", "EuclideanKNN", "warm_up_kernels"]
+
+# Four points of L^2 (x0 = sqrt(1 + |x|^2)): the tree the kernel is first compiled on.
+_PROBE_Z = np.array([[np.sqrt(1 + a * a + b * b), a, b] for a, b in ((0.1, 0.2), (0.3, -0.1), (-0.2, 0.4), (0.5, 0.5))],
+                    dtype=np.float32)
 
 
 class Retriever(Protocol):
@@ -91,14 +95,41 @@ _KERNEL: list = []
 
 
 def _numba_kernel():
-    """The compiled beam search of :mod:`._beam_nb`, or None when numba is not installed."""
+    """The compiled beam search of :mod:`._beam_nb`, or None when numba is not installed or cannot build it.
+
+    The first call compiles (or loads from numba's cache) the kernel on a tiny tree, so that a kernel numba
+    cannot build -- its ``np.dot`` needs scipy's BLAS -- means the numpy search, with a warning, instead of
+    a failing first search.
+    """
     if not _KERNEL:
         try:
             from ._beam_nb import beam_search
         except ImportError:
             beam_search = None
         _KERNEL.append(beam_search)
+        if beam_search is not None:
+            try:
+                _probe_kernel()
+            except Exception as exc:  # numba's TypingError / LoweringError, e.g. "scipy 0.16+ is required"
+                import warnings
+
+                _KERNEL[0] = None
+                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                warnings.warn(f"the numba beam-search kernel cannot be built ({first[:200]}); searching with "
+                              "numpy instead (pip install scipy, or echo-vla[fast], for the kernel)",
+                              RuntimeWarning, stacklevel=3)
     return _KERNEL[0]
+
+
+def _probe_kernel() -> None:
+    tree = ConeTree.build(EntryTable.from_arrays(_PROBE_Z))
+    ConeTreeRetriever(tree, count_hits=False, trace=False).search(_PROBE_Z[0], 2)
+
+
+def warm_up_kernels() -> str:
+    """Compile or load every numba kernel of the memory search now (before serving); returns the backend
+    searches will use, ``"numba"`` or ``"numpy"``."""
+    return "numba" if _numba_kernel() is not None else "numpy"
 
 
 class ConeTreeRetriever:
