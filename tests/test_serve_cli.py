@@ -43,8 +43,10 @@ class ServerProcess:
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         deadline = time.monotonic() + 120
         line = ""
+        self.preamble: list[str] = []  # what it printed before listening
         while time.monotonic() < deadline:
             line = self.proc.stdout.readline()
+            self.preamble.append(line)
             match = re.search(r"listening on ws://127\.0\.0\.1:(\d+)", line)
             if match:
                 self.port = int(match.group(1))
@@ -82,6 +84,9 @@ def test_echo_serve_process_openpi_sigterm_and_kill9(tmp_path):
     server = ServerProcess(*args)
     try:
         assert "policy tiny-pi0:policy" in server.banner and "memory 0 committed entries" in server.banner
+        # every kernel was compiled or loaded before the server listened, and it said so (defect 3)
+        warmed = [ln for ln in server.preamble if "warmed up in" in ln]
+        assert warmed and "beam-search kernel numba" in warmed[0]
         out = run_openpi_client(server.port, steps=3, prompt=prompt, api_key=KEY)  # the real openpi client, numpy < 2
         check_openpi_session(out, horizon=10, action_dim=7)
         assert out["metadata"]["variant"] == "cone_tree" and out["metadata"]["memory"]["entries"] == 0

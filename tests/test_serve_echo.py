@@ -390,3 +390,38 @@ def test_handshake_metadata_reports_the_current_bank(tmp_path):
             now = later.metadata["memory"]
     assert now["version"] == 2 and now["committed"] == 0 and now["pool"] == 0
     assert now["entries"] == now["tree"] == 11  # 8 prefilled + 3 committed by this server
+
+
+WARM = r'''
+import json, sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+from test_serve_echo import echo_parts
+from echo_vla.serve.echo import EchoPolicyService
+from echo_vla.memory import retrieval
+
+policy, echo, bank = echo_parts(Path(sys.argv[2]), variant="cone_tree")  # an empty bank: no search reaches the kernel
+compiled_before = bool(retrieval._KERNEL and retrieval._KERNEL[0] is not None and retrieval._KERNEL[0].signatures)
+service = EchoPolicyService(policy, echo=echo, bank=bank, judge="client")
+report = service.warm_up()
+kernel = retrieval._KERNEL[0] if retrieval._KERNEL else None
+print(json.dumps({"before": compiled_before, "report": report, "signatures": len(kernel.signatures) if kernel else 0}))
+service.close()
+'''
+
+
+def test_warm_up_compiles_the_beam_kernel_even_for_an_empty_bank(tmp_path):
+    """Defect 3: on a cold numba cache the first request took 7.5-19 s while the server said "listening"."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("numba")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cold-cache"))
+    done = subprocess.run([sys.executable, "-c", WARM, str(Path(__file__).parent), str(tmp_path)], capture_output=True,
+                          text=True, timeout=600, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["before"] is False and out["report"]["beam_kernel"] == "numba" and out["signatures"] == 1

@@ -105,7 +105,13 @@ def serve(
         check_port_free(host, port)
     except ListenError as exc:
         _fail(str(exc))
+    if policy != "linear":
+        typer.echo("echo-vla serve: loading and warming up (model, text encoder, memory kernels) before listening")
     service = _load_service(policy, memory, hae, pathway, variant, judge, seed)
+    warm = getattr(service, "warm_report", None)
+    if warm is not None:
+        kernel = f", beam-search kernel {warm['beam_kernel']}" if "beam_kernel" in warm else ""
+        typer.echo(f"echo-vla serve: warmed up in {warm['seconds']:.1f} s (one chunk through the full stack{kernel})")
     config = ServerConfig(host=host, port=port, api_key=api_key, max_message_bytes=int(max_message_mb * 2**20),
                           workers=workers, max_connections=max_connections,
                           idle_timeout_s=idle_timeout_s or None)

@@ -240,6 +240,7 @@ class EchoPolicyService:
         self.variant = echo.variant if echo is not None else "vanilla"
         self.seed, self.image_size, self.name, self.judge = int(seed), image_size, name, judge
         self.closed = False
+        self.warm_report: dict[str, Any] | None = None
         cfg = policy.config
         image = ArraySpec((image_size, image_size, 3), kinds="u", cast=None, itemsize=1)
         # The wire carries the cameras (openpi's LIBERO client always sends them); this policy reads
@@ -344,9 +345,20 @@ class EchoPolicyService:
             self.bank.close()
         self.closed = True
 
-    def warm_up(self, prompt: str = "pick up the object") -> None:
-        """Load the text encoder and run one chunk now, so the first robot does not wait for it."""
+    def warm_up(self, prompt: str = "pick up the object") -> dict[str, Any]:
+        """Do every first-call cost now, before the server accepts anyone: compile or load the numba
+        beam-search kernel (5-20 s on a cold cache, and an empty bank would only reach it after the first
+        consolidation), load the text encoder and run one chunk through the whole stack. Returns what ran."""
+        t0 = time.perf_counter()
+        report: dict[str, Any] = {}
+        if self.echo is not None and self.echo.config.uses_retrieval:
+            from echo_vla.memory.retrieval import warm_up_kernels
+
+            report["beam_kernel"] = warm_up_kernels()
         self.act(np.asarray(self.policy.state_mean, dtype=np.float32), prompt, torch.Generator().manual_seed(0))
+        report["seconds"] = round(time.perf_counter() - t0, 2)
+        self.warm_report = report
+        return report
 
     # --- inference -------------------------------------------------------------------------------------
     @torch.no_grad()
