@@ -260,7 +260,7 @@ def test_idle_connections_are_closed_and_free_their_slots(service):
             while srv.server.stats["idle_closed"] < 2 and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert srv.server.stats["idle_closed"] == 2
-            assert busy.infer(libero_obs(0))["step"] == 30
+            assert busy.infer(libero_obs(30))["step"] == 30
             for client in idle:
                 with pytest.raises(ConnectionClosed) as closed:
                     client._ws.recv()
@@ -397,3 +397,64 @@ def test_serve_on_a_busy_port_is_one_line(monkeypatch, race):
     assert len(lines) == 1 and "Traceback" not in res.output, res.output
     assert lines[0].startswith(f"echo-vla serve: error: cannot listen on 127.0.0.1:{port}: ")
     assert "in use" in lines[0] and "--port 0" in lines[0]
+
+
+# --------------------------------------------------------------------- episodes without client help
+def pose(x: float, width: float = 0.078, seed: int = 0) -> np.ndarray:
+    """A LIBERO-layout state: hand position (x moves), axis-angle, finger joints (+w/2, -w/2)."""
+    jitter = np.random.default_rng(seed).normal(0, 0.002, 3)
+    return np.array([x + jitter[0], 0.1 + jitter[1], 1.1 + jitter[2], np.pi, 0.0, 0.0, width / 2, -width / 2])
+
+
+def test_start_pose_return_starts_a_new_episode(server, service):
+    """openpi's client never resets: a jump back to the start pose is the next trial."""
+    prompt = "put the bowl on the plate"
+    with PolicyClient(server.url) as client:
+        assert client.metadata["episode_boundaries"]["start_pose"] is True
+        first = client.infer({**libero_obs(0, prompt), "observation/state": pose(0.0, seed=0)})
+        assert first["episode_start"] == {"reason": "first", "previous": None}
+        replies = [client.infer({**libero_obs(k, prompt), "observation/state": pose(0.04 * k, seed=k)})
+                   for k in range(1, 6)]
+        assert all("episode_start" not in r for r in replies) and replies[-1]["step"] == 5
+        back = client.infer({**libero_obs(9, prompt), "observation/state": pose(0.0, seed=9)})  # 20 cm jump home
+        assert back["step"] == 0 and back["episode_id"] != first["episode_id"]
+        assert back["episode_start"]["reason"] == "start_pose"
+        prev = back["episode_start"]["previous"]
+        assert (prev["episode_id"], prev["steps"], prev["success"], prev["discarded"]) == (first["episode_id"], 6,
+                                                                                          False, 6)
+        slow = [client.infer({**libero_obs(k, prompt), "observation/state": pose(0.01 * k, seed=k)})
+                for k in range(1, 6)]  # back to the start slowly (2 cm steps): a robot moving, not a reset
+        assert [r["step"] for r in slow] == [1, 2, 3, 4, 5]
+        home = client.infer({**libero_obs(0, prompt), "observation/state": pose(0.0, seed=3)})
+        assert home["step"] == 6  # 1 cm away from the last state: no jump, no boundary
+        other = client.infer({**libero_obs(0, "open the drawer"), "observation/state": pose(0.0, seed=4)})
+        assert other["episode_start"]["reason"] == "prompt" and other["episode_start"]["previous"]["steps"] == 7
+    assert service.committed == []  # no judge here: episodes ended by a boundary are discarded
+
+
+def test_idle_gap_starts_a_new_episode_and_clients_that_manage_episodes_are_left_alone(service):
+    from echo_vla.serve.session import BoundaryConfig
+
+    config = ServerConfig(port=0, boundaries=BoundaryConfig(idle_gap_s=0.3))
+    with BackgroundServer(service, config) as srv:
+        with PolicyClient(srv.url) as client:
+            a = client.infer(libero_obs(0))
+            assert client.infer(libero_obs(1))["step"] == 1
+            time.sleep(0.5)
+            b = client.infer(libero_obs(2))
+            assert b["episode_start"]["reason"] == "idle_gap" and b["episode_start"]["previous"]["episode_id"] == \
+                a["episode_id"]
+        with PolicyClient(srv.url) as managed:  # sends reset: its own boundaries only
+            managed.infer({**libero_obs(0), "observation/state": pose(0.0), "reset": True})
+            for k in range(1, 5):
+                managed.infer({**libero_obs(k), "observation/state": pose(0.04 * k)})
+            time.sleep(0.5)
+            back = managed.infer({**libero_obs(9), "observation/state": pose(0.0, seed=1)})
+            assert back["step"] == 5 and "episode_start" not in back
+    with BackgroundServer(service, ServerConfig(port=0, boundaries=BoundaryConfig(start_pose=False))) as srv:
+        with PolicyClient(srv.url) as client:
+            for k in range(5):
+                client.infer({**libero_obs(k), "observation/state": pose(0.04 * k)})
+            assert client.infer({**libero_obs(9), "observation/state": pose(0.0, seed=1)})["step"] == 5
+    with pytest.raises(ValueError, match="idle_gap_s must be > 0"):
+        BoundaryConfig(idle_gap_s=0)

@@ -50,7 +50,7 @@ try:
     out["error"] = None
 except RuntimeError as exc:
     out["error"] = str(exc)
-out["after_error"] = np.asarray(policy.infer(obs(0, args["prompt"]))["actions"]).tolist()
+out["after_error"] = np.asarray(policy.infer(obs(args["steps"], args["prompt"]))["actions"]).tolist()
 try:
     websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=args["port"], api_key="wrong")
     out["wrong_key"] = None
@@ -111,6 +111,6 @@ def test_openpi_client_against_linear_policy():
         want = np.tanh(service.weight @ service.features(cast, k)).reshape(10, 7)
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
     # the failed request wrote nothing and did not break the episode: step 3 follows step 2
-    cast = service.spec.validate(openpi_obs(0, prompt))
+    cast = service.spec.validate(openpi_obs(3, prompt))
     np.testing.assert_allclose(np.asarray(out["after_error"]),
                                np.tanh(service.weight @ service.features(cast, 3)).reshape(10, 7), rtol=1e-5, atol=1e-6)

@@ -20,8 +20,10 @@ def _fail(message: str) -> None:
 
 
 def _load_service(policy: str, memory: Path | None, hae: Path | None, pathway: Path | None, variant: str,
-                  judge: str, seed: int):
+                  judge: str, seed: int, commit_judge: str | None = None):
     if policy == "linear":
+        if commit_judge is not None:
+            raise typer.BadParameter("the linear reference policy keeps no memory to commit", param_hint="--commit-judge")
         for flag, value in (("--memory", memory), ("--hae", hae), ("--pathway", pathway)):
             if value is not None:
                 raise typer.BadParameter("the linear reference policy keeps no memory; drop it", param_hint=flag)
@@ -35,7 +37,7 @@ def _load_service(policy: str, memory: Path | None, hae: Path | None, pathway: P
         raise typer.BadParameter(f"choose one of {', '.join(VARIANTS)}", param_hint="--variant")
     try:
         return EchoPolicyService.from_paths(policy, memory=memory, hae=hae, echo=pathway, variant=variant, judge=judge,
-                                            seed=seed)
+                                            commit_judge=commit_judge, seed=seed)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 
@@ -56,6 +58,19 @@ def serve(
     judge: str = typer.Option("gripper", "--judge", help="Sub-goal transitions: 'gripper' (grasp/release from the "
                               "LIBERO or Meta-World state, plus client marks) or 'client' (only observations the "
                               "client sends with \"subgoal\": name)."),
+    commit_judge: str = typer.Option("none", "--commit-judge", help="Who decides an episode that ends without "
+                                     "\"episode_end\" (a boundary, a disconnect): 'none' discards it; 'gripper' "
+                                     "commits it when every grasp and release its instruction implies happened."),
+    boundary_start_pose: bool = typer.Option(True, "--boundary-start-pose/--no-boundary-start-pose", help=
+                                             "New episode when the hand jumps back to the episode's start pose "
+                                             "(clients that never send reset/episode_id, e.g. openpi's LIBERO "
+                                             "example)."),
+    boundary_min_jump: float = typer.Option(0.05, "--boundary-min-jump", help="Start pose: the least jump of "
+                                            "state[0:3] (metres) since the previous request."),
+    boundary_start_tol: float = typer.Option(0.03, "--boundary-start-tol", help="Start pose: how close to the "
+                                             "episode's first state[0:3] the jump must land."),
+    boundary_idle_gap_s: float = typer.Option(30.0, "--boundary-idle-gap-s", help="New episode when a request "
+                                              "comes this long after the previous reply (0 disables)."),
     host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind. Loopback by default; "
                              "use 0.0.0.0 only on a trusted network, with an API key."),
     port: int = typer.Option(8000, "--port", help="TCP port (0 picks a free one; the chosen port is printed)."),
@@ -82,6 +97,7 @@ def serve(
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)
     from echo_vla.serve.server import ListenError, PolicyServer, ServerConfig, check_port_free
+    from echo_vla.serve.session import BoundaryConfig
 
     api_key = None
     if api_key_env:
@@ -107,14 +123,22 @@ def serve(
         _fail(str(exc))
     if policy != "linear":
         typer.echo("echo-vla serve: loading and warming up (model, text encoder, memory kernels) before listening")
-    service = _load_service(policy, memory, hae, pathway, variant, judge, seed)
+    if commit_judge not in ("none", "gripper"):
+        raise typer.BadParameter("choose 'none' or 'gripper'", param_hint="--commit-judge")
+    try:
+        boundaries = BoundaryConfig(start_pose=boundary_start_pose, min_jump=boundary_min_jump,
+                                    start_tol=boundary_start_tol, idle_gap_s=boundary_idle_gap_s or None)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--boundary-*") from None
+    service = _load_service(policy, memory, hae, pathway, variant, judge, seed,
+                            None if commit_judge == "none" else commit_judge)
     warm = getattr(service, "warm_report", None)
     if warm is not None:
         kernel = f", beam-search kernel {warm['beam_kernel']}" if "beam_kernel" in warm else ""
         typer.echo(f"echo-vla serve: warmed up in {warm['seconds']:.1f} s (one chunk through the full stack{kernel})")
     config = ServerConfig(host=host, port=port, api_key=api_key, max_message_bytes=int(max_message_mb * 2**20),
                           workers=workers, max_connections=max_connections,
-                          idle_timeout_s=idle_timeout_s or None)
+                          idle_timeout_s=idle_timeout_s or None, boundaries=boundaries)
     server = PolicyServer(service, config)
     meta = service.metadata()
 

@@ -221,7 +221,8 @@ class EchoPolicyService:
     """
 
     def __init__(self, policy: TinyPi0, *, echo: Any | None = None, bank: Any | None = None, seed: int = 0,
-                 image_size: int = 224, name: str = "tiny-pi0", max_batch: int = 16, judge: str = "gripper") -> None:
+                 image_size: int = 224, name: str = "tiny-pi0", max_batch: int = 16, judge: str = "gripper",
+                 commit_judge: str | None = None) -> None:
         if policy.config.image_dim:
             raise ValueError(
                 f"this TinyPi0 takes {policy.config.image_dim}-d image features, which the openpi wire format "
@@ -229,6 +230,13 @@ class EchoPolicyService:
             )
         if judge not in ("gripper", "client"):
             raise ValueError(f"judge must be 'gripper' or 'client', got {judge!r}")
+        if commit_judge not in (None, "gripper"):
+            raise ValueError(f"commit_judge must be None or 'gripper', got {commit_judge!r}")
+        if commit_judge == "gripper" and _gripper_judge(policy.config.state_dim) is None:
+            raise ValueError(f"the gripper commit judge reads LIBERO (8-d) or Meta-World (39-d) state; this policy's "
+                             f"state is {policy.config.state_dim}-d")
+        if commit_judge is not None and echo is None:
+            raise ValueError("a commit judge decides what reaches the memory: it needs an ECHO variant and a bank")
         if echo is not None and int(echo.hae.in_dim) != policy.config.width:
             raise ValueError(f"the HAE encodes {echo.hae.in_dim}-d states but the policy's prefix width is "
                              f"{policy.config.width}")
@@ -239,6 +247,7 @@ class EchoPolicyService:
         self.echo, self.bank = (echo.eval() if echo is not None else None), bank
         self.variant = echo.variant if echo is not None else "vanilla"
         self.seed, self.image_size, self.name, self.judge = int(seed), image_size, name, judge
+        self.commit_judge = commit_judge
         self.closed = False
         self.warm_report: dict[str, Any] | None = None
         cfg = policy.config
@@ -263,7 +272,8 @@ class EchoPolicyService:
     @classmethod
     def from_paths(cls, policy: str | Path, *, memory: str | Path | None = None, hae: str | Path | None = None,
                    echo: str | Path | None = None, variant: str = "echo", seed: int = 0, judge: str = "gripper",
-                   text_encoder: Any = None, warm_up: bool = True) -> EchoPolicyService:
+                   commit_judge: str | None = None, text_encoder: Any = None,
+                   warm_up: bool = True) -> EchoPolicyService:
         """Load a TinyPi0 checkpoint; for ECHO also the HAE, the pathway (``echo``; a fresh, zero-initialised
         one when omitted) and the memory bank folder (created when it does not exist yet)."""
         path = Path(policy)
@@ -297,7 +307,13 @@ class EchoPolicyService:
                 if bank is not None:
                     bank.close()
                 raise
-        service = cls(model, echo=echo_memory, bank=bank, seed=seed, judge=judge, name=f"tiny-pi0:{path.name}")
+        try:
+            service = cls(model, echo=echo_memory, bank=bank, seed=seed, judge=judge, commit_judge=commit_judge,
+                          name=f"tiny-pi0:{path.name}")
+        except Exception:
+            if bank is not None:
+                bank.close()
+            raise
         if warm_up:
             service.warm_up()
         return service
@@ -319,6 +335,7 @@ class EchoPolicyService:
             "state_dim": cfg.state_dim,
             "variant": self.variant,
             "judge": self.judge,
+            "commit_judge": self.commit_judge or "none",
             "observation_spec": self.spec.describe(),
         }
         counts = self.memory_counts()
@@ -465,7 +482,8 @@ class EchoSession:
         self.tracker = None
         if self.echo is not None:
             self.echo.reset(prompt, episode_id=episode_key, source="serve")
-            judge = _gripper_judge(self.service.policy.config.state_dim) if self.service.judge == "gripper" else None
+            wants = self.service.judge == "gripper" or self.service.commit_judge == "gripper"
+            judge = _gripper_judge(self.service.policy.config.state_dim) if wants else None
             if judge is not None:
                 from echo_vla.subgoals.base import SubgoalTracker
 
@@ -501,10 +519,42 @@ class EchoSession:
             if self.steps == 0:
                 tracker.arm({"state": state})
             else:
-                names += [e.name for e in tracker.update(self.steps - 1, {"state": state})]
+                events = [e.name for e in tracker.update(self.steps - 1, {"state": state})]
+                if self.service.judge == "gripper":  # else the tracker only serves the commit judge
+                    names += events
         return tracker, names
 
-    def end_episode(self, success: bool) -> dict[str, Any]:
+    @property
+    def judges_implicit_ends(self) -> bool:
+        """With a commit judge, an episode that ends without ``episode_end`` is judged, not discarded."""
+        return self.service.commit_judge is not None
+
+    def judge_verdict(self) -> tuple[bool, dict[str, Any]]:
+        """The commit judge's decision on the running episode. Gripper: every grasp and release the
+        instruction implies (``plan_repeats``) happened, in order -- a proprioceptive stand-in for the
+        simulator's success flag, which a deployed robot does not have."""
+        tracker = self.tracker
+        if tracker is None:
+            return False, {"judge": self.service.commit_judge, "reason": "no sub-goal tracker"}
+        reached = [e.name for e in tracker.events]
+        pending = tracker.pending
+        # A trial ends as soon as the task succeeds, often a step or two after the fingers open, too soon for
+        # the release to settle: a last release still pending counts when the latest state shows them open.
+        if pending == tracker.plan[-1:] and pending[0].startswith("release") and tracker.frames:
+            from echo_vla.subgoals.gripper import gripper_width
+
+            cfg = tracker.judge.cfg
+            width = float(gripper_width(np.asarray(tracker.frames[-1]["state"])[None], cfg)[0])
+            if width > cfg.open_width - cfg.open_margin * (cfg.open_width - cfg.closed_width):
+                pending = []
+        passed = bool(tracker.plan) and not pending
+        return passed, {"judge": self.service.commit_judge, "plan": list(tracker.plan), "reached": reached}
+
+    def end_episode(self, success: bool | None) -> dict[str, Any]:
+        """``success=None``: the episode ended without ``episode_end``; the commit judge decides (else failed)."""
+        verdict: dict[str, Any] | None = None
+        if success is None:
+            success, verdict = self.judge_verdict() if self.judges_implicit_ends else (False, None)
         recorded, self.recorded = self.recorded, []
         self.episode_key, self.prompt, self.tracker = None, None, None
         if self.echo is None:
@@ -513,6 +563,8 @@ class EchoSession:
         out: dict[str, Any] = {"committed": len(recorded) if success else 0,
                                "discarded": 0 if success else len(recorded), "entry_ids": recorded if success else [],
                                "lookups": int(summary.get("lookups", 0))}
+        if verdict is not None:
+            out["success"], out["verdict"] = bool(success), verdict
         if success and recorded and self.service.consolidator is not None:
             self.service.consolidator.idle()
             out["consolidation"] = "scheduled"

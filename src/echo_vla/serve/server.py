@@ -20,7 +20,7 @@ import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from http import HTTPStatus
 from typing import Any
 
@@ -31,7 +31,7 @@ from websockets.http11 import Request, Response
 from echo_vla.serve import codec
 from echo_vla.serve.codec import ProtocolError
 from echo_vla.serve.protocol import PolicyService
-from echo_vla.serve.session import Session
+from echo_vla.serve.session import BoundaryConfig, Session
 
 __all__ = ["ServerConfig", "PolicyServer", "BackgroundServer", "ListenError", "check_port_free"]
 
@@ -79,6 +79,8 @@ class ServerConfig:
     # A connection that sends nothing for this long is closed (1000, "idle timeout"), so clients that
     # connect and go quiet cannot hold every slot; None disables it. Pings do not count as messages.
     idle_timeout_s: float | None = 120.0
+    # episode boundaries for clients that never send reset / episode_id (openpi's LIBERO example)
+    boundaries: BoundaryConfig = field(default_factory=BoundaryConfig)
     workers: int = 16  # threads mostly wait on the batcher; one per robot keeps batches full
     shutdown_timeout_s: float = 10.0
 
@@ -91,7 +93,7 @@ class PolicyServer:
         self.config = config or ServerConfig()
         self.port: int | None = None
         self._spec = service.observation_spec()
-        codec.pack(dict(service.metadata()))  # fail at start, not on the first connection, if it cannot be sent
+        self._pack_metadata()  # fail at start, not on the first connection, if it cannot be sent
         self._executor = ThreadPoolExecutor(max_workers=self.config.workers, thread_name_prefix="echo-serve")
         self._server: Server | None = None
         self._stopping: asyncio.Event | None = None
@@ -126,7 +128,9 @@ class PolicyServer:
 
     # --- one websocket connection --------------------------------------------------------------------
     def _pack_metadata(self) -> bytes:
-        return codec.pack(dict(self.service.metadata()))
+        meta = dict(self.service.metadata())
+        meta.setdefault("episode_boundaries", self.config.boundaries.describe())
+        return codec.pack(meta)
 
     def _respond(self, session: Session, raw: bytes | str) -> bytes | str:
         """Worker thread: one frame in, one frame out (binary reply or text error)."""
@@ -150,7 +154,7 @@ class PolicyServer:
         policy = await loop.run_in_executor(self._executor, self.service.open_session)
         # built per connection: the memory counts and version move as robots commit and the bank consolidates
         metadata = await loop.run_in_executor(self._executor, self._pack_metadata)
-        session = Session(policy, self._spec, label=f"{conn.remote_address}")
+        session = Session(policy, self._spec, label=f"{conn.remote_address}", boundaries=self.config.boundaries)
         self._open.add(conn)
         self.stats["connections"] += 1
         log.info("%s: connected", session.label)
