@@ -191,10 +191,9 @@ def test_openpi_libero_loop_without_resets_gets_episodes_and_commits(tmp_path):
     """An unmodified openpi client running LIBERO trials back to back: one episode per trial (start-pose
     boundary, prompt change), and the gripper commit judge commits exactly the successful trials."""
     sys.path.insert(0, str(Path(__file__).parent))
-    from test_serve_echo import echo_parts
-
     from echo_vla.memory.store import MemoryBank
     from echo_vla.serve.echo import EchoPolicyService
+    from test_serve_echo import echo_parts
 
     python = openpi_python()
     policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
