@@ -349,14 +349,14 @@ def test_a_new_episode_whose_first_request_fails_leaves_the_running_one(tmp_path
     """Defect 4, second half: a policy failure after validation on a new prompt changes nothing either."""
     policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
     service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
-    real = service.batcher.run_batch
+    real = service._prefix
 
     def flaky(batch):
         if any(r.prompt == "explode" for r in batch):
             raise RuntimeError("simulated model failure")
         return real(batch)
 
-    service.batcher.run_batch = flaky
+    service._prefix = flaky
     with BackgroundServer(service, ServerConfig(port=0)) as srv:
         with PolicyClient(srv.url) as clean:  # the same episode without the failure in the middle
             want = [clean.infer(wire(k))["actions"] for k in range(3)]
@@ -425,3 +425,48 @@ def test_warm_up_compiles_the_beam_kernel_even_for_an_empty_bank(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["before"] is False and out["report"]["beam_kernel"] == "numba" and out["signatures"] == 1
+
+
+def test_a_request_arriving_mid_sampling_joins_at_the_next_step():
+    """Load: a request that arrived during a batch waited for all of it and ran in the next one (8-client
+    p99 2.13x the single-client p99). Now it joins the running integration at the next denoising step."""
+    import threading
+
+    service = EchoPolicyService(tiny_policy(5), seed=0)
+    steps_seen: list[list[int]] = []
+    hold, held = threading.Event(), threading.Event()
+    real = service._denoise
+
+    def logged(active):
+        if len(active) == 1 and active[0].step == 3 and not held.is_set():
+            held.set()
+            hold.wait(10)  # the first request is mid-integration while the second one arrives
+        steps_seen.append([a.step for a in active])
+        real(active)
+
+    service._denoise = logged
+    out: dict = {}
+    gens = {p: torch.Generator().manual_seed(0) for p in ("put the bowl on the plate", "open the drawer")}
+
+    def run(p, k):
+        out[p] = service.act(wire(k, p)["observation/state"].astype(np.float32), p, gens[p])
+
+    first = threading.Thread(target=run, args=("put the bowl on the plate", 0))
+    first.start()
+    assert held.wait(30)
+    second = threading.Thread(target=run, args=("open the drawer", 1))
+    second.start()
+    while service.batcher._queue.qsize() < 1:
+        threading.Event().wait(0.005)
+    hold.set()
+    first.join(30)
+    second.join(30)
+    service.close()
+    n = service.policy.config.num_steps
+    assert steps_seen[:4] == [[0], [1], [2], [3]]
+    assert steps_seen[4:n] == [[s, s - 4] for s in range(4, n)]  # one batch, two flow times
+    assert steps_seen[n:] == [[s] for s in range(n - 4, n)]
+    assert (service.batcher.rows, service.batcher.batches, service.batcher.steps) == (2, 2, n + 4)
+    for p, k in (("put the bowl on the plate", 0), ("open the drawer", 1)):  # what each robot gets alone
+        want = direct(service.policy, [wire(k, p)["observation/state"]], p, 0)[0]
+        np.testing.assert_allclose(out[p].actions, want, rtol=1e-5, atol=1e-5)

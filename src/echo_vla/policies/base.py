@@ -69,6 +69,12 @@ class BackboneAdapter(ABC):
         self.last_hidden, self.last_mask = h, h_mask.bool()
         self._residual = None
 
+    def use_residual(self, residual: torch.Tensor) -> None:
+        """Inject exactly ``residual`` ``[B, 1, D]`` until the next captured prefix, instead of asking the
+        source: for a caller that batches denoising steps of rows whose prefixes ran in different passes
+        (each row keeps the residual its own lookup produced)."""
+        self._residual = residual
+
     def inject(self, suffix: torch.Tensor) -> torch.Tensor:
         """``suffix + residual``, the residual computed once per captured prefix and reused after."""
         if self.source is None:

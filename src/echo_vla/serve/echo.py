@@ -6,11 +6,13 @@ Each connection's :class:`EchoSession` holds one robot's episode state: its own 
 buffer, pending entries, traces) over the shared modules and bank, the sampling-noise generator (seeded per
 episode, so a robot's actions never depend on what other robots do) and the sub-goal tracker.
 
-The policy and its adapter hooks are per model, so one thread runs it: a :class:`Batcher` takes the requests
-waiting at that moment (from any number of robots) and samples them as one batch. Nothing waits for a batch to
-fill: a lone request runs at once; under load the requests that queued during one forward pass share the
-next. Each row keeps its own noise and its own ECHO state (the adapter's residual is computed row by row by
-each robot's ``EchoMemory``), so batching changes a robot's actions by float rounding at most.
+The policy and its adapter hooks are per model, so one thread runs it. A :class:`StepBatcher` batches at
+the granularity of one denoising step: a request that arrives while others are being sampled gets its prefix
+pass (and its memory lookup) at the next step boundary and then joins their Euler integration with its own
+flow time, instead of waiting for the whole running batch to finish. Nothing waits for a batch to fill: a
+lone request runs at once. Each row keeps its own noise and its own ECHO state (the adapter's residual is
+computed row by row by each robot's ``EchoMemory``), so batching changes a robot's actions by float rounding
+at most.
 
 Memory writes follow the commit rule: a sub-goal transition (from the proprioceptive gripper judge, or marked
 by the client with ``"subgoal": name``) appends the state's entry to the bank's unconsolidated pool; the
@@ -39,7 +41,7 @@ from echo_vla.policies.base import BackboneAdapter
 from echo_vla.policies.tiny_pi0 import TinyPi0, TinyPi0Adapter
 from echo_vla.serve.spec import STATE_MAX_ABS, ArraySpec, ObservationSpec
 
-__all__ = ["Batcher", "EchoPolicyService", "EchoSession", "STATE_KEY", "IMAGE_KEYS", "SUBGOAL_KEY"]
+__all__ = ["Batcher", "StepBatcher", "EchoPolicyService", "EchoSession", "STATE_KEY", "IMAGE_KEYS", "SUBGOAL_KEY"]
 
 log = logging.getLogger("echo_vla.serve")
 
@@ -120,6 +122,121 @@ class Batcher:
         self.rows += len(batch)
         for i, r in enumerate(batch):
             r.future.set_result(out[i])
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(30)
+        while True:  # anything submitted after the stop marker gets an error, not a hang
+            try:
+                r = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if r is not None:
+                r.future.set_exception(RuntimeError("server shutting down"))
+
+
+@dataclass
+class _Active:
+    """One request being sampled by the :class:`StepBatcher`: its prefix, residual and noisy chunk."""
+
+    request: _Request
+    state: torch.Tensor  # [1, S]
+    h: torch.Tensor  # [L, D] this row's prefix hidden states
+    mask: torch.Tensor  # [L]
+    residual: torch.Tensor | None  # [1, 1, D_expert], this row's own memory residual
+    h_last: torch.Tensor | None  # [D]
+    x: torch.Tensor  # [1, H, A] the chunk being integrated from noise
+    step: int = 0
+
+
+class StepBatcher:
+    """Continuous batching of flow-matching sampling, one denoising step at a time, on one worker thread.
+
+    Each loop admits the requests waiting at that moment (one prefix pass and one memory lookup for them
+    together), then runs one Euler step for every admitted row at once, each at its own flow time; a row
+    whose ``num_steps`` are done is answered. A request that arrives mid-sampling therefore waits for one
+    step (a tenth of a chunk), not for a whole batch. ``submit`` blocks until its row is ready. A failing
+    prefix pass or step is retried row by row, so only the request at fault gets the error.
+    """
+
+    def __init__(self, service: EchoPolicyService, max_batch: int = 16) -> None:
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        self.service, self.max_batch = service, max_batch
+        self._queue: queue.Queue[_Request | None] = queue.Queue()
+        self.batches = 0  # prefix passes (each admits the requests that were waiting)
+        self.rows = 0  # requests answered
+        self.steps = 0  # batched denoising steps
+        self._thread = threading.Thread(target=self._loop, name="echo-serve-sampler", daemon=True)
+        self._thread.start()
+
+    def submit(self, request: _Request) -> Any:
+        if not self._thread.is_alive():
+            raise RuntimeError("the inference worker has stopped (server shutting down)")
+        self._queue.put(request)
+        return request.future.result()
+
+    def _loop(self) -> None:
+        active: list[_Active] = []
+        stop = False
+        while not stop or active:
+            new: list[_Request] = []
+            if not active and not stop:
+                first = self._queue.get()  # idle: sleep until a request comes
+                if first is None:
+                    return
+                new.append(first)
+            while not stop and len(active) + len(new) < self.max_batch:
+                try:
+                    nxt = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is None:
+                    stop = True  # finish the rows in flight, admit nothing more
+                    break
+                new.append(nxt)
+            if new:
+                active += self._admit(new)
+            if active:
+                active = self._step(active)
+
+    def _admit(self, batch: list[_Request]) -> list[_Active]:
+        try:
+            rows = self.service._prefix(batch)
+        except Exception as exc:
+            if len(batch) == 1:
+                batch[0].future.set_exception(exc)
+                return []
+            return [row for r in batch for row in self._admit([r])]
+        self.batches += 1
+        return rows
+
+    def _step(self, active: list[_Active]) -> list[_Active]:
+        try:
+            self.service._denoise(active)  # updates the rows only once the whole step succeeded
+        except Exception as exc:
+            if len(active) == 1:
+                active[0].request.future.set_exception(exc)
+                return []
+            survivors = []
+            for a in active:
+                try:
+                    self.service._denoise([a])
+                    survivors.append(a)
+                except Exception as row_exc:  # only this row fails
+                    a.request.future.set_exception(row_exc)
+            active = survivors
+        self.steps += 1
+        total = self.service.policy.config.num_steps
+        keep = []
+        for a in active:
+            if a.step < total:
+                keep.append(a)
+                continue
+            actions = self.service.policy.unnormalize_actions(a.x)[0].numpy()
+            self.rows += 1
+            a.request.future.set_result(_Row(actions, a.h_last))
+        return keep
 
     def close(self) -> None:
         self._queue.put(None)
@@ -267,7 +384,7 @@ class EchoPolicyService:
             from echo_vla.memory.consolidation import BackgroundConsolidator
 
             self.consolidator = BackgroundConsolidator(bank).start()
-        self.batcher = Batcher(self._sample_batch, max_batch=max_batch)
+        self.batcher = StepBatcher(self, max_batch=max_batch)
 
     @classmethod
     def from_paths(cls, policy: str | Path, *, memory: str | Path | None = None, hae: str | Path | None = None,
@@ -379,25 +496,48 @@ class EchoPolicyService:
 
     # --- inference -------------------------------------------------------------------------------------
     @torch.no_grad()
-    def _sample_batch(self, batch: list[_Request]) -> list[_Row]:
+    def _prefix(self, batch: list[_Request]) -> list[_Active]:
+        """The prefix pass and memory lookup of newly admitted requests (what sample_actions does first)."""
         states = torch.from_numpy(np.stack([r.state for r in batch]))
-        tokens, mask = self.policy.encode_instructions([r.prompt for r in batch])
-        noise = torch.cat([r.noise for r in batch])
+        tokens, lang_mask = self.policy.encode_instructions([r.prompt for r in batch])
+        residual = h_last = None
         if self.adapter is None:
-            actions = self.policy.sample_actions(states, tokens, mask, noise=noise).cpu().numpy()
-            return [_Row(a, None) for a in actions]
-        sessions = [r.session for r in batch]
-        snapshots = [s.snapshot() if s is not None else None for s in sessions]
-        self.router.sessions, self.router.h_last = [s or _NO_SESSION for s in sessions], None
-        try:
-            actions = self.policy.sample_actions(states, tokens, mask, noise=noise).cpu().numpy()
-        except Exception:
-            for s, snap in zip(sessions, snapshots, strict=True):
-                if s is not None:
-                    s.restore(snap)  # the rows are retried one by one: push each buffer once
-            raise
-        h_last = self.router.h_last
-        return [_Row(a, None if h_last is None else h_last[i].clone()) for i, a in enumerate(actions)]
+            h, mask = self.policy.embed_prefix(states, tokens, lang_mask)
+        else:
+            sessions = [r.session for r in batch]
+            snapshots = [s.snapshot() if s is not None else None for s in sessions]
+            self.router.sessions, self.router.h_last = [s or _NO_SESSION for s in sessions], None
+            try:
+                h, mask = self.policy.embed_prefix(states, tokens, lang_mask)  # the adapter captures it
+                cfg = self.policy.config
+                suffix = torch.zeros(len(batch), 1 + cfg.chunk_size, cfg.expert_width)
+                residual = self.router.residual(h, mask, suffix)  # pushes each robot's buffer, one lookup each
+            except Exception:
+                for s, snap in zip(sessions, snapshots, strict=True):
+                    if s is not None:
+                        s.restore(snap)  # the rows are retried one by one: push each buffer once
+                raise
+            h_last = self.router.h_last
+        return [_Active(r, states[i:i + 1], h[i], mask[i], None if residual is None else residual[i:i + 1],
+                        None if h_last is None else h_last[i].clone(), r.noise.to(torch.float32).clone())
+                for i, r in enumerate(batch)]
+
+    @torch.no_grad()
+    def _denoise(self, active: list[_Active]) -> None:
+        """One Euler step of ``sample_actions`` for every row, each at its own flow time."""
+        dt = -1.0 / self.policy.config.num_steps
+        length = max(a.h.shape[0] for a in active)
+        h = torch.zeros(len(active), length, active[0].h.shape[1])
+        mask = torch.zeros(len(active), length, dtype=torch.bool)
+        for i, a in enumerate(active):  # rows admitted together share a length; others are padded (masked)
+            h[i, : a.h.shape[0]], mask[i, : a.h.shape[0]] = a.h, a.mask
+        x = torch.cat([a.x for a in active])
+        t = torch.tensor([1.0 + a.step * dt for a in active], dtype=torch.float32)
+        if self.adapter is not None:
+            self.adapter.use_residual(torch.cat([a.residual for a in active]))
+        v = self.policy.denoise_step(torch.cat([a.state for a in active]), h, mask, x, t)
+        for i, a in enumerate(active):
+            a.x, a.step = a.x + dt * v[i:i + 1], a.step + 1
 
     def act(self, state: np.ndarray, prompt: str, generator: torch.Generator,
             session: EchoSession | None = None) -> _Row:
