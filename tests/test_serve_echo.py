@@ -470,3 +470,40 @@ def test_a_request_arriving_mid_sampling_joins_at_the_next_step():
     for p, k in (("put the bowl on the plate", 0), ("open the drawer", 1)):  # what each robot gets alone
         want = direct(service.policy, [wire(k, p)["observation/state"]], p, 0)[0]
         np.testing.assert_allclose(out[p].actions, want, rtol=1e-5, atol=1e-5)
+
+
+def gripper_trial(success: bool, x0: float = 0.0) -> list[np.ndarray]:
+    """LIBERO-layout states at each request of one pick-and-place trial (the hand moves along x)."""
+    frames, x = [(x0, 0.078)] * 2, x0
+    frames += [(x := x + 0.04, 0.078) for _ in range(3)]
+    frames += [(x, w) for w in (0.06, 0.045, 0.04, 0.04, 0.04, 0.04)]
+    frames += [(x := x + 0.04, 0.04) for _ in range(3)]
+    frames += [(x, w) for w in ((0.06, 0.078, 0.078, 0.078, 0.078) if success else (0.02, 0.0, 0.0, 0.0, 0.0))]
+    return [np.array([x, 0.1, 1.1, np.pi, 0.0, 0.0, w / 2, -w / 2]) for x, w in frames]
+
+
+def test_gripper_commit_judge_decides_episodes_that_end_without_episode_end(tmp_path):
+    policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
+    with pytest.raises(ValueError, match="commit_judge must be None or 'gripper'"):
+        EchoPolicyService(policy, echo=echo, bank=bank, commit_judge="vlm")
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="gripper", commit_judge="gripper")
+    prompt = "put the bowl on the plate"
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        with PolicyClient(srv.url) as client:
+            assert client.metadata["commit_judge"] == "gripper"
+            for s in gripper_trial(True):
+                client.infer({"observation/state": s, "prompt": prompt})
+            starts = []
+            for s in gripper_trial(False):  # the next trial: back at the start pose
+                starts.append(client.infer({"observation/state": s, "prompt": prompt}).get("episode_start"))
+            first = starts[0]
+            assert first["reason"] == "start_pose" and first["previous"]["success"] is True
+            assert first["previous"]["committed"] == 2 and first["previous"]["verdict"]["reached"] == ["grasp_1",
+                                                                                                       "release_1"]
+            assert bank.counts() == {"pool": 1, "committed": 2, "tree": 0}  # trial 2's grasp is pending
+            for s in gripper_trial(True)[:4]:  # a third trial, cut off by the disconnect before any grasp
+                client.infer({"observation/state": s, "prompt": prompt})
+            assert bank.counts()["pool"] == 0  # trial 2 (the object was lost) was judged and discarded
+    reopened = type(bank).open(tmp_path / "bank")
+    assert reopened.counts() == {"pool": 0, "committed": 2, "tree": 0}
+    reopened.close()

@@ -200,7 +200,7 @@ class Session:
         log.info("%s: episode %s ended: %s", self.label, key, summary)
         return summary
 
-    # --- one message ---------------------------------------------------------------------------------
+    # --- boundaries a client does not announce ----------------------------------------------------------
     def _boundary(self, obs: dict[str, Any], reset: bool, client_episode_id: str | None, prompt: str,
                   now: float) -> str | None:
         """Why this observation starts a new episode, or None when it continues the running one."""
