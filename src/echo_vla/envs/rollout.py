@@ -125,8 +125,8 @@ def _check_spec(spec: str) -> None:
 
     try:
         kind, name, _ = parse_env_spec(spec)
-    except ValueError as exc:
-        raise EnvSpecError(str(exc)) from None
+    except ValueError:
+        return  # not a simulator spec this checks (the CLI parsed its specs already); make_env decides
     if kind == "libero":
         from .libero import SUITES
 
