@@ -427,12 +427,14 @@ def test_warm_up_compiles_the_beam_kernel_even_for_an_empty_bank(tmp_path):
     assert out["before"] is False and out["report"]["beam_kernel"] == "numba" and out["signatures"] == 1
 
 
-def test_a_request_arriving_mid_sampling_joins_at_the_next_step():
+@pytest.mark.parametrize("admit_after_ms", [0.0, 60_000.0])
+def test_a_request_arriving_mid_sampling_joins_at_the_next_step(admit_after_ms):
     """Load: a request that arrived during a batch waited for all of it and ran in the next one (8-client
-    p99 2.13x the single-client p99). Now it joins the running integration at the next denoising step."""
+    p99 2.13x the single-client p99). Now it joins the running integration at a step boundary: the first
+    one once it has waited ``admit_after_ms`` (0: the very next step), or when nothing else is in flight."""
     import threading
 
-    service = EchoPolicyService(tiny_policy(5), seed=0)
+    service = EchoPolicyService(tiny_policy(5), seed=0, admit_after_ms=admit_after_ms)
     steps_seen: list[list[int]] = []
     hold, held = threading.Event(), threading.Event()
     real = service._denoise
@@ -463,10 +465,14 @@ def test_a_request_arriving_mid_sampling_joins_at_the_next_step():
     second.join(30)
     service.close()
     n = service.policy.config.num_steps
-    assert steps_seen[:4] == [[0], [1], [2], [3]]
-    assert steps_seen[4:n] == [[s, s - 4] for s in range(4, n)]  # one batch, two flow times
-    assert steps_seen[n:] == [[s] for s in range(n - 4, n)]
-    assert (service.batcher.rows, service.batcher.batches, service.batcher.steps) == (2, 2, n + 4)
+    if admit_after_ms:  # still inside its admission window when the first row finished: admitted then
+        assert steps_seen == [[s] for s in range(n)] * 2
+        assert (service.batcher.rows, service.batcher.batches, service.batcher.steps) == (2, 2, 2 * n)
+    else:
+        assert steps_seen[:4] == [[0], [1], [2], [3]]
+        assert steps_seen[4:n] == [[s, s - 4] for s in range(4, n)]  # one batch, two flow times
+        assert steps_seen[n:] == [[s] for s in range(n - 4, n)]
+        assert (service.batcher.rows, service.batcher.batches, service.batcher.steps) == (2, 2, n + 4)
     for p, k in (("put the bowl on the plate", 0), ("open the drawer", 1)):  # what each robot gets alone
         want = direct(service.policy, [wire(k, p)["observation/state"]], p, 0)[0]
         np.testing.assert_allclose(out[p].actions, want, rtol=1e-5, atol=1e-5)

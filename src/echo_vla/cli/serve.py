@@ -20,7 +20,7 @@ def _fail(message: str) -> None:
 
 
 def _load_service(policy: str, memory: Path | None, hae: Path | None, pathway: Path | None, variant: str,
-                  judge: str, seed: int, commit_judge: str | None = None):
+                  judge: str, seed: int, commit_judge: str | None = None, admit_after_ms: float = 10.0):
     if policy == "linear":
         if commit_judge is not None:
             raise typer.BadParameter("the linear reference policy keeps no memory to commit", param_hint="--commit-judge")
@@ -37,7 +37,7 @@ def _load_service(policy: str, memory: Path | None, hae: Path | None, pathway: P
         raise typer.BadParameter(f"choose one of {', '.join(VARIANTS)}", param_hint="--variant")
     try:
         return EchoPolicyService.from_paths(policy, memory=memory, hae=hae, echo=pathway, variant=variant, judge=judge,
-                                            commit_judge=commit_judge, seed=seed)
+                                            commit_judge=commit_judge, seed=seed, admit_after_ms=admit_after_ms)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 
@@ -83,6 +83,9 @@ def serve(
     idle_timeout_s: float = typer.Option(120.0, "--idle-timeout-s", help="Close a connection that sends no "
                                          "message for this many seconds (frees its slot); 0 disables."),
     workers: int = typer.Option(16, "--workers", min=1, help="Request worker threads (about one per robot)."),
+    admit_after_ms: float = typer.Option(10.0, "--admit-after-ms", min=0.0, help="While chunks are being "
+                                         "sampled, a new request joins them at the first denoising step after "
+                                         "it (the oldest waiting) has waited this long; 0: at the next step."),
     torch_threads: int = typer.Option(
         1, "--torch-threads", min=1, help="Intra-op threads for the policy. One is fastest for small per-request "
         "batches and never spins against other processes."),
@@ -131,7 +134,7 @@ def serve(
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--boundary-*") from None
     service = _load_service(policy, memory, hae, pathway, variant, judge, seed,
-                            None if commit_judge == "none" else commit_judge)
+                            None if commit_judge == "none" else commit_judge, admit_after_ms)
     warm = getattr(service, "warm_report", None)
     if warm is not None:
         kernel = f", beam-search kernel {warm['beam_kernel']}" if "beam_kernel" in warm else ""

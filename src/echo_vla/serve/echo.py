@@ -57,6 +57,7 @@ class _Request:
     noise: torch.Tensor  # [1, H, A]
     session: EchoSession | None = None
     future: Future = field(default_factory=Future)
+    queued_at: float = 0.0  # time.monotonic() at submit
 
 
 @dataclass
@@ -152,17 +153,23 @@ class _Active:
 class StepBatcher:
     """Continuous batching of flow-matching sampling, one denoising step at a time, on one worker thread.
 
-    Each loop admits the requests waiting at that moment (one prefix pass and one memory lookup for them
-    together), then runs one Euler step for every admitted row at once, each at its own flow time; a row
-    whose ``num_steps`` are done is answered. A request that arrives mid-sampling therefore waits for one
-    step (a tenth of a chunk), not for a whole batch. ``submit`` blocks until its row is ready. A failing
-    prefix pass or step is retried row by row, so only the request at fault gets the error.
+    Each loop may admit waiting requests (one prefix pass and one memory lookup for all of them), then runs
+    one Euler step for every admitted row at once, each at its own flow time; a row whose ``num_steps`` are
+    done is answered. With nothing in flight a request is admitted at once. While rows are in flight, the
+    waiting ones are admitted at the first step boundary after the oldest has waited ``admit_after_s``:
+    a prefix pass costs about five denoising steps whatever its batch size, so admitting every arrival on
+    its own would spend the worker on prefixes and slow every row in flight, while waiting for the whole
+    running batch (the old behaviour) costs a late arrival up to a chunk. ``submit`` blocks until its row
+    is ready. A failing prefix pass or step is retried row by row, so only the request at fault gets the
+    error.
     """
 
-    def __init__(self, service: EchoPolicyService, max_batch: int = 16) -> None:
+    def __init__(self, service: EchoPolicyService, max_batch: int = 16, admit_after_s: float = 0.01) -> None:
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
-        self.service, self.max_batch = service, max_batch
+        if admit_after_s < 0:
+            raise ValueError(f"admit_after_s must be >= 0, got {admit_after_s}")
+        self.service, self.max_batch, self.admit_after_s = service, max_batch, float(admit_after_s)
         self._queue: queue.Queue[_Request | None] = queue.Queue()
         self.batches = 0  # prefix passes (each admits the requests that were waiting)
         self.rows = 0  # requests answered
@@ -173,30 +180,35 @@ class StepBatcher:
     def submit(self, request: _Request) -> Any:
         if not self._thread.is_alive():
             raise RuntimeError("the inference worker has stopped (server shutting down)")
+        request.queued_at = time.monotonic()
         self._queue.put(request)
         return request.future.result()
 
     def _loop(self) -> None:
         active: list[_Active] = []
+        waiting: list[_Request] = []
         stop = False
-        while not stop or active:
-            new: list[_Request] = []
-            if not active and not stop:
+        while not stop or active or waiting:
+            if not active and not waiting and not stop:
                 first = self._queue.get()  # idle: sleep until a request comes
                 if first is None:
                     return
-                new.append(first)
-            while not stop and len(active) + len(new) < self.max_batch:
+                waiting.append(first)
+            while not stop:
                 try:
                     nxt = self._queue.get_nowait()
                 except queue.Empty:
                     break
                 if nxt is None:
-                    stop = True  # finish the rows in flight, admit nothing more
+                    stop = True  # finish what was submitted before the stop marker, admit nothing later
                     break
-                new.append(nxt)
-            if new:
-                active += self._admit(new)
+                waiting.append(nxt)
+            room = self.max_batch - len(active)
+            due = not active or stop or time.monotonic() - waiting[0].queued_at >= self.admit_after_s \
+                if waiting else False
+            if due and room > 0:
+                batch, waiting = waiting[:room], waiting[room:]
+                active += self._admit(batch)
             if active:
                 active = self._step(active)
 
@@ -339,7 +351,7 @@ class EchoPolicyService:
 
     def __init__(self, policy: TinyPi0, *, echo: Any | None = None, bank: Any | None = None, seed: int = 0,
                  image_size: int = 224, name: str = "tiny-pi0", max_batch: int = 16, judge: str = "gripper",
-                 commit_judge: str | None = None) -> None:
+                 commit_judge: str | None = None, admit_after_ms: float = 10.0) -> None:
         if policy.config.image_dim:
             raise ValueError(
                 f"this TinyPi0 takes {policy.config.image_dim}-d image features, which the openpi wire format "
@@ -384,12 +396,12 @@ class EchoPolicyService:
             from echo_vla.memory.consolidation import BackgroundConsolidator
 
             self.consolidator = BackgroundConsolidator(bank).start()
-        self.batcher = StepBatcher(self, max_batch=max_batch)
+        self.batcher = StepBatcher(self, max_batch=max_batch, admit_after_s=admit_after_ms / 1e3)
 
     @classmethod
     def from_paths(cls, policy: str | Path, *, memory: str | Path | None = None, hae: str | Path | None = None,
                    echo: str | Path | None = None, variant: str = "echo", seed: int = 0, judge: str = "gripper",
-                   commit_judge: str | None = None, text_encoder: Any = None,
+                   commit_judge: str | None = None, text_encoder: Any = None, admit_after_ms: float = 10.0,
                    warm_up: bool = True) -> EchoPolicyService:
         """Load a TinyPi0 checkpoint; for ECHO also the HAE, the pathway (``echo``; a fresh, zero-initialised
         one when omitted) and the memory bank folder (created when it does not exist yet)."""
@@ -426,7 +438,7 @@ class EchoPolicyService:
                 raise
         try:
             service = cls(model, echo=echo_memory, bank=bank, seed=seed, judge=judge, commit_judge=commit_judge,
-                          name=f"tiny-pi0:{path.name}")
+                          name=f"tiny-pi0:{path.name}", admit_after_ms=admit_after_ms)
         except Exception:
             if bank is not None:
                 bank.close()
