@@ -458,3 +458,33 @@ def test_idle_gap_starts_a_new_episode_and_clients_that_manage_episodes_are_left
             assert client.infer({**libero_obs(9), "observation/state": pose(0.0, seed=1)})["step"] == 5
     with pytest.raises(ValueError, match="idle_gap_s must be > 0"):
         BoundaryConfig(idle_gap_s=0)
+
+
+class PlainSession:
+    """A ServedPolicy with only the three required methods (no suspend_episode)."""
+
+    def __init__(self, service: LinearPolicyService) -> None:
+        self.inner = LinearSession(service)
+
+    def start_episode(self, episode_key, prompt):
+        self.inner.start_episode(episode_key, prompt)
+
+    def infer(self, obs):
+        return self.inner.infer(obs)
+
+    def end_episode(self, success):
+        return self.inner.end_episode(success)
+
+
+def test_a_policy_without_suspend_still_switches_episodes_and_reports_the_previous_one():
+    class PlainService(LinearPolicyService):
+        def open_session(self):
+            return PlainSession(self)
+
+    with BackgroundServer(PlainService(), ServerConfig(port=0)) as srv, PolicyClient(srv.url) as client:
+        a = client.infer(libero_obs(0, "task a"))
+        client.infer(libero_obs(1, "task a"))
+        b = client.infer(libero_obs(2, "task b"))
+    assert b["episode_start"]["reason"] == "prompt"
+    assert b["episode_start"]["previous"] == {"committed": 0, "discarded": 2, "episode_id": a["episode_id"],
+                                              "success": False, "steps": 2}

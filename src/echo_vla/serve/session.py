@@ -158,18 +158,19 @@ class Session:
         """
         fields = (self.episode_key, self.client_episode_id, self.prompt, self.step, self.episodes)
         suspended: Any = None
+        ended: dict[str, Any] | None = None
         if self.episode_key is not None:
             if hasattr(self.policy, "suspend_episode"):
                 suspended = self.policy.suspend_episode()
             else:
-                self.end(self._implicit())
+                ended = self.end(self._implicit())
                 fields = None
         self._start(prompt, client_episode_id)
-        return fields, suspended
+        return fields, suspended, ended
 
     def _roll_back(self, switch: tuple) -> None:
         """The new episode's first request failed: drop it and resume the previous one as it was."""
-        fields, suspended = switch
+        fields, suspended, _ = switch
         self.policy.end_episode(False)  # it recorded nothing: its only request failed
         if fields is None:
             self.episode_key = self.client_episode_id = self.prompt = None
@@ -180,10 +181,10 @@ class Session:
         log.info("%s: new episode refused by its first request; episode %s continues", self.label, self.episode_key)
 
     def _finish_switch(self, switch: tuple) -> dict[str, Any] | None:
-        """The new episode is running: end the suspended one (implicitly, so as unsuccessful)."""
-        fields, suspended = switch
+        """The new episode is running: end the suspended one (as its commit judge decides, else failed)."""
+        fields, suspended, ended = switch
         if fields is None or fields[0] is None:
-            return None
+            return ended
         summary = dict(self.policy.end_suspended(suspended, self._implicit()) or {}) if suspended is not None else {}
         summary.update(episode_id=fields[0], success=bool(summary.get("success", False)), steps=fields[3])
         log.info("%s: episode %s ended: %s", self.label, fields[0], summary)
