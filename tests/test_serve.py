@@ -105,6 +105,41 @@ def test_codec_rejects(frame, needle):
     assert needle in str(err.value)
 
 
+def test_hostile_containers_are_refused_before_anything_is_built():
+    """Defect 1: millions of empty maps in one frame took GBs and seconds; now the header walk refuses them."""
+    import tracemalloc
+
+    n = 2 * 2**20
+    hostile = b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n  # array32 of 2M empty maps
+    many = b"\xdc" + (1000).to_bytes(2, "big") + (b"\x9f" + b"\x80" * 15) * 1000  # 1000 small arrays, 16000 items
+    tracemalloc.start()
+    try:
+        with pytest.raises(ProtocolError, match="more than 10000 msgpack elements .*array of 2097152 elements"):
+            unpack(hostile)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2**20  # nothing the size of the frame's contents was allocated
+    with pytest.raises(ProtocolError, match="more than 10000 msgpack elements"):
+        unpack(many)
+    with pytest.raises(ProtocolError, match="deeper than 16 levels"):
+        unpack(b"\x91" * 17 + b"\x00")
+    assert unpack(b"\x91" * 16 + b"\x00") == [[[[[[[[[[[[[[[[0]]]]]]]]]]]]]]]]
+    with pytest.raises(ProtocolError, match="declares 100 elements but only 3 bytes"):
+        unpack(b"\xdc\x00\x64\x01\x02\x03")  # a count larger than the frame could hold
+    with pytest.raises(ProtocolError, match="extension types"):
+        unpack(msgpack.packb(msgpack.ExtType(1, b"x")))
+    assert unpack(openpi_pack(libero_obs(0)))["prompt"] == "put the bowl on the plate"
+
+
+def test_hostile_frame_gets_an_error_and_the_connection_stays_usable(server):
+    n = 2**20
+    with PolicyClient(server.url) as client:
+        with pytest.raises(ServerError, match="more than 10000 msgpack elements"):
+            client.send_raw(b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n)
+        assert client.infer(libero_obs(0))["step"] == 0
+
+
 def test_codec_refuses_to_send_object_arrays():
     with pytest.raises(ValueError, match="dtype object"):
         pack({"x": np.array([object()])})
@@ -206,6 +241,32 @@ def test_api_key(service):
         with PolicyClient(srv.url, api_key="s3cret") as client:
             assert client.infer(libero_obs(0))["actions"].shape == (10, 7)
         assert srv.server.stats["rejected"] == 2
+
+
+def test_idle_connections_are_closed_and_free_their_slots(service):
+    """Defect 2: quiet connections held every slot for good; now they time out and the limit is a setting."""
+    config = ServerConfig(port=0, max_connections=3, idle_timeout_s=1.0)
+    with BackgroundServer(service, config) as srv:
+        idle = [PolicyClient(srv.url) for _ in range(2)]
+        with PolicyClient(srv.url) as busy:
+            with pytest.raises(InvalidStatus) as err:  # the limit holds while the idle ones are still open
+                PolicyClient(srv.url)
+            assert err.value.response.status_code == 503
+            assert b"too many connections (limit 3)" in err.value.response.body
+            for k in range(30):  # a client that keeps sending is never timed out (0.05 s gaps)
+                assert busy.infer(libero_obs(k))["step"] == k
+                time.sleep(0.05)
+            deadline = time.monotonic() + 30
+            while srv.server.stats["idle_closed"] < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert srv.server.stats["idle_closed"] == 2
+            assert busy.infer(libero_obs(30))["step"] == 30
+            for client in idle:
+                with pytest.raises(ConnectionClosed) as closed:
+                    client._ws.recv()
+                assert closed.value.rcvd.code == 1000 and "idle timeout" in closed.value.rcvd.reason
+            with PolicyClient(srv.url) as late:  # the freed slots take new robots
+                assert late.infer(libero_obs(1))["step"] == 0
 
 
 # ------------------------------------------------------------------------------------------- episodes
@@ -312,3 +373,118 @@ def test_remote_policy_replays_chunks(server, service):
     assert summary["committed"] == 3 and summary["steps"] == 3
     policy.close()
 
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+@pytest.mark.parametrize("race", [False, True])
+def test_serve_on_a_busy_port_is_one_line(monkeypatch, race):
+    """Defect 8: ``echo-vla serve --port <busy>`` printed a 62-line traceback."""
+    import socket
+
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    if race:  # the port is taken after the early check, while the model loads: the bind itself reports it
+        monkeypatch.setattr("echo_vla.serve.server.check_port_free", lambda host, port: None)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        res = CliRunner().invoke(app, ["serve", "--policy", "linear", "--port", str(port)])
+    assert res.exit_code == 1, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.output, res.output
+    assert lines[0].startswith(f"echo-vla serve: error: cannot listen on 127.0.0.1:{port}: ")
+    assert "in use" in lines[0] and "--port 0" in lines[0]
+
+
+# --------------------------------------------------------------------- episodes without client help
+def pose(x: float, width: float = 0.078, seed: int = 0) -> np.ndarray:
+    """A LIBERO-layout state: hand position (x moves), axis-angle, finger joints (+w/2, -w/2)."""
+    jitter = np.random.default_rng(seed).normal(0, 0.002, 3)
+    return np.array([x + jitter[0], 0.1 + jitter[1], 1.1 + jitter[2], np.pi, 0.0, 0.0, width / 2, -width / 2])
+
+
+def test_start_pose_return_starts_a_new_episode(server, service):
+    """openpi's client never resets: a jump back to the start pose is the next trial."""
+    prompt = "put the bowl on the plate"
+    with PolicyClient(server.url) as client:
+        assert client.metadata["episode_boundaries"]["start_pose"] is True
+        first = client.infer({**libero_obs(0, prompt), "observation/state": pose(0.0, seed=0)})
+        assert first["episode_start"] == {"reason": "first", "previous": None}
+        replies = [client.infer({**libero_obs(k, prompt), "observation/state": pose(0.04 * k, seed=k)})
+                   for k in range(1, 6)]
+        assert all("episode_start" not in r for r in replies) and replies[-1]["step"] == 5
+        back = client.infer({**libero_obs(9, prompt), "observation/state": pose(0.0, seed=9)})  # 20 cm jump home
+        assert back["step"] == 0 and back["episode_id"] != first["episode_id"]
+        assert back["episode_start"]["reason"] == "start_pose"
+        prev = back["episode_start"]["previous"]
+        assert (prev["episode_id"], prev["steps"], prev["success"], prev["discarded"]) == (first["episode_id"], 6,
+                                                                                          False, 6)
+        slow = [client.infer({**libero_obs(k, prompt), "observation/state": pose(0.01 * k, seed=k)})
+                for k in range(1, 6)]  # back to the start slowly (2 cm steps): a robot moving, not a reset
+        assert [r["step"] for r in slow] == [1, 2, 3, 4, 5]
+        home = client.infer({**libero_obs(0, prompt), "observation/state": pose(0.0, seed=3)})
+        assert home["step"] == 6  # 1 cm away from the last state: no jump, no boundary
+        other = client.infer({**libero_obs(0, "open the drawer"), "observation/state": pose(0.0, seed=4)})
+        assert other["episode_start"]["reason"] == "prompt" and other["episode_start"]["previous"]["steps"] == 7
+    assert service.committed == []  # no judge here: episodes ended by a boundary are discarded
+
+
+def test_idle_gap_starts_a_new_episode_and_clients_that_manage_episodes_are_left_alone(service):
+    from echo_vla.serve.session import BoundaryConfig
+
+    config = ServerConfig(port=0, boundaries=BoundaryConfig(idle_gap_s=0.3))
+    with BackgroundServer(service, config) as srv:
+        with PolicyClient(srv.url) as client:
+            a = client.infer(libero_obs(0))
+            assert client.infer(libero_obs(1))["step"] == 1
+            time.sleep(0.5)
+            b = client.infer(libero_obs(2))
+            assert b["episode_start"]["reason"] == "idle_gap" and b["episode_start"]["previous"]["episode_id"] == \
+                a["episode_id"]
+        with PolicyClient(srv.url) as managed:  # sends reset: its own boundaries only
+            managed.infer({**libero_obs(0), "observation/state": pose(0.0), "reset": True})
+            for k in range(1, 5):
+                managed.infer({**libero_obs(k), "observation/state": pose(0.04 * k)})
+            time.sleep(0.5)
+            back = managed.infer({**libero_obs(9), "observation/state": pose(0.0, seed=1)})
+            assert back["step"] == 5 and "episode_start" not in back
+    with BackgroundServer(service, ServerConfig(port=0, boundaries=BoundaryConfig(start_pose=False))) as srv:
+        with PolicyClient(srv.url) as client:
+            for k in range(5):
+                client.infer({**libero_obs(k), "observation/state": pose(0.04 * k)})
+            assert client.infer({**libero_obs(9), "observation/state": pose(0.0, seed=1)})["step"] == 5
+    with pytest.raises(ValueError, match="idle_gap_s must be > 0"):
+        BoundaryConfig(idle_gap_s=0)
+
+
+class PlainSession:
+    """A ServedPolicy with only the three required methods (no suspend_episode)."""
+
+    def __init__(self, service: LinearPolicyService) -> None:
+        self.inner = LinearSession(service)
+
+    def start_episode(self, episode_key, prompt):
+        self.inner.start_episode(episode_key, prompt)
+
+    def infer(self, obs):
+        return self.inner.infer(obs)
+
+    def end_episode(self, success):
+        return self.inner.end_episode(success)
+
+
+def test_a_policy_without_suspend_still_switches_episodes_and_reports_the_previous_one():
+    class PlainService(LinearPolicyService):
+        def open_session(self):
+            return PlainSession(self)
+
+    with BackgroundServer(PlainService(), ServerConfig(port=0)) as srv, PolicyClient(srv.url) as client:
+        a = client.infer(libero_obs(0, "task a"))
+        client.infer(libero_obs(1, "task a"))
+        b = client.infer(libero_obs(2, "task b"))
+    assert b["episode_start"]["reason"] == "prompt"
+    assert b["episode_start"]["previous"] == {"committed": 0, "discarded": 2, "episode_id": a["episode_id"],
+                                              "success": False, "steps": 2}

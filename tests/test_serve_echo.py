@@ -326,3 +326,190 @@ def test_echo_variant_consolidates_in_the_background(tmp_path):
         # the next episode retrieves from the consolidated tree
         client.infer(wire(9, "put the bowl on the plate"))
         assert service.metadata()["memory"]["tree"] == counts["tree"]
+
+
+def test_overflowing_state_is_refused_by_name_and_changes_nothing(tmp_path):
+    """Defect 4: 1e300 / 3e38 state slipped past validation, failed as "v contains NaN or Inf", and, sent with
+    a new prompt, still ended the running episode (its memories discarded)."""
+    policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    with BackgroundServer(service, ServerConfig(port=0)) as srv, PolicyClient(srv.url) as client:
+        first = client.infer(dict(wire(0), subgoal="grasp bowl"))
+        for bad in (np.full(8, 1e300), np.full(8, 3e38, np.float32), np.full(8, -2e4)):
+            with pytest.raises(ServerError, match=r"'observation/state' holds a value of magnitude \S+, beyond the "
+                                                  r"limit of 10000"):
+                client.infer(dict(wire(1, "open the drawer"), **{"observation/state": bad}))  # a new prompt, too
+        assert bank.counts()["pool"] == 1  # the running episode's memory is still pending
+        second = client.infer(wire(1))
+        assert second["episode_id"] == first["episode_id"] and second["step"] == 1
+        assert client.end_episode(True)["committed"] == 1
+
+
+def test_a_new_episode_whose_first_request_fails_leaves_the_running_one(tmp_path):
+    """Defect 4, second half: a policy failure after validation on a new prompt changes nothing either."""
+    policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    real = service._prefix
+
+    def flaky(batch):
+        if any(r.prompt == "explode" for r in batch):
+            raise RuntimeError("simulated model failure")
+        return real(batch)
+
+    service._prefix = flaky
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        with PolicyClient(srv.url) as clean:  # the same episode without the failure in the middle
+            want = [clean.infer(wire(k))["actions"] for k in range(3)]
+        with PolicyClient(srv.url) as client:
+            got = [client.infer(dict(wire(0), subgoal="grasp bowl"))["actions"]]
+            with pytest.raises(ServerError, match="internal error: RuntimeError: simulated model failure"):
+                client.infer(wire(1, "explode"))
+            for k in (1, 2):
+                reply = client.infer(wire(k))
+                assert reply["step"] == k
+                got.append(reply["actions"])
+            summary = client.end_episode(True)
+    assert summary["committed"] == 1 and summary["steps"] == 3
+    for g, w in zip(got, want, strict=True):  # the noise stream and the short-term buffer were untouched
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+
+
+def test_handshake_metadata_reports_the_current_bank(tmp_path):
+    """Defect 5: the memory counts in the metadata were fixed at server start."""
+    policy, echo, bank = echo_parts(tmp_path, variant="echo", prefill=8)
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        with PolicyClient(srv.url) as client:
+            start = client.metadata["memory"]
+            assert (start["entries"], start["version"]) == (8, 1)
+            for k in range(3):
+                client.infer(dict(wire(k), subgoal=f"step {k}"))
+            assert client.end_episode(True)["committed"] == 3
+            assert service.consolidator.wait(timeout=30)
+        with PolicyClient(srv.url) as later:
+            now = later.metadata["memory"]
+    assert now["version"] == 2 and now["committed"] == 0 and now["pool"] == 0
+    assert now["entries"] == now["tree"] == 11  # 8 prefilled + 3 committed by this server
+
+
+WARM = r'''
+import json, sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+from test_serve_echo import echo_parts
+from echo_vla.serve.echo import EchoPolicyService
+from echo_vla.memory import retrieval
+
+policy, echo, bank = echo_parts(Path(sys.argv[2]), variant="cone_tree")  # an empty bank: no search reaches the kernel
+compiled_before = bool(retrieval._KERNEL and retrieval._KERNEL[0] is not None and retrieval._KERNEL[0].signatures)
+service = EchoPolicyService(policy, echo=echo, bank=bank, judge="client")
+report = service.warm_up()
+kernel = retrieval._KERNEL[0] if retrieval._KERNEL else None
+print(json.dumps({"before": compiled_before, "report": report, "signatures": len(kernel.signatures) if kernel else 0}))
+service.close()
+'''
+
+
+def test_warm_up_compiles_the_beam_kernel_even_for_an_empty_bank(tmp_path):
+    """Defect 3: on a cold numba cache the first request took 7.5-19 s while the server said "listening"."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("numba")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cold-cache"))
+    done = subprocess.run([sys.executable, "-c", WARM, str(Path(__file__).parent), str(tmp_path)], capture_output=True,
+                          text=True, timeout=600, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["before"] is False and out["report"]["beam_kernel"] == "numba" and out["signatures"] == 1
+
+
+@pytest.mark.parametrize("admit_after_ms", [0.0, 60_000.0])
+def test_a_request_arriving_mid_sampling_joins_at_the_next_step(admit_after_ms):
+    """Load: a request that arrived during a batch waited for all of it and ran in the next one (8-client
+    p99 2.13x the single-client p99). Now it joins the running integration at a step boundary: the first
+    one once it has waited ``admit_after_ms`` (0: the very next step), or when nothing else is in flight."""
+    import threading
+
+    service = EchoPolicyService(tiny_policy(5), seed=0, admit_after_ms=admit_after_ms)
+    steps_seen: list[list[int]] = []
+    hold, held = threading.Event(), threading.Event()
+    real = service._denoise
+
+    def logged(active):
+        if len(active) == 1 and active[0].step == 3 and not held.is_set():
+            held.set()
+            hold.wait(10)  # the first request is mid-integration while the second one arrives
+        steps_seen.append([a.step for a in active])
+        real(active)
+
+    service._denoise = logged
+    out: dict = {}
+    gens = {p: torch.Generator().manual_seed(0) for p in ("put the bowl on the plate", "open the drawer")}
+
+    def run(p, k):
+        out[p] = service.act(wire(k, p)["observation/state"].astype(np.float32), p, gens[p])
+
+    first = threading.Thread(target=run, args=("put the bowl on the plate", 0))
+    first.start()
+    assert held.wait(30)
+    second = threading.Thread(target=run, args=("open the drawer", 1))
+    second.start()
+    while service.batcher._queue.qsize() < 1:
+        threading.Event().wait(0.005)
+    hold.set()
+    first.join(30)
+    second.join(30)
+    service.close()
+    n = service.policy.config.num_steps
+    if admit_after_ms:  # still inside its admission window when the first row finished: admitted then
+        assert steps_seen == [[s] for s in range(n)] * 2
+        assert (service.batcher.rows, service.batcher.batches, service.batcher.steps) == (2, 2, 2 * n)
+    else:
+        assert steps_seen[:4] == [[0], [1], [2], [3]]
+        assert steps_seen[4:n] == [[s, s - 4] for s in range(4, n)]  # one batch, two flow times
+        assert steps_seen[n:] == [[s] for s in range(n - 4, n)]
+        assert (service.batcher.rows, service.batcher.batches, service.batcher.steps) == (2, 2, n + 4)
+    for p, k in (("put the bowl on the plate", 0), ("open the drawer", 1)):  # what each robot gets alone
+        want = direct(service.policy, [wire(k, p)["observation/state"]], p, 0)[0]
+        np.testing.assert_allclose(out[p].actions, want, rtol=1e-5, atol=1e-5)
+
+
+def gripper_trial(success: bool, x0: float = 0.0) -> list[np.ndarray]:
+    """LIBERO-layout states at each request of one pick-and-place trial (the hand moves along x)."""
+    frames, x = [(x0, 0.078)] * 2, x0
+    frames += [(x := x + 0.04, 0.078) for _ in range(3)]
+    frames += [(x, w) for w in (0.06, 0.045, 0.04, 0.04, 0.04, 0.04)]
+    frames += [(x := x + 0.04, 0.04) for _ in range(3)]
+    frames += [(x, w) for w in ((0.06, 0.078, 0.078, 0.078, 0.078) if success else (0.02, 0.0, 0.0, 0.0, 0.0))]
+    return [np.array([x, 0.1, 1.1, np.pi, 0.0, 0.0, w / 2, -w / 2]) for x, w in frames]
+
+
+def test_gripper_commit_judge_decides_episodes_that_end_without_episode_end(tmp_path):
+    policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
+    with pytest.raises(ValueError, match="commit_judge must be None or 'gripper'"):
+        EchoPolicyService(policy, echo=echo, bank=bank, commit_judge="vlm")
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="gripper", commit_judge="gripper")
+    prompt = "put the bowl on the plate"
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        with PolicyClient(srv.url) as client:
+            assert client.metadata["commit_judge"] == "gripper"
+            for s in gripper_trial(True):
+                client.infer({"observation/state": s, "prompt": prompt})
+            starts = []
+            for s in gripper_trial(False):  # the next trial: back at the start pose
+                starts.append(client.infer({"observation/state": s, "prompt": prompt}).get("episode_start"))
+            first = starts[0]
+            assert first["reason"] == "start_pose" and first["previous"]["success"] is True
+            assert first["previous"]["committed"] == 2 and first["previous"]["verdict"]["reached"] == ["grasp_1",
+                                                                                                       "release_1"]
+            assert bank.counts() == {"pool": 1, "committed": 2, "tree": 0}  # trial 2's grasp is pending
+            for s in gripper_trial(True)[:4]:  # a third trial, cut off by the disconnect before any grasp
+                client.infer({"observation/state": s, "prompt": prompt})
+            assert bank.counts()["pool"] == 0  # trial 2 (the object was lost) was judged and discarded
+    reopened = type(bank).open(tmp_path / "bank")
+    assert reopened.counts() == {"pool": 0, "committed": 2, "tree": 0}
+    reopened.close()

@@ -6,11 +6,13 @@ Each connection's :class:`EchoSession` holds one robot's episode state: its own 
 buffer, pending entries, traces) over the shared modules and bank, the sampling-noise generator (seeded per
 episode, so a robot's actions never depend on what other robots do) and the sub-goal tracker.
 
-The policy and its adapter hooks are per model, so one thread runs it: a :class:`Batcher` takes the requests
-waiting at that moment (from any number of robots) and samples them as one batch. Nothing waits for a batch to
-fill: a lone request runs at once; under load the requests that queued during one forward pass share the
-next. Each row keeps its own noise and its own ECHO state (the adapter's residual is computed row by row by
-each robot's ``EchoMemory``), so batching changes a robot's actions by float rounding at most.
+The policy and its adapter hooks are per model, so one thread runs it. A :class:`StepBatcher` batches at
+the granularity of one denoising step: a request that arrives while others are being sampled gets its prefix
+pass (and its memory lookup) at the next step boundary and then joins their Euler integration with its own
+flow time, instead of waiting for the whole running batch to finish. Nothing waits for a batch to fill: a
+lone request runs at once. Each row keeps its own noise and its own ECHO state (the adapter's residual is
+computed row by row by each robot's ``EchoMemory``), so batching changes a robot's actions by float rounding
+at most.
 
 Memory writes follow the commit rule: a sub-goal transition (from the proprioceptive gripper judge, or marked
 by the client with ``"subgoal": name``) appends the state's entry to the bank's unconsolidated pool; the
@@ -37,9 +39,9 @@ import torch
 
 from echo_vla.policies.base import BackboneAdapter
 from echo_vla.policies.tiny_pi0 import TinyPi0, TinyPi0Adapter
-from echo_vla.serve.spec import ArraySpec, ObservationSpec
+from echo_vla.serve.spec import STATE_MAX_ABS, ArraySpec, ObservationSpec
 
-__all__ = ["Batcher", "EchoPolicyService", "EchoSession", "STATE_KEY", "IMAGE_KEYS", "SUBGOAL_KEY"]
+__all__ = ["Batcher", "StepBatcher", "EchoPolicyService", "EchoSession", "STATE_KEY", "IMAGE_KEYS", "SUBGOAL_KEY"]
 
 log = logging.getLogger("echo_vla.serve")
 
@@ -55,6 +57,7 @@ class _Request:
     noise: torch.Tensor  # [1, H, A]
     session: EchoSession | None = None
     future: Future = field(default_factory=Future)
+    queued_at: float = 0.0  # time.monotonic() at submit
 
 
 @dataclass
@@ -120,6 +123,132 @@ class Batcher:
         self.rows += len(batch)
         for i, r in enumerate(batch):
             r.future.set_result(out[i])
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(30)
+        while True:  # anything submitted after the stop marker gets an error, not a hang
+            try:
+                r = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if r is not None:
+                r.future.set_exception(RuntimeError("server shutting down"))
+
+
+@dataclass
+class _Active:
+    """One request being sampled by the :class:`StepBatcher`: its prefix, residual and noisy chunk."""
+
+    request: _Request
+    state: torch.Tensor  # [1, S]
+    h: torch.Tensor  # [L, D] this row's prefix hidden states
+    mask: torch.Tensor  # [L]
+    residual: torch.Tensor | None  # [1, 1, D_expert], this row's own memory residual
+    h_last: torch.Tensor | None  # [D]
+    x: torch.Tensor  # [1, H, A] the chunk being integrated from noise
+    step: int = 0
+
+
+class StepBatcher:
+    """Continuous batching of flow-matching sampling, one denoising step at a time, on one worker thread.
+
+    Each loop may admit waiting requests (one prefix pass and one memory lookup for all of them), then runs
+    one Euler step for every admitted row at once, each at its own flow time; a row whose ``num_steps`` are
+    done is answered. With nothing in flight a request is admitted at once. While rows are in flight, the
+    waiting ones are admitted at the first step boundary after the oldest has waited ``admit_after_s``:
+    a prefix pass costs about five denoising steps whatever its batch size, so admitting every arrival on
+    its own would spend the worker on prefixes and slow every row in flight, while waiting for the whole
+    running batch (the old behaviour) costs a late arrival up to a chunk. ``submit`` blocks until its row
+    is ready. A failing prefix pass or step is retried row by row, so only the request at fault gets the
+    error.
+    """
+
+    def __init__(self, service: EchoPolicyService, max_batch: int = 16, admit_after_s: float = 0.01) -> None:
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        if admit_after_s < 0:
+            raise ValueError(f"admit_after_s must be >= 0, got {admit_after_s}")
+        self.service, self.max_batch, self.admit_after_s = service, max_batch, float(admit_after_s)
+        self._queue: queue.Queue[_Request | None] = queue.Queue()
+        self.batches = 0  # prefix passes (each admits the requests that were waiting)
+        self.rows = 0  # requests answered
+        self.steps = 0  # batched denoising steps
+        self._thread = threading.Thread(target=self._loop, name="echo-serve-sampler", daemon=True)
+        self._thread.start()
+
+    def submit(self, request: _Request) -> Any:
+        if not self._thread.is_alive():
+            raise RuntimeError("the inference worker has stopped (server shutting down)")
+        request.queued_at = time.monotonic()
+        self._queue.put(request)
+        return request.future.result()
+
+    def _loop(self) -> None:
+        active: list[_Active] = []
+        waiting: list[_Request] = []
+        stop = False
+        while not stop or active or waiting:
+            if not active and not waiting and not stop:
+                first = self._queue.get()  # idle: sleep until a request comes
+                if first is None:
+                    return
+                waiting.append(first)
+            while not stop:
+                try:
+                    nxt = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is None:
+                    stop = True  # finish what was submitted before the stop marker, admit nothing later
+                    break
+                waiting.append(nxt)
+            room = self.max_batch - len(active)
+            due = not active or stop or time.monotonic() - waiting[0].queued_at >= self.admit_after_s \
+                if waiting else False
+            if due and room > 0:
+                batch, waiting = waiting[:room], waiting[room:]
+                active += self._admit(batch)
+            if active:
+                active = self._step(active)
+
+    def _admit(self, batch: list[_Request]) -> list[_Active]:
+        try:
+            rows = self.service._prefix(batch)
+        except Exception as exc:
+            if len(batch) == 1:
+                batch[0].future.set_exception(exc)
+                return []
+            return [row for r in batch for row in self._admit([r])]
+        self.batches += 1
+        return rows
+
+    def _step(self, active: list[_Active]) -> list[_Active]:
+        try:
+            self.service._denoise(active)  # updates the rows only once the whole step succeeded
+        except Exception as exc:
+            if len(active) == 1:
+                active[0].request.future.set_exception(exc)
+                return []
+            survivors = []
+            for a in active:
+                try:
+                    self.service._denoise([a])
+                    survivors.append(a)
+                except Exception as row_exc:  # only this row fails
+                    a.request.future.set_exception(row_exc)
+            active = survivors
+        self.steps += 1
+        total = self.service.policy.config.num_steps
+        keep = []
+        for a in active:
+            if a.step < total:
+                keep.append(a)
+                continue
+            actions = self.service.policy.unnormalize_actions(a.x)[0].numpy()
+            self.rows += 1
+            a.request.future.set_result(_Row(actions, a.h_last))
+        return keep
 
     def close(self) -> None:
         self._queue.put(None)
@@ -221,7 +350,8 @@ class EchoPolicyService:
     """
 
     def __init__(self, policy: TinyPi0, *, echo: Any | None = None, bank: Any | None = None, seed: int = 0,
-                 image_size: int = 224, name: str = "tiny-pi0", max_batch: int = 16, judge: str = "gripper") -> None:
+                 image_size: int = 224, name: str = "tiny-pi0", max_batch: int = 16, judge: str = "gripper",
+                 commit_judge: str | None = None, admit_after_ms: float = 10.0) -> None:
         if policy.config.image_dim:
             raise ValueError(
                 f"this TinyPi0 takes {policy.config.image_dim}-d image features, which the openpi wire format "
@@ -229,6 +359,13 @@ class EchoPolicyService:
             )
         if judge not in ("gripper", "client"):
             raise ValueError(f"judge must be 'gripper' or 'client', got {judge!r}")
+        if commit_judge not in (None, "gripper"):
+            raise ValueError(f"commit_judge must be None or 'gripper', got {commit_judge!r}")
+        if commit_judge == "gripper" and _gripper_judge(policy.config.state_dim) is None:
+            raise ValueError(f"the gripper commit judge reads LIBERO (8-d) or Meta-World (39-d) state; this policy's "
+                             f"state is {policy.config.state_dim}-d")
+        if commit_judge is not None and echo is None:
+            raise ValueError("a commit judge decides what reaches the memory: it needs an ECHO variant and a bank")
         if echo is not None and int(echo.hae.in_dim) != policy.config.width:
             raise ValueError(f"the HAE encodes {echo.hae.in_dim}-d states but the policy's prefix width is "
                              f"{policy.config.width}")
@@ -239,13 +376,16 @@ class EchoPolicyService:
         self.echo, self.bank = (echo.eval() if echo is not None else None), bank
         self.variant = echo.variant if echo is not None else "vanilla"
         self.seed, self.image_size, self.name, self.judge = int(seed), image_size, name, judge
+        self.commit_judge = commit_judge
         self.closed = False
+        self.warm_report: dict[str, Any] | None = None
         cfg = policy.config
         image = ArraySpec((image_size, image_size, 3), kinds="u", cast=None, itemsize=1)
         # The wire carries the cameras (openpi's LIBERO client always sends them); this policy reads
         # proprioception and language only, so the frames are checked when present but not required.
         self.spec = ObservationSpec(
-            arrays={IMAGE_KEYS[0]: image, IMAGE_KEYS[1]: image, STATE_KEY: ArraySpec((cfg.state_dim,), kinds="fi")},
+            arrays={IMAGE_KEYS[0]: image, IMAGE_KEYS[1]: image,
+                    STATE_KEY: ArraySpec((cfg.state_dim,), kinds="fi", max_abs=STATE_MAX_ABS)},
             text=("prompt",),
             optional=frozenset(IMAGE_KEYS),
         )
@@ -256,12 +396,13 @@ class EchoPolicyService:
             from echo_vla.memory.consolidation import BackgroundConsolidator
 
             self.consolidator = BackgroundConsolidator(bank).start()
-        self.batcher = Batcher(self._sample_batch, max_batch=max_batch)
+        self.batcher = StepBatcher(self, max_batch=max_batch, admit_after_s=admit_after_ms / 1e3)
 
     @classmethod
     def from_paths(cls, policy: str | Path, *, memory: str | Path | None = None, hae: str | Path | None = None,
                    echo: str | Path | None = None, variant: str = "echo", seed: int = 0, judge: str = "gripper",
-                   text_encoder: Any = None, warm_up: bool = True) -> EchoPolicyService:
+                   commit_judge: str | None = None, text_encoder: Any = None, admit_after_ms: float = 10.0,
+                   warm_up: bool = True) -> EchoPolicyService:
         """Load a TinyPi0 checkpoint; for ECHO also the HAE, the pathway (``echo``; a fresh, zero-initialised
         one when omitted) and the memory bank folder (created when it does not exist yet)."""
         path = Path(policy)
@@ -295,7 +436,13 @@ class EchoPolicyService:
                 if bank is not None:
                     bank.close()
                 raise
-        service = cls(model, echo=echo_memory, bank=bank, seed=seed, judge=judge, name=f"tiny-pi0:{path.name}")
+        try:
+            service = cls(model, echo=echo_memory, bank=bank, seed=seed, judge=judge, commit_judge=commit_judge,
+                          name=f"tiny-pi0:{path.name}", admit_after_ms=admit_after_ms)
+        except Exception:
+            if bank is not None:
+                bank.close()
+            raise
         if warm_up:
             service.warm_up()
         return service
@@ -317,6 +464,7 @@ class EchoPolicyService:
             "state_dim": cfg.state_dim,
             "variant": self.variant,
             "judge": self.judge,
+            "commit_judge": self.commit_judge or "none",
             "observation_spec": self.spec.describe(),
         }
         counts = self.memory_counts()
@@ -343,31 +491,65 @@ class EchoPolicyService:
             self.bank.close()
         self.closed = True
 
-    def warm_up(self, prompt: str = "pick up the object") -> None:
-        """Load the text encoder and run one chunk now, so the first robot does not wait for it."""
+    def warm_up(self, prompt: str = "pick up the object") -> dict[str, Any]:
+        """Do every first-call cost now, before the server accepts anyone: compile or load the numba
+        beam-search kernel (5-20 s on a cold cache, and an empty bank would only reach it after the first
+        consolidation), load the text encoder and run one chunk through the whole stack. Returns what ran."""
+        t0 = time.perf_counter()
+        report: dict[str, Any] = {}
+        if self.echo is not None and self.echo.config.uses_retrieval:
+            from echo_vla.memory.retrieval import warm_up_kernels
+
+            report["beam_kernel"] = warm_up_kernels()
         self.act(np.asarray(self.policy.state_mean, dtype=np.float32), prompt, torch.Generator().manual_seed(0))
+        report["seconds"] = round(time.perf_counter() - t0, 2)
+        self.warm_report = report
+        return report
 
     # --- inference -------------------------------------------------------------------------------------
     @torch.no_grad()
-    def _sample_batch(self, batch: list[_Request]) -> list[_Row]:
+    def _prefix(self, batch: list[_Request]) -> list[_Active]:
+        """The prefix pass and memory lookup of newly admitted requests (what sample_actions does first)."""
         states = torch.from_numpy(np.stack([r.state for r in batch]))
-        tokens, mask = self.policy.encode_instructions([r.prompt for r in batch])
-        noise = torch.cat([r.noise for r in batch])
+        tokens, lang_mask = self.policy.encode_instructions([r.prompt for r in batch])
+        residual = h_last = None
         if self.adapter is None:
-            actions = self.policy.sample_actions(states, tokens, mask, noise=noise).cpu().numpy()
-            return [_Row(a, None) for a in actions]
-        sessions = [r.session for r in batch]
-        snapshots = [s.snapshot() if s is not None else None for s in sessions]
-        self.router.sessions, self.router.h_last = [s or _NO_SESSION for s in sessions], None
-        try:
-            actions = self.policy.sample_actions(states, tokens, mask, noise=noise).cpu().numpy()
-        except Exception:
-            for s, snap in zip(sessions, snapshots, strict=True):
-                if s is not None:
-                    s.restore(snap)  # the rows are retried one by one: push each buffer once
-            raise
-        h_last = self.router.h_last
-        return [_Row(a, None if h_last is None else h_last[i].clone()) for i, a in enumerate(actions)]
+            h, mask = self.policy.embed_prefix(states, tokens, lang_mask)
+        else:
+            sessions = [r.session for r in batch]
+            snapshots = [s.snapshot() if s is not None else None for s in sessions]
+            self.router.sessions, self.router.h_last = [s or _NO_SESSION for s in sessions], None
+            try:
+                h, mask = self.policy.embed_prefix(states, tokens, lang_mask)  # the adapter captures it
+                cfg = self.policy.config
+                suffix = torch.zeros(len(batch), 1 + cfg.chunk_size, cfg.expert_width)
+                residual = self.router.residual(h, mask, suffix)  # pushes each robot's buffer, one lookup each
+            except Exception:
+                for s, snap in zip(sessions, snapshots, strict=True):
+                    if s is not None:
+                        s.restore(snap)  # the rows are retried one by one: push each buffer once
+                raise
+            h_last = self.router.h_last
+        return [_Active(r, states[i:i + 1], h[i], mask[i], None if residual is None else residual[i:i + 1],
+                        None if h_last is None else h_last[i].clone(), r.noise.to(torch.float32).clone())
+                for i, r in enumerate(batch)]
+
+    @torch.no_grad()
+    def _denoise(self, active: list[_Active]) -> None:
+        """One Euler step of ``sample_actions`` for every row, each at its own flow time."""
+        dt = -1.0 / self.policy.config.num_steps
+        length = max(a.h.shape[0] for a in active)
+        h = torch.zeros(len(active), length, active[0].h.shape[1])
+        mask = torch.zeros(len(active), length, dtype=torch.bool)
+        for i, a in enumerate(active):  # rows admitted together share a length; others are padded (masked)
+            h[i, : a.h.shape[0]], mask[i, : a.h.shape[0]] = a.h, a.mask
+        x = torch.cat([a.x for a in active])
+        t = torch.tensor([1.0 + a.step * dt for a in active], dtype=torch.float32)
+        if self.adapter is not None:
+            self.adapter.use_residual(torch.cat([a.residual for a in active]))
+        v = self.policy.denoise_step(torch.cat([a.state for a in active]), h, mask, x, t)
+        for i, a in enumerate(active):
+            a.x, a.step = a.x + dt * v[i:i + 1], a.step + 1
 
     def act(self, state: np.ndarray, prompt: str, generator: torch.Generator,
             session: EchoSession | None = None) -> _Row:
@@ -415,6 +597,36 @@ class EchoSession:
         del self.echo.traces[n_traces:]
         self.echo._lookups = lookups
 
+    # --- SuspendableSession: a new episode replaces this one only once its first request succeeded ----
+    def suspend_episode(self) -> dict[str, Any]:
+        state: dict[str, Any] = {"episode_key": self.episode_key, "prompt": self.prompt, "steps": self.steps,
+                                 "recorded": self.recorded, "tracker": self.tracker,
+                                 "generator": self.generator.get_state()}
+        if self.echo is not None:
+            e = self.echo
+            state["echo"] = (e.instruction, e.episode_id, e.source_name, list(e.buffer._items), e.traces, e.pending,
+                             e._lookups)
+            e.traces, e.pending = [], []  # reset() rebinds them too; the suspended episode keeps its own lists
+        self.episode_key, self.prompt, self.tracker, self.recorded = None, None, None, []
+        return state
+
+    def resume_episode(self, state: dict[str, Any]) -> None:
+        self.episode_key, self.prompt, self.steps = state["episode_key"], state["prompt"], state["steps"]
+        self.recorded, self.tracker = state["recorded"], state["tracker"]
+        self.generator.set_state(state["generator"])
+        if self.echo is not None:
+            e = self.echo
+            e.instruction, e.episode_id, e.source_name, items, e.traces, e.pending, e._lookups = state["echo"]
+            e.buffer._items = deque(items)
+
+    def end_suspended(self, state: dict[str, Any], success: bool) -> dict[str, Any]:
+        current = self.suspend_episode()
+        self.resume_episode(state)
+        try:
+            return self.end_episode(success)
+        finally:
+            self.resume_episode(current)
+
     # --- ServedPolicy ----------------------------------------------------------------------------------
     def start_episode(self, episode_key: str, prompt: str) -> None:
         self.episode_key, self.prompt, self.steps, self.recorded = episode_key, prompt, 0, []
@@ -422,7 +634,8 @@ class EchoSession:
         self.tracker = None
         if self.echo is not None:
             self.echo.reset(prompt, episode_id=episode_key, source="serve")
-            judge = _gripper_judge(self.service.policy.config.state_dim) if self.service.judge == "gripper" else None
+            wants = self.service.judge == "gripper" or self.service.commit_judge == "gripper"
+            judge = _gripper_judge(self.service.policy.config.state_dim) if wants else None
             if judge is not None:
                 from echo_vla.subgoals.base import SubgoalTracker
 
@@ -458,10 +671,42 @@ class EchoSession:
             if self.steps == 0:
                 tracker.arm({"state": state})
             else:
-                names += [e.name for e in tracker.update(self.steps - 1, {"state": state})]
+                events = [e.name for e in tracker.update(self.steps - 1, {"state": state})]
+                if self.service.judge == "gripper":  # else the tracker only serves the commit judge
+                    names += events
         return tracker, names
 
-    def end_episode(self, success: bool) -> dict[str, Any]:
+    @property
+    def judges_implicit_ends(self) -> bool:
+        """With a commit judge, an episode that ends without ``episode_end`` is judged, not discarded."""
+        return self.service.commit_judge is not None
+
+    def judge_verdict(self) -> tuple[bool, dict[str, Any]]:
+        """The commit judge's decision on the running episode. Gripper: every grasp and release the
+        instruction implies (``plan_repeats``) happened, in order -- a proprioceptive stand-in for the
+        simulator's success flag, which a deployed robot does not have."""
+        tracker = self.tracker
+        if tracker is None:
+            return False, {"judge": self.service.commit_judge, "reason": "no sub-goal tracker"}
+        reached = [e.name for e in tracker.events]
+        pending = tracker.pending
+        # A trial ends as soon as the task succeeds, often a step or two after the fingers open, too soon for
+        # the release to settle: a last release still pending counts when the latest state shows them open.
+        if pending == tracker.plan[-1:] and pending[0].startswith("release") and tracker.frames:
+            from echo_vla.subgoals.gripper import gripper_width
+
+            cfg = tracker.judge.cfg
+            width = float(gripper_width(np.asarray(tracker.frames[-1]["state"])[None], cfg)[0])
+            if width > cfg.open_width - cfg.open_margin * (cfg.open_width - cfg.closed_width):
+                pending = []
+        passed = bool(tracker.plan) and not pending
+        return passed, {"judge": self.service.commit_judge, "plan": list(tracker.plan), "reached": reached}
+
+    def end_episode(self, success: bool | None) -> dict[str, Any]:
+        """``success=None``: the episode ended without ``episode_end``; the commit judge decides (else failed)."""
+        verdict: dict[str, Any] | None = None
+        if success is None:
+            success, verdict = self.judge_verdict() if self.judges_implicit_ends else (False, None)
         recorded, self.recorded = self.recorded, []
         self.episode_key, self.prompt, self.tracker = None, None, None
         if self.echo is None:
@@ -470,6 +715,8 @@ class EchoSession:
         out: dict[str, Any] = {"committed": len(recorded) if success else 0,
                                "discarded": 0 if success else len(recorded), "entry_ids": recorded if success else [],
                                "lookups": int(summary.get("lookups", 0))}
+        if verdict is not None:
+            out["success"], out["verdict"] = bool(success), verdict
         if success and recorded and self.service.consolidator is not None:
             self.service.consolidator.idle()
             out["consolidation"] = "scheduled"

@@ -11,14 +11,16 @@ while one request computes and a client that reads slowly only stalls its own co
 from __future__ import annotations
 
 import asyncio
+import errno
 import hmac
 import logging
 import signal
+import socket
 import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from http import HTTPStatus
 from typing import Any
 
@@ -29,13 +31,40 @@ from websockets.http11 import Request, Response
 from echo_vla.serve import codec
 from echo_vla.serve.codec import ProtocolError
 from echo_vla.serve.protocol import PolicyService
-from echo_vla.serve.session import Session
+from echo_vla.serve.session import BoundaryConfig, Session
 
-__all__ = ["ServerConfig", "PolicyServer", "BackgroundServer"]
+__all__ = ["ServerConfig", "PolicyServer", "BackgroundServer", "ListenError", "check_port_free"]
 
 log = logging.getLogger("echo_vla.serve")
 
 SHUTDOWN_REASON = "server shutting down"
+
+
+class ListenError(OSError):
+    """The server could not bind its address (port in use, no permission, unknown host)."""
+
+
+def _listen_error(host: str, port: int, exc: OSError) -> ListenError:
+    reason = exc.strerror or str(exc)
+    hint = " (another server is using it: pick another --port, or --port 0 for a free one)" \
+        if exc.errno == errno.EADDRINUSE else ""
+    err = ListenError(f"cannot listen on {host}:{port}: {reason}{hint}")
+    err.errno = exc.errno
+    return err
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Raise :class:`ListenError` now if ``host:port`` cannot be bound (checked again when serving starts)."""
+    if port == 0:
+        return
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        family, _, _, _, addr = infos[0]
+        with socket.socket(family, socket.SOCK_STREAM) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio's server does
+            sock.bind(addr)
+    except OSError as exc:
+        raise _listen_error(host, port, exc) from None
 
 
 @dataclass
@@ -46,7 +75,12 @@ class ServerConfig:
     port: int = 8000
     api_key: str | None = None
     max_message_bytes: int = 16 * 2**20  # two 224x224x3 uint8 images are ~0.3 MB
-    max_connections: int = 64
+    max_connections: int = 64  # further clients get HTTP 503 "too many connections"
+    # A connection that sends nothing for this long is closed (1000, "idle timeout"), so clients that
+    # connect and go quiet cannot hold every slot; None disables it. Pings do not count as messages.
+    idle_timeout_s: float | None = 120.0
+    # episode boundaries for clients that never send reset / episode_id (openpi's LIBERO example)
+    boundaries: BoundaryConfig = field(default_factory=BoundaryConfig)
     workers: int = 16  # threads mostly wait on the batcher; one per robot keeps batches full
     shutdown_timeout_s: float = 10.0
 
@@ -59,13 +93,13 @@ class PolicyServer:
         self.config = config or ServerConfig()
         self.port: int | None = None
         self._spec = service.observation_spec()
-        self._metadata = codec.pack(dict(service.metadata()))
+        self._pack_metadata()  # fail at start, not on the first connection, if it cannot be sent
         self._executor = ThreadPoolExecutor(max_workers=self.config.workers, thread_name_prefix="echo-serve")
         self._server: Server | None = None
         self._stopping: asyncio.Event | None = None
         self._open: set[ServerConnection] = set()
         self._busy: set[ServerConnection] = set()
-        self.stats = {"connections": 0, "requests": 0, "errors": 0, "rejected": 0}
+        self.stats = {"connections": 0, "requests": 0, "errors": 0, "rejected": 0, "idle_closed": 0}
 
     # --- HTTP side: health and authentication -------------------------------------------------------
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
@@ -93,6 +127,11 @@ class PolicyServer:
         return None
 
     # --- one websocket connection --------------------------------------------------------------------
+    def _pack_metadata(self) -> bytes:
+        meta = dict(self.service.metadata())
+        meta.setdefault("episode_boundaries", self.config.boundaries.describe())
+        return codec.pack(meta)
+
     def _respond(self, session: Session, raw: bytes | str) -> bytes | str:
         """Worker thread: one frame in, one frame out (binary reply or text error)."""
         try:
@@ -113,13 +152,23 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         # Opening a session builds per-robot state (an EchoMemory view): off the loop, like inference.
         policy = await loop.run_in_executor(self._executor, self.service.open_session)
-        session = Session(policy, self._spec, label=f"{conn.remote_address}")
+        # built per connection: the memory counts and version move as robots commit and the bank consolidates
+        metadata = await loop.run_in_executor(self._executor, self._pack_metadata)
+        session = Session(policy, self._spec, label=f"{conn.remote_address}", boundaries=self.config.boundaries)
         self._open.add(conn)
         self.stats["connections"] += 1
         log.info("%s: connected", session.label)
         try:
-            await conn.send(self._metadata)
-            async for raw in conn:
+            await conn.send(metadata)
+            while True:
+                try:
+                    # recv() is cancellation-safe: a timeout loses no message
+                    raw = await asyncio.wait_for(conn.recv(), self.config.idle_timeout_s)
+                except asyncio.TimeoutError:  # noqa: UP041 - distinct from TimeoutError before Python 3.11
+                    self.stats["idle_closed"] += 1
+                    log.info("%s: idle for %.0f s, closing", session.label, self.config.idle_timeout_s)
+                    await conn.close(1000, f"idle timeout: no message for {self.config.idle_timeout_s:g} s")
+                    break
                 received = time.perf_counter()
                 self._busy.add(conn)
                 if self._stopping.is_set():
@@ -152,15 +201,18 @@ class PolicyServer:
     async def start(self) -> int:
         """Bind and start accepting; returns the bound port (useful with port 0)."""
         self._stopping = asyncio.Event()
-        self._server = await serve(
-            self._handler,
-            self.config.host,
-            self.config.port,
-            process_request=self._process_request,
-            compression=None,
-            max_size=self.config.max_message_bytes,
-            server_header="echo-vla",
-        )
+        try:
+            self._server = await serve(
+                self._handler,
+                self.config.host,
+                self.config.port,
+                process_request=self._process_request,
+                compression=None,
+                max_size=self.config.max_message_bytes,
+                server_header="echo-vla",
+            )
+        except OSError as exc:
+            raise _listen_error(self.config.host, self.config.port, exc) from None
         self.port = self._server.sockets[0].getsockname()[1]
         log.info("serving on ws://%s:%d", self.config.host, self.port)
         return self.port
