@@ -84,3 +84,31 @@ def test_memory_pathway_lowers_validation_loss_below_frozen_base():
     # the base policy stayed frozen and is left detached
     assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
     assert "embed_suffix" not in policy.__dict__
+
+
+def test_module_lr_zero_trains_proj_only_and_val_episodes_are_the_validation_set():
+    """``module_lr=0`` keeps alignment, gate and null slot at their initialisation while proj learns; with
+    ``val_episodes`` the validation set is exactly those episodes (configurations the pathway never saw)."""
+    torch.manual_seed(0)
+    episode, memory_state = _task_world(12, seed=1)
+    cfg = TinyPi0Config(state_dim=8, action_dim=2, chunk_size=4, width=32, depth=1, heads=4, expert_width=16,
+                        expert_depth=1, expert_heads=2)
+    policy = TinyPi0(cfg, text_encoder=ConstantText())
+    hae = HyperbolicAutoencoder(cfg.width, latent_dim=64, hidden_dim=32, dropout=0.0).eval()
+    with torch.no_grad():
+        z = hae.encode(torch.randn(24, cfg.width))
+    tree = ConeTree.build(EntryTable.from_entries(
+        [MemoryEntry(z=z[i], instruction="reach the goal", subgoal="g", episode_id=f"m{i}") for i in range(24)]))
+    echo = EchoMemory(hae, cfg.expert_width, memory=tree,
+                      config=EchoConfig(variant="hyperbolic_knn", k_ret=2, latent_dim=64))
+    frozen = {n: p.detach().clone() for n, p in echo.named_parameters() if not n.startswith(("hae.", "injector."))}
+    hist = train_memory_pathway(echo, policy, [episode(k) for k in range(8)],
+                                PathwayTrainConfig(steps=20, batch_size=16, eval_every=10, module_lr=0.0),
+                                val_episodes=[episode(k) for k in range(8, 12)])
+    assert hist["train_episodes"] == 8 and hist["val_episodes"] == 4
+    assert all(torch.equal(frozen[n], p) for n, p in echo.named_parameters() if n in frozen)
+    assert float(echo.injector.proj.weight.abs().sum()) > 0  # proj moved off its zero initialisation
+    with pytest.raises(ValueError, match="module_lr"):
+        PathwayTrainConfig(module_lr=-1.0)
+    with pytest.raises(ValueError, match="val_episodes is empty"):
+        train_memory_pathway(echo, policy, [episode(0)], PathwayTrainConfig(steps=1), val_episodes=[])

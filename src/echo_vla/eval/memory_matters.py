@@ -26,10 +26,16 @@ control: the same attention, gate and proj over the episode's own buffered state
 the bank with other configurations' memories instead), ``echo_paper_alpha`` (ECHO retrained at the paper's
 alpha_0 = 0.03).
 
-**Departures from the paper, and why** (docs/architecture.md): the HAE's parents are the hidden states of an
-episode's first frame (the instruction in this scene) rather than of the instruction alone, so the graph and
-entailment terms pull a configuration's sub-goal memories toward the scene a query sees; alpha_0 is picked by
-a sweep that retrains the pathway at each value (the paper's 0.03 is reported beside it).
+**Departures from the paper, and why** (docs/architecture.md, measured in docs/eval.md):
+
+* the policy is TinyPi0 in pi0.5's token order (``state_last``), so ``h_last`` is the state token, which holds
+  the scene at 4x finer resolution than the last instruction token;
+* the HAE's parents are the hidden states of an episode's first frame (the instruction in this scene), every
+  lookup state of the episode is a child, and a weak contrastive parent-child term (``hae_contrast``) teaches
+  a child to be nearer its own scene than other scenes' children;
+* the cone tree ranks children by distance (``EchoConfig.rank``), not by phi;
+* alpha_0 is picked on the validation configurations by a sweep that retrains the pathway at each value (the
+  paper's 0.03 is reported beside it).
 """
 
 from __future__ import annotations
@@ -73,11 +79,16 @@ class MemoryMattersConfig:
     demo_noise: float = 0.1  # std of the noise on the expert's executed actions (labels stay clean)
     bc_steps: int = 2000
     bc_batch: int = 64
-    hae_steps: int = 2000
-    hae_contrast: float = 1.0  # weight of the contrastive parent-child term (HAEConfig.contrast_weight)
+    hae_steps: int = 1500
+    hae_before_steps: int = 600  # the paper-objective HAE that only serves the "before" precision rows
+    # weight of the contrastive parent-child term (HAEConfig.contrast_weight): 0.1 keeps both the key and the
+    # value in the latent (retrieval top-1 0.73 and the goal decodable at R^2 0.96 / 0.79); at 1.0 retrieval
+    # reached 0.92 but the goal was no longer decodable from the memories (R^2 0.39 / 0.25)
+    hae_contrast: float = 0.1
     latent_dim: int = 512
     hae_hidden: int = 256
-    pathway_steps: int = 1200
+    pathway_steps: int = 800
+    pathway_module_lr: float | None = None  # PathwayTrainConfig.module_lr (alignment, gate, null slot)
     alphas: tuple[float, ...] = (0.03, 0.1, 0.3, 1.0)
     k_ret: int = 4
     max_steps: int = 150
@@ -118,6 +129,8 @@ class MemoryMattersConfig:
                     values[key] = tuple(kind(x) for x in items)
                 elif isinstance(cur, bool):
                     values[key] = raw.strip().lower() in ("1", "true", "yes", "on")
+                elif cur is None or key == "pathway_module_lr":  # optional float
+                    values[key] = None if raw.strip().lower() in ("", "none") else float(raw)
                 else:
                     values[key] = type(cur)(raw.strip())
             except ValueError:
@@ -128,7 +141,8 @@ class MemoryMattersConfig:
     def small(cls) -> MemoryMattersConfig:
         """A reduced size for the end-to-end test."""
         return cls(tasks=("reach-v3",), policy_configs=6, pathway_configs=4, val_configs=2, eval_configs=4,
-                   eval_draws=1, lifelong_configs=3, lifelong_trials=2, bc_steps=60, hae_steps=40, latent_dim=32,
+                   eval_draws=1, lifelong_configs=3, lifelong_trials=2, bc_steps=60, hae_steps=40,
+                   hae_before_steps=20, latent_dim=32,
                    hae_hidden=32, pathway_steps=20, alphas=(0.1, 1.0), max_steps=80)
 
 
@@ -368,9 +382,10 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                                                            recon_stride=cfg.replan_every, state_children=after))
             torch.manual_seed(cfg.seed)
             model = HyperbolicAutoencoder(policy.config.width, latent_dim=cfg.latent_dim, hidden_dim=cfg.hae_hidden)
+            steps = cfg.hae_steps if after else cfg.hae_before_steps
             hist = train_hae(model, pairs.parents, pairs.children,
-                             HAEConfig(max_steps=cfg.hae_steps, seed=cfg.seed, progress=progress,
-                                       norm_min_radius=0.5, norm_weight=1.0, patience=cfg.hae_steps,
+                             HAEConfig(max_steps=steps, seed=cfg.seed, progress=progress,
+                                       norm_min_radius=0.5, norm_weight=1.0, patience=steps,
                                        contrast_weight=cfg.hae_contrast if after else 0.0),
                              recon=pairs.recon)
             save_hae(model, d / parent)
@@ -379,8 +394,8 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
             out[parent] = {"pairs": len(pairs), "metrics": {k: float(v) for k, v in metrics.items()}}
         return out
 
-    runner.run("hae", {"steps": cfg.hae_steps, "latent": cfg.latent_dim, "hidden": cfg.hae_hidden,
-                       "contrast": cfg.hae_contrast}, hae_stage, after=("policy",))
+    runner.run("hae", {"steps": cfg.hae_steps, "before_steps": cfg.hae_before_steps, "latent": cfg.latent_dim,
+                       "hidden": cfg.hae_hidden, "contrast": cfg.hae_contrast}, hae_stage, after=("policy",))
     from echo_vla.hae import load_hae
 
     haes = {p: load_hae(runner.dir("hae") / p) for p in ("first_frame", "instruction")}
@@ -462,16 +477,18 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
             bank.close()
         # the validation configurations' success decides (never the evaluated ones); the loss breaks ties
         chosen = max(sweep.values(), key=lambda r: (r["success_rate"], -r["val_loss"]))["alpha_0"]
+        base = rate_summary(_rollout_successes(policy, None, "val", cfg))  # alpha_0 = 0: the frozen policy
         echo = _echo(hae, policy, None, "short_term", chosen, cfg)
         hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
         echo.save(d / "short_term")
         write_json(d / "short_term" / "history.json", hist)
         log(f"  short_term alpha_0={chosen:g}: pathway val loss {hist['val_loss'][-1]:.4f}")
-        return {"sweep": sweep, "chosen_alpha": chosen,
+        return {"sweep": sweep, "chosen_alpha": chosen, "vanilla_val": base,
                 "short_term": {"alpha_0": chosen, "val_loss": hist["val_loss"][-1]}}
 
-    runner.run("pathway", {"steps": cfg.pathway_steps, "alphas": cfg.alphas, "k": cfg.k_ret, "rank": "distance",
-                           "select": "val_success"}, pathway_stage, after=("memory",))
+    runner.run("pathway", {"steps": cfg.pathway_steps, "module_lr": cfg.pathway_module_lr, "alphas": cfg.alphas,
+                           "k": cfg.k_ret, "rank": "distance",
+                           "select": "val_success", "vanilla_val": True}, pathway_stage, after=("memory",))
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
     paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
 
@@ -546,6 +563,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                                           "episodes": next(iter(sweep.values()))["episodes"]}},
                         "val_loss": [sweep[k]["val_loss"] for k in sweep],
                         "base_val_loss": next(iter(sweep.values()))["base_val_loss"],
+                        "vanilla": runner.records["pathway"].summary.get("vanilla_val"),
                         "chosen": chosen, "paper": PAPER_ALPHA,
                         "selected_by": "success on the validation configurations (pathway retrained per alpha_0; "
                                        "ties: lower validation loss)"},
@@ -579,7 +597,8 @@ def _rollout_successes(policy: Any, echo: Any, role: str, cfg: MemoryMattersConf
 def _ptc(cfg: MemoryMattersConfig) -> Any:
     from echo_vla.fusion.training import PathwayTrainConfig
 
-    return PathwayTrainConfig(steps=cfg.pathway_steps, seed=cfg.seed, stride=cfg.replan_every, eval_every=200)
+    return PathwayTrainConfig(steps=cfg.pathway_steps, seed=cfg.seed, stride=cfg.replan_every, eval_every=200,
+                              module_lr=cfg.pathway_module_lr)
 
 
 def _echo(hae: Any, policy: Any, bank: Any, variant: str, alpha: float, cfg: MemoryMattersConfig) -> Any:

@@ -24,7 +24,11 @@ class PathwayTrainConfig:
 
     steps: int = 500
     batch_size: int = 64
-    lr: float = 1e-3
+    lr: float = 1e-3  # proj (and the HAE with train_hae)
+    # alignment, gate and null slot: their 512-d projections start at the identity / a balanced gate, and at
+    # proj's rate they drift from it within a few hundred steps, turning z_mem into noise before proj has
+    # learned to read it; None: the same rate as proj, 0: frozen at their initialisation
+    module_lr: float | None = None
     weight_decay: float = 0.0
     train_hae: bool = False  # also fine-tune the HAE (encoder of the query and decoder of v_prior)
     val_fraction: float = 0.2  # of episodes, held out
@@ -40,6 +44,8 @@ class PathwayTrainConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.module_lr is not None and self.module_lr < 0:
+            raise ValueError(f"module_lr must be >= 0 or None, got {self.module_lr}")
 
 
 class _BatchContext:
@@ -138,7 +144,16 @@ def train_memory_pathway(
         mem_z, valid = _retrieve_all(echo, z, data, episode_ids)
 
     params = echo.pathway_parameters() + (list(echo.hae.parameters()) if cfg.train_hae else [])
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    proj = list(echo.injector.parameters()) + (list(echo.hae.parameters()) if cfg.train_hae else [])
+    proj_ids = {id(p) for p in proj}
+    modules = [p for p in params if id(p) not in proj_ids]
+    module_lr = cfg.lr if cfg.module_lr is None else cfg.module_lr
+    groups = [{"params": proj, "lr": cfg.lr}]
+    if module_lr > 0:
+        groups.append({"params": modules, "lr": module_lr})
+    else:
+        params = proj  # frozen at their initialisation: no gradient clipping share, no update
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     source = _BatchContext(echo, cfg.train_hae)
     adapter = TinyPi0Adapter().attach(policy, source)
     g = torch.Generator().manual_seed(cfg.seed)
