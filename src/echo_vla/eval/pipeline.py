@@ -40,7 +40,7 @@ def hae_episodes(episodes: Sequence[Episode], recon_stride: int = 5, parent: str
                  state_children: bool = False) -> list[Any]:
     """``HierarchyEpisode`` inputs for ``hae.PairDataset``: parent, (child, text) per event, extra states.
 
-    ``parent="instruction"``: the instruction's hidden state (DESIGN.md "Parents and children"), one parent per
+    ``parent="instruction"``: the instruction's hidden state (docs/architecture.md), one parent per
     task. ``parent="first_frame"``: the hidden state of the episode's first observation, i.e. the instruction
     as given in this scene, one parent per configuration; the graph and entailment terms (Eq. 2-3) then pull
     an episode's sub-goal states toward the scene they started from, which is what lets a query from that

@@ -114,7 +114,7 @@ class TinyPi0BatchPolicy:
 
     @torch.no_grad()
     def instruction_hidden(self) -> np.ndarray:
-        """Mean prefix state over the language tokens at episode start (DESIGN.md "Parents and children")."""
+        """Mean prefix state over the language tokens at episode start (docs/architecture.md)."""
         from echo_vla.policies.tiny_pi0 import TinyPi0, language_pool
 
         tokens, mask = self.tokens[:1], self.mask[:1]

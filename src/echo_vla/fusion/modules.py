@@ -6,7 +6,7 @@ gate beta = sigmoid(MLP([z_short, z_mem])), z_ctx = beta z_short + (1 - beta) z_
 v_prior = D(z_ctx); residual = proj(alpha_t (v_prior - h_last)), alpha_t = alpha_0 s_t (Eq. 9).
 
 z_short, z_mem and z_ctx live in the tangent space at the origin (n = 512 coordinates), where means and
-convex combinations are well defined (see DESIGN.md, "Fusion").
+convex combinations are well defined (see docs/architecture.md).
 """
 
 from __future__ import annotations

@@ -419,7 +419,7 @@ def half_aperture(x: Tensor, K: float = 0.1, *, c: float = 1.0) -> Tensor:
 
 @fp32_safe
 def exterior_angle(apex: Tensor, x: Tensor, *, c: float = 1.0) -> Tensor:
-    r"""Exterior angle ``phi(apex, x)`` at ``apex`` of the triangle (origin, apex, x) (App. B.2, DESIGN.md).
+    r"""Exterior angle ``phi(apex, x)`` at ``apex`` of the triangle (origin, apex, x) (App. B.2, docs/architecture.md).
 
     0 when ``x`` lies straight on from ``apex``, away from the origin; pi when it lies toward the origin.
     Closed form (MERU's "oxy angle")::
