@@ -42,43 +42,68 @@ def demo_cmd(
 
 def eval_cmd(
     tasks: str = typer.Option(..., "--tasks", help="Comma-separated env specs, e.g. metaworld:reach-v3,metaworld:push-v3"),
-    policy: str = typer.Option(..., "--policy", help="TinyPi0 checkpoint folder (e.g. runs/demo/policy/policy)."),
-    variant: str = typer.Option("echo", "--variant", help="vanilla|short_term|flat_knn|hyperbolic_knn|cone_tree|echo"),
+    policy: str = typer.Option(..., "--policy", help="TinyPi0 checkpoint folder (e.g. runs/demo/policy/policy), "
+                               "lerobot:<repo-or-path> (pi0, pi0.5, SmolVLA; docs/lerobot.md) or ws://host:port."),
+    variant: str | None = typer.Option(None, "--variant", help="vanilla|short_term|flat_knn|hyperbolic_knn|cone_tree"
+                                       "|echo (default echo; not for ws://)."),
     hae: Path | None = typer.Option(None, "--hae", help="HAE checkpoint folder."),
     memory: Path | None = typer.Option(None, "--memory", help="Memory bank folder."),
     pathway: Path | None = typer.Option(None, "--pathway", help="Trained ECHO pathway folder."),
     episodes: int = typer.Option(10, "--episodes", min=1, help="Trials per task and seed (LIBERO official: 50)."),
     seeds: str = typer.Option("0,1,2", "--seeds", help="Evaluation seeds (std is over seeds)."),
     max_steps: int | None = typer.Option(None, "--max-steps", help="Step limit (default: the suite's official)."),
-    replan_every: int = typer.Option(5, "--replan-every", min=1, help="Actions executed per chunk."),
+    replan_every: int | None = typer.Option(None, "--replan-every", min=1, help="Actions executed per chunk "
+                                            "(default 5; at most the policy's chunk size; not for ws://)."),
     alpha_0: float | None = typer.Option(None, "--alpha-0", help="Override the injection strength alpha_0."),
     object_slots: int = typer.Option(0, "--object-slots", min=0, help="LIBERO: append the goal objects' positions "
                                      "(this many slots, privileged) to the state, as `demo --env libero` "
-                                     "policies expect (3); 0: the default 8-d state."),
+                                     "policies expect (3); 0: the default 8-d state. TinyPi0 only."),
     init_offset: int = typer.Option(0, "--init-offset", min=0, help="LIBERO: trial i uses init state "
                                     "OFFSET + i (the demo's held-out states start at 35)."),
+    camera: list[str] = typer.Option([], "--camera", help="lerobot: map a checkpoint camera to an env camera "
+                                     "(image | wrist_image) where the names do not match, e.g. "
+                                     "--camera observation.images.cam0=image (repeatable)."),
+    device: str | None = typer.Option(None, "--device", help="lerobot: torch device (default: the checkpoint's)."),
+    batch: int = typer.Option(32, "--batch", min=1, help="Trials of one task stepped together (one policy call)."),
     out: Path = typer.Option(Path("runs/eval"), "--out", help="Folder for results.json / results.md."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Evaluate one policy + ECHO variant with the standard protocol; writes results.json and results.md."""
     from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate
     from echo_vla.eval.results import markdown_table, write_json
-    from echo_vla.eval.stack import load_stack
 
-    if policy.startswith(("ws://", "wss://", "lerobot:")):
-        result = _eval_external(policy, tasks, episodes, seeds, max_steps, quiet)
+    seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    task_list = [t.strip() for t in tasks.split(",") if t.strip()]
+    if policy.startswith(("ws://", "wss://")):
+        given = {"--variant": variant, "--hae": hae, "--memory": memory, "--pathway": pathway, "--alpha-0": alpha_0,
+                 "--replan-every": replan_every, "--camera": camera or None, "--device": device,
+                 "--object-slots": object_slots or None}
+        extra = [k for k, v in given.items() if v is not None]
+        if extra:
+            raise typer.BadParameter(f"{', '.join(extra)} do(es) not apply to a remote server (ws://): the server "
+                                     "owns its policy, its ECHO and its replanning")
+        result = _eval_external(policy, tasks, episodes, seeds, max_steps, quiet, init_offset)
     else:
-        try:
-            protocol = ProtocolConfig(tasks=[t.strip() for t in tasks.split(",") if t.strip()],
-                                      seeds=[int(s) for s in seeds.split(",") if s.strip()], episodes=episodes,
-                                      max_steps=max_steps, replan_every=replan_every, init_offset=init_offset,
-                                      env_kwargs={"object_state": True, "object_slots": object_slots}
-                                      if object_slots else {})
-            stack = load_stack(policy, variant=variant, hae=hae, memory=memory, pathway=pathway)
-        except ValueError as exc:
-            raise typer.BadParameter(str(exc)) from None
-        if stack.echo is not None and alpha_0 is not None:
-            stack.echo.injector.alpha_0 = float(alpha_0)
+        variant = variant or "echo"
+        if policy.startswith("lerobot:"):
+            stack, protocol = _lerobot_stack(policy, variant, hae, memory, pathway, alpha_0, camera, device,
+                                             object_slots, task_list, seed_list, episodes, max_steps,
+                                             replan_every or 5, init_offset, batch)
+        else:
+            from echo_vla.eval.stack import load_stack
+
+            if camera or device:
+                raise typer.BadParameter("--camera and --device apply to lerobot: policies only")
+            try:
+                protocol = ProtocolConfig(tasks=task_list, seeds=seed_list, episodes=episodes, max_steps=max_steps,
+                                          replan_every=replan_every or 5, init_offset=init_offset, batch=batch,
+                                          env_kwargs={"object_state": True, "object_slots": object_slots}
+                                          if object_slots else {})
+                stack = load_stack(policy, variant=variant, hae=hae, memory=memory, pathway=pathway)
+            except ValueError as exc:
+                raise typer.BadParameter(str(exc)) from None
+            if stack.echo is not None and alpha_0 is not None:
+                stack.echo.injector.alpha_0 = float(alpha_0)
         try:
             result = evaluate(VariantSpec(variant, stack.batch_policy), protocol, progress=not quiet)
         finally:
@@ -88,6 +113,44 @@ def eval_cmd(
     (out / "results.md").write_text(markdown_table([result]))
     typer.echo(markdown_table([result]))
     typer.echo(f"Written: {out / 'results.json'}, {out / 'results.md'}")
+
+
+def parse_camera_map(items: list[str]) -> dict[str, str]:
+    """``["observation.images.cam0=image", ...]`` -> ``{"observation.images.cam0": "image", ...}``."""
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise typer.BadParameter(f"--camera {item!r}: expected CHECKPOINT_KEY=ENV_CAMERA, e.g. "
+                                     "observation.images.cam0=image")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _lerobot_stack(policy, variant, hae, memory, pathway, alpha_0, camera, device, object_slots, task_list,
+                   seed_list, episodes, max_steps, replan_every, init_offset, batch):
+    """The LeRobot stack and its protocol for `eval`; every problem is a BadParameter naming it."""
+    from echo_vla.eval.lerobot import check_variant_inputs, load_lerobot_stack
+    from echo_vla.eval.protocols import ProtocolConfig
+
+    if object_slots:
+        raise typer.BadParameter("--object-slots does not apply to lerobot: policies (it appends privileged "
+                                 "object positions to the state, which a VLA checkpoint was not trained on)")
+    cameras = parse_camera_map(camera)
+    try:
+        check_variant_inputs(variant, hae=hae, memory=memory, pathway=pathway, alpha_0=alpha_0)
+        protocol = ProtocolConfig(tasks=task_list, seeds=seed_list, episodes=episodes, max_steps=max_steps,
+                                  replan_every=replan_every, init_offset=init_offset, batch=batch,
+                                  env_kwargs={"render": True})
+        stack = load_lerobot_stack(policy, variant=variant, hae=hae, memory=memory, pathway=pathway,
+                                   alpha_0=alpha_0, cameras=cameras, device=device)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    chunk = int(stack.lerobot_policy.policy.config.chunk_size)
+    if replan_every > chunk:
+        stack.close()
+        raise typer.BadParameter(f"--replan-every {replan_every} is more than the policy's chunk of {chunk} actions")
+    return stack, protocol
 
 
 def ablate_cmd(
@@ -139,9 +202,10 @@ def ablate_cmd(
     typer.echo(markdown_table(results, title="Ablation (Table 3 protocol)"))
 
 
-def _eval_external(policy: str, tasks: str, episodes: int, seeds: str, max_steps: int | None, quiet: bool):
-    """Evaluate a remote openpi-compatible server (``ws://``) or a LeRobot checkpoint (``lerobot:``), one
-    episode at a time, with the same protocol and seeds as the batched path."""
+def _eval_external(policy: str, tasks: str, episodes: int, seeds: str, max_steps: int | None, quiet: bool,
+                   init_offset: int = 0):
+    """Evaluate a remote openpi-compatible server (``ws://``), one episode at a time, with the same protocol
+    and seeds as the batched path. (LeRobot checkpoints go through the batched path: ``_lerobot_stack``.)"""
     from tqdm import tqdm
 
     from echo_vla.envs import make_env
@@ -151,17 +215,11 @@ def _eval_external(policy: str, tasks: str, episodes: int, seeds: str, max_steps
 
     protocol = ProtocolConfig(tasks=[t.strip() for t in tasks.split(",") if t.strip()],
                               seeds=[int(s) for s in seeds.split(",") if s.strip()], episodes=episodes,
-                              max_steps=max_steps)
-    if policy.startswith(("ws://", "wss://")):
-        from echo_vla.serve.client import RemotePolicy
+                              max_steps=max_steps, init_offset=init_offset)
+    from echo_vla.serve.client import RemotePolicy
 
-        actor = RemotePolicy(policy)
-        name = "remote"
-    else:
-        from echo_vla.policies.lerobot import load_lerobot_policy
-
-        actor = _LeRobotActor(load_lerobot_policy(policy))
-        name = "lerobot"
+    actor = RemotePolicy(policy)
+    name = "remote"
     outcomes = []
     bar = tqdm(total=len(protocol.tasks) * len(protocol.seeds) * episodes, desc=f"eval {name}", disable=quiet)
     try:
@@ -187,19 +245,3 @@ def _eval_external(policy: str, tasks: str, episodes: int, seeds: str, max_steps
             close()
         bar.close()
     return aggregate(name, outcomes)
-
-
-class _LeRobotActor:
-    """The env-policy convention around a loaded LeRobot checkpoint (its own action queue replans)."""
-
-    def __init__(self, lerobot_policy) -> None:
-        self.p = lerobot_policy
-        self.instruction = ""
-
-    def reset(self, instruction: str) -> None:
-        self.instruction = instruction
-        self.p.reset()
-
-    def __call__(self, obs):
-        action = self.p.select_action(self.p.to_observation(obs, self.instruction))
-        return action.reshape(-1).detach().cpu().numpy()

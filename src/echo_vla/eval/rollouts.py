@@ -5,8 +5,10 @@ about as much as one. Each row is an independent episode (its own environment, s
 has finished is frozen (its environment is no longer stepped) while the others go on. ECHO's short-term
 buffer and retrieval work on the batch row by row, exactly as they would for B separate robots.
 
-Policies without a batched interface (a LeRobot checkpoint, a remote server) go through
-``echo_vla.envs.rollout.rollout`` one episode at a time instead (``echo-vla eval --policy ws://...``).
+A policy whose ``observes`` attribute is true (``echo_vla.eval.lerobot.LeRobotBatchPolicy``: a VLA that needs
+the cameras) receives the list of observation dicts instead of the stacked states. Policies without a
+batched interface (a remote server) go through ``echo_vla.envs.rollout.rollout`` one episode at a time
+instead (``echo-vla eval --policy ws://...``).
 """
 
 from __future__ import annotations
@@ -208,19 +210,21 @@ def run_batch(
         chunk = None
         cursor = every
         lookups = 0
+        observes = bool(getattr(policy, "observes", False))
         for step in range(limit):
             if done.all():
                 break
             current = np.stack([o["state"] for o in obs]).astype(np.float32)
+            inputs = list(obs) if observes else current
             if cursor >= every:
-                chunk = policy.act(current)
+                chunk = policy.act(inputs)
                 cursor = 0
                 lookups += 1
                 hook = getattr(policy, "on_chunk", None)
                 if hook is not None:
                     hook(step, ~done)
             if record:
-                hid = policy.hidden(current)
+                hid = policy.hidden(inputs)
             for b in range(B):
                 if done[b]:
                     continue

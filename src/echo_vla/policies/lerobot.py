@@ -25,6 +25,7 @@ LeRobot needs Python >= 3.12; this module imports it lazily, so ``echo_vla`` its
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -51,6 +52,10 @@ def require_lerobot() -> Any:
         ) from exc
 
 
+class _PrefixCaptured(Exception):
+    """Raised by the suffix wrapper to end an inference call once ``h`` is captured (prefix-only mode)."""
+
+
 class LeRobotAdapter(BackboneAdapter):
     """Common part of the LeRobot adapters; subclasses name the final norm and the prefix-only pass."""
 
@@ -63,6 +68,28 @@ class LeRobotAdapter(BackboneAdapter):
         self._hook: Any | None = None
         self._pending: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self._grad_flags: dict[str, bool] | None = None
+        self._stop_after_prefix = False
+
+    def prefix_only(self, call: Callable[[], Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run ``call`` (an inference call of the attached policy, e.g. ``predict_action_chunk``) only as far
+        as its prefix pass and return the captured ``(h [B, L, D], mask [B, L])``.
+
+        The call stops at the first suffix embedding, before any memory lookup or denoising step, so it
+        costs one VLM prefix pass and reuses the policy's own image and language preprocessing.
+        """
+        if not self.attached:
+            raise RuntimeError("prefix_only needs an attached adapter")
+        self.last_hidden = self.last_mask = None
+        self._stop_after_prefix = True
+        try:
+            call()
+        except _PrefixCaptured:
+            pass
+        finally:
+            self._stop_after_prefix = False
+        if self.last_hidden is None or self.last_mask is None:
+            raise RuntimeError("the call ended without a prefix pass reaching the language model's final norm")
+        return self.last_hidden, self.last_mask
 
     # -- per policy type
     def final_norm(self, core: Any) -> torch.nn.Module:
@@ -102,6 +129,8 @@ class LeRobotAdapter(BackboneAdapter):
                     self.run_prefix_pass(core, *self._pending)
                 if self._pending is not None:
                     raise RuntimeError("the prefix pass did not reach the language model's final norm")
+            if self._stop_after_prefix:
+                raise _PrefixCaptured
             return (self.inject(out[0]), *out[1:])
 
         object.__setattr__(core, "embed_prefix", embed_prefix)
@@ -260,18 +289,78 @@ class LeRobotPolicy:
         batch = self.preprocessor(observation)
         return self.postprocessor(self.policy.predict_action_chunk(batch))
 
-    def to_observation(self, obs: dict[str, Any], instruction: str) -> dict[str, Any]:
+    def to_observation(
+        self, obs: dict[str, Any], instruction: str, cameras: Mapping[str, str] | None = None
+    ) -> dict[str, Any]:
         """Convert an echo-vla env observation (``state``, ``image``, ``wrist_image``; see
         ``echo_vla.envs.base``) into LeRobot's raw observation dict for this checkpoint.
 
-        Images go to the checkpoint's camera keys in order (``image`` first, then ``wrist_image``); a camera
-        the env lacks is left out and LeRobot masks it.
+        Each of the checkpoint's camera keys is matched to an env camera by name (:func:`match_cameras`;
+        ``cameras`` maps checkpoint keys to env keys explicitly).
         """
-        return env_observation_to_lerobot(obs, instruction, self.config)
+        return env_observation_to_lerobot(obs, instruction, self.config, cameras)
 
 
-def env_observation_to_lerobot(obs: dict[str, Any], instruction: str, config: Any) -> dict[str, Any]:
-    """See :meth:`LeRobotPolicy.to_observation`."""
+# The env's cameras (echo_vla.envs.base) and the checkpoint camera names that mean each of them: LeRobot's
+# LIBERO datasets (`image`, `image2`), openpi's (`base_0_rgb`, `left_wrist_0_rgb`), robosuite's raw names.
+CAMERA_ALIASES: dict[str, tuple[str, ...]] = {
+    "image": ("image", "image1", "image_1", "agentview", "agentview_image", "agentview_rgb", "front", "base",
+              "base_0_rgb", "base_rgb", "main", "top", "scene", "exterior_image_1_left", "cam_high"),
+    "wrist_image": ("wrist_image", "image2", "image_2", "wrist", "wrist_0_rgb", "left_wrist_0_rgb", "wrist_rgb",
+                    "eye_in_hand", "eye_in_hand_image", "robot0_eye_in_hand_image", "eye_in_hand_rgb", "hand",
+                    "gripper", "cam_wrist"),
+}
+
+
+def match_cameras(camera_keys: list[str] | tuple[str, ...], explicit: Mapping[str, str] | None = None
+                  ) -> dict[str, str]:
+    """``{checkpoint camera key: env camera key}``, matched by the name after ``observation.images.``.
+
+    ``explicit`` (checkpoint key -> env key, e.g. from ``--camera observation.images.cam0=image``) wins over
+    the name rules in :data:`CAMERA_ALIASES`. Raises ValueError naming the keys for a camera whose name
+    matches no env camera, an explicit key the checkpoint lacks, or two checkpoint cameras on one env camera.
+    """
+    explicit = dict(explicit or {})
+    unknown = sorted(set(explicit) - set(camera_keys))
+    if unknown:
+        raise ValueError(f"--camera names {unknown}, which the checkpoint does not have; its cameras: "
+                         f"{list(camera_keys)}")
+    bad_env = sorted({v for v in explicit.values() if v not in CAMERA_ALIASES})
+    if bad_env:
+        raise ValueError(f"--camera maps to {bad_env}; the env's cameras are {list(CAMERA_ALIASES)}")
+    by_name = {alias: env for env, aliases in CAMERA_ALIASES.items() for alias in aliases}
+    out: dict[str, str] = {}
+    unmatched: list[str] = []
+    for key in camera_keys:
+        if key in explicit:
+            out[key] = explicit[key]
+            continue
+        name = key.split(".")[-1].lower()
+        if name in by_name:
+            out[key] = by_name[name]
+        else:
+            unmatched.append(key)
+    if unmatched:
+        raise ValueError(
+            f"cannot match the checkpoint's camera(s) {unmatched} to an env camera by name (env cameras: "
+            f"'image' = {', '.join(CAMERA_ALIASES['image'][:4])}, ...; 'wrist_image' = "
+            f"{', '.join(CAMERA_ALIASES['wrist_image'][:4])}, ...). Map them explicitly, e.g. "
+            f"--camera {unmatched[0]}=image"
+        )
+    taken: dict[str, str] = {}
+    for key, env in out.items():
+        if env in taken:
+            raise ValueError(f"checkpoint cameras {taken[env]} and {key} both match the env camera {env!r}; "
+                             "map one of them explicitly with --camera KEY=ENV_CAMERA")
+        taken[env] = key
+    return out
+
+
+def env_observation_to_lerobot(
+    obs: dict[str, Any], instruction: str, config: Any, cameras: Mapping[str, str] | None = None
+) -> dict[str, Any]:
+    """See :meth:`LeRobotPolicy.to_observation`. Raises ValueError for a state of the wrong width, a camera
+    that cannot be matched, or a matched camera the observation lacks (render the env: ``render=True``)."""
     if "state" not in obs:
         raise ValueError("observation has no 'state'")
     state = torch.as_tensor(obs["state"], dtype=torch.float32).reshape(-1)
@@ -279,9 +368,12 @@ def env_observation_to_lerobot(obs: dict[str, Any], instruction: str, config: An
     if state.shape[0] != want:
         raise ValueError(f"observation state has {state.shape[0]} dims, the checkpoint expects {want}")
     out: dict[str, Any] = {"observation.state": state, "task": instruction}
-    cameras = list(config.image_features)
-    images = [obs[k] for k in ("image", "wrist_image") if obs.get(k) is not None]
-    for key, image in zip(cameras, images, strict=False):
+    for key, env_key in match_cameras(list(config.image_features), cameras).items():
+        image = obs.get(env_key)
+        if image is None:
+            have = [k for k in CAMERA_ALIASES if obs.get(k) is not None]
+            raise ValueError(f"the checkpoint's camera {key} is the env camera {env_key!r}, which the observation "
+                             f"lacks (it has {have or 'no camera'}; build the env with render=True)")
         img = torch.as_tensor(image)
         if img.dim() != 3 or img.shape[-1] != 3:
             raise ValueError(f"expected an HxWx3 image for {key}, got shape {tuple(img.shape)}")
