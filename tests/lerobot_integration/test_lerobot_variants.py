@@ -110,3 +110,88 @@ def test_pathway_training_moves_only_echo_and_lowers_held_out_loss(world, kind):
     finally:
         if bank is not None:
             bank.close()
+
+
+def _loading(kind, tiny):
+    import contextlib
+
+    from echo_vla.policies.lerobot_tiny import tiny_backbones
+
+    # a tiny pi0/pi0.5 checkpoint names the full-size Gemma variants: reload it with the narrow backbones
+    return tiny_backbones(kind, tiny.folder, tiny.spec) if kind != "smolvla" else contextlib.nullcontext()
+
+
+def _save_all(world, kind, tmp_path):
+    """The tiny checkpoint, the HAE and one trained pathway per ECHO variant, saved as a user would."""
+    from echo_vla.hae import save_hae
+
+    w = world["kinds"][kind]
+    tiny = w["tiny"]
+    ckpt = tmp_path / "ckpt"
+    for part in (tiny.policy, tiny.preprocessor, tiny.postprocessor):
+        part.save_pretrained(ckpt)
+    hae_dir = save_hae(w["hae"], tmp_path / "hae")
+    pathways = {}
+    for v in VARIANTS[1:]:
+        echo, bank, hist = _trained(world, kind, v, steps=8)
+        if bank is not None:
+            bank.close()
+        assert hist["moved"], v
+        pathways[v] = echo.save(tmp_path / "pathway" / v)
+    return ckpt, hae_dir, pathways
+
+
+class _Recording(LeRobotBatchPolicy):
+    """Keeps every chunk it plans (the actions the env executes come from these)."""
+
+    chunks: list[np.ndarray]
+
+    def act(self, observations):
+        out = super().act(observations)
+        self.chunks.append(out)
+        return out
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("kind", ["pi0", "pi05", "smolvla"])
+def test_every_variant_runs_through_eval_on_libero(world, kind, tmp_path):
+    from echo_vla.eval.lerobot import load_lerobot_stack
+    from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate_all
+    from echo_vla.policies.lerobot import load_lerobot_policy
+
+    pytest.importorskip("libero")
+    ckpt, hae_dir, pathways = _save_all(world, kind, tmp_path)
+    bank = world["kinds"][kind]["bank"]
+    with _loading(kind, world["kinds"][kind]["tiny"]):
+        lp = load_lerobot_policy(f"lerobot:{ckpt}", device="cpu")
+    stacks, chunks, specs = {}, {}, []
+    shared = MemoryBank.open(bank)  # one opener per bank: the retrieval variants share it
+    try:
+        for v in VARIANTS:
+            stacks[v] = load_lerobot_stack(lp, variant=v, **({} if v == "vanilla" else {
+                "hae": hae_dir, "pathway": pathways[v], "memory": None if v == "short_term" else shared}))
+            chunks[v] = []
+
+            def make(seed, st=stacks[v], sink=chunks[v]):
+                p = _Recording(st.lerobot_policy, st.echo, seed=seed, cameras=st.cameras)
+                p.chunks = sink
+                return p
+
+            specs.append(VariantSpec(v, make))
+        protocol = ProtocolConfig(tasks=["libero:libero_spatial:0"], seeds=[0], episodes=2, max_steps=4,
+                                  replan_every=2, env_kwargs={"render": True})
+        results = evaluate_all(specs, protocol, progress=False, log=None)
+    finally:
+        for st in stacks.values():
+            st.close()
+        shared.close()
+    assert [r.variant for r in results] == list(VARIANTS)
+    assert all(r.episodes == 2 and r.mean_steps == 4 for r in results)
+    for v in VARIANTS:
+        assert len(chunks[v]) == 2 and chunks[v][0].shape == (2, 4, 7)  # 4 steps, replanned every 2, 2 rows
+    for v in VARIANTS[1:]:
+        # the trained pathway steers the chunk from the first lookup on
+        diff = np.abs(chunks[v][0] - chunks["vanilla"][0]).max()
+        assert diff > 1e-5, (v, diff)
+    # the two trials have different seeded noise (and init states): their chunks differ
+    assert np.abs(chunks["vanilla"][0][0] - chunks["vanilla"][0][1]).max() > 1e-3

@@ -238,12 +238,14 @@ def check_variant_inputs(variant: str, *, hae: Any = None, memory: Any = None, p
 
 
 def load_lerobot_stack(policy: str | Any, *, variant: str = "vanilla", hae: str | Path | None = None,
-                       memory: str | Path | None = None, pathway: str | Path | None = None,
+                       memory: str | Path | Any | None = None, pathway: str | Path | None = None,
                        alpha_0: float | None = None, cameras: Mapping[str, str] | None = None,
                        device: str | None = None) -> LeRobotStack:
     """Open a LeRobot checkpoint (``lerobot:<repo-or-path>``, or an already loaded policy) with what
     ``variant`` needs: the HAE, the memory bank (retrieval variants) and the trained pathway.
 
+    ``memory`` is a bank folder (opened here, closed by :meth:`LeRobotStack.close`) or an open
+    ``MemoryBank`` (a bank admits one opener: variants evaluated together share it; the caller closes it).
     Raises ValueError for a missing or inapplicable input, an HAE whose ``in_dim`` is not the policy's
     width D, or a pathway trained for another ``D_expert``.
     """
@@ -261,11 +263,13 @@ def load_lerobot_stack(policy: str | Any, *, variant: str = "vanilla", hae: str 
     h = load_hae(hae)
     if int(h.in_dim) != width:
         raise ValueError(f"the HAE at {hae} encodes D={h.in_dim}, the policy's prefix width is D={width}")
-    bank = None
-    if memory is not None:
-        from echo_vla.memory.store import MemoryBank
+    from echo_vla.memory.store import MemoryBank
 
-        bank = MemoryBank.open(memory)
+    bank = own = None
+    if isinstance(memory, MemoryBank):
+        bank = memory
+    elif memory is not None:
+        bank = own = MemoryBank.open(memory)
     try:
         echo = EchoMemory.load(pathway, h, memory=bank, variant=variant, consolidate_on_end=False)
         if echo.expert_dim != expert_width:
@@ -275,10 +279,10 @@ def load_lerobot_stack(policy: str | Any, *, variant: str = "vanilla", hae: str 
             echo.injector.alpha_0 = float(alpha_0)
         echo.to(next(lp.policy.parameters()).device)
     except Exception:
-        if bank is not None:
-            bank.close()
+        if own is not None:
+            own.close()
         raise
-    return LeRobotStack(lp, variant, echo, bank, dict(cameras or {}))
+    return LeRobotStack(lp, variant, echo, own, dict(cameras or {}))
 
 
 # --------------------------------------------------------------------------------- memory collection
