@@ -1,0 +1,86 @@
+"""`echo-vla eval --policy lerobot:...` honours --variant/--hae/--memory/--pathway, and flags that do not
+apply are clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("lerobot")
+
+from lerobot_helpers import libero_spec, tiny_echo_config, tiny_hae, widths  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from echo_vla.cli import app  # noqa: E402
+from echo_vla.fusion import EchoMemory  # noqa: E402
+from echo_vla.hae import save_hae  # noqa: E402
+from echo_vla.policies.lerobot_tiny import build_tiny_policy  # noqa: E402
+
+pytestmark = pytest.mark.lerobot
+LIBERO = "libero:libero_spatial:0"
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    """A saved tiny SmolVLA (it reloads without patching), an HAE and a short-term pathway with a
+    non-zero proj (so ECHO visibly changes the actions)."""
+    import torch
+
+    root = tmp_path_factory.mktemp("lerobot-cli")
+    tiny = build_tiny_policy("smolvla", root / "tiny", spec=libero_spec(), seed=0)
+    for part in (tiny.policy, tiny.preprocessor, tiny.postprocessor):
+        part.save_pretrained(root / "ckpt")
+    width, expert = widths(tiny.policy)
+    hae = tiny_hae(width)
+    echo = EchoMemory(hae, expert, config=tiny_echo_config("short_term", alpha_0=0.5))
+    with torch.no_grad():
+        echo.injector.proj.weight.normal_(std=0.5, generator=torch.Generator().manual_seed(0))
+    return {"ckpt": root / "ckpt", "hae": save_hae(hae, root / "hae"), "pathway": echo.save(root / "pathway"),
+            "root": root}
+
+
+def _eval(*args):
+    return CliRunner().invoke(app, ["eval", "--quiet", *args])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--variant", "vanilla", "--hae", "h"], "--hae do(es) not apply to the vanilla variant"),
+    (["--variant", "vanilla", "--alpha-0", "0.1"], "--alpha-0 do(es) not apply to the vanilla variant"),
+    (["--variant", "echo", "--hae", "h", "--pathway", "p"], "variant 'echo' needs --memory"),
+    (["--variant", "short_term", "--hae", "h", "--pathway", "p", "--memory", "m"],
+     "--memory does not apply to variant 'short_term'"),
+    (["--variant", "bogus"], "unknown variant 'bogus'"),
+    (["--variant", "vanilla", "--object-slots", "3"], "--object-slots does not apply to lerobot"),
+    (["--variant", "vanilla", "--camera", "nonsense"], "expected CHECKPOINT_KEY=ENV_CAMERA"),
+])
+def test_flags_that_do_not_apply_are_clear_errors(saved, args, message):
+    res = _eval("--tasks", LIBERO, "--policy", f"lerobot:{saved['ckpt']}", *args)
+    assert res.exit_code == 2 and message in res.output.replace("\n", " ").replace("│", ""), res.output
+
+
+def test_remote_server_rejects_echo_flags(saved):
+    res = _eval("--tasks", LIBERO, "--policy", "ws://127.0.0.1:1", "--variant", "echo", "--replan-every", "2")
+    assert res.exit_code == 2 and "do(es) not apply to a remote server" in res.output.replace("\n", " ")
+
+
+def test_replan_every_beyond_the_chunk_and_unmatched_cameras_are_errors(saved):
+    res = _eval("--tasks", LIBERO, "--policy", f"lerobot:{saved['ckpt']}", "--variant", "vanilla",
+                "--replan-every", "5")
+    assert res.exit_code == 2 and "more than the policy's chunk of 4 actions" in res.output.replace("\n", " ")
+    res = _eval("--tasks", LIBERO, "--policy", f"lerobot:{saved['ckpt']}", "--variant", "vanilla",
+                "--camera", "observation.images.cam9=image")
+    assert res.exit_code == 2 and "does not have" in res.output.replace("\n", " ")
+
+
+@pytest.mark.sim
+def test_eval_cli_runs_vanilla_and_echo_on_libero(saved, tmp_path):
+    pytest.importorskip("libero")
+    common = ["--tasks", LIBERO, "--policy", f"lerobot:{saved['ckpt']}", "--episodes", "1", "--seeds", "0",
+              "--max-steps", "3", "--replan-every", "3", "--device", "cpu"]
+    res = _eval(*common, "--variant", "short_term", "--hae", str(saved["hae"]), "--pathway", str(saved["pathway"]),
+                "--out", str(tmp_path / "st"))
+    assert res.exit_code == 0, res.output
+    out = json.loads((tmp_path / "st" / "results.json").read_text())[0]
+    assert out["variant"] == "short_term" and out["episodes"] == 1 and out["mean_steps"] == 3
+    assert out["outcomes"][0]["lookups"] == 1  # one memory lookup for the one chunk of 3 actions
