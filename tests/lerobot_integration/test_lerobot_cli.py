@@ -84,3 +84,12 @@ def test_eval_cli_runs_vanilla_and_echo_on_libero(saved, tmp_path):
     out = json.loads((tmp_path / "st" / "results.json").read_text())[0]
     assert out["variant"] == "short_term" and out["episodes"] == 1 and out["mean_steps"] == 3
     assert out["outcomes"][0]["lookups"] == 1  # one memory lookup for the one chunk of 3 actions
+    lines = (tmp_path / "st" / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["trial"] == 0
+    table = json.loads((tmp_path / "st" / "table.json").read_text())
+    assert table["variants"][0]["episodes"] == 1 and len(table["variants"][0]["ci95"]) == 2
+    # a rerun finds the episode done: nothing is rolled out again, the same result comes back
+    res = _eval(*common, "--variant", "short_term", "--hae", str(saved["hae"]), "--pathway", str(saved["pathway"]),
+                "--out", str(tmp_path / "st"))
+    assert res.exit_code == 0, res.output
+    assert len((tmp_path / "st" / "episodes.jsonl").read_text().splitlines()) == 1

@@ -105,14 +105,24 @@ def eval_cmd(
             if stack.echo is not None and alpha_0 is not None:
                 stack.echo.injector.alpha_0 = float(alpha_0)
         try:
-            result = evaluate(VariantSpec(variant, stack.batch_policy), protocol, progress=not quiet)
+            # every episode is appended to episodes.jsonl as its block ends: a rerun resumes from there
+            result = evaluate(VariantSpec(variant, stack.batch_policy), protocol, progress=not quiet,
+                              episode_log=out / "episodes.jsonl")
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from None
         finally:
             stack.close()
+    from echo_vla.eval.episode_log import paired_markdown, paired_tables
+
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "results.json", [result.to_json()])
-    (out / "results.md").write_text(markdown_table([result]))
+    tables = paired_tables([result])
+    write_json(out / "table.json", tables)
+    (out / "results.md").write_text(markdown_table([result]) + "\n" + paired_markdown(tables))
     typer.echo(markdown_table([result]))
-    typer.echo(f"Written: {out / 'results.json'}, {out / 'results.md'}")
+    typer.echo(paired_markdown(tables))
+    typer.echo(f"Written: {out / 'results.json'}, {out / 'table.json'}, {out / 'results.md'}"
+               + ("" if policy.startswith(("ws://", "wss://")) else f", {out / 'episodes.jsonl'}"))
 
 
 def parse_camera_map(items: list[str]) -> dict[str, str]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
@@ -84,7 +85,8 @@ def noise_seed(seed: int, trial: int) -> int:
 
 def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, progress: bool = True,
                  log: Callable[[str], None] | None = print,
-                 traces: dict[str, list[dict[str, Any]]] | None = None) -> list[VariantResult]:
+                 traces: dict[str, list[dict[str, Any]]] | None = None,
+                 episode_log: str | Path | None = None) -> list[VariantResult]:
     """Run every variant through the protocol; one result per variant, in order.
 
     Trials of one task (all seeds together) run as one batch, and the environments built for a batch serve
@@ -92,9 +94,17 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
     maps a variant name to a list that receives its per-lookup retrieval traces (tagged with task, seed and
     episode) when its policy records them (``TinyPi0BatchPolicy(record_traces=True)``). At most ``batch``
     environments are open at a time (a LIBERO environment holds ~0.5 GB).
+
+    ``episode_log``: a JSONL file (:class:`~echo_vla.eval.episode_log.EpisodeLog`) that receives every
+    episode as its block finishes; episodes already in it are not run again, so an interrupted run resumes
+    where it stopped. A resumed block runs only its missing rows, each with its own seeded noise and init
+    state (a batched float result can differ from the full block's in the last bits).
     """
     from echo_vla.envs import make_env
 
+    from .episode_log import EpisodeLog, protocol_fingerprint
+
+    book = EpisodeLog(episode_log, protocol_fingerprint(protocol)) if episode_log is not None else None
     outcomes: dict[str, list[EpisodeOutcome]] = {v.name: [] for v in variants}
     total = len(protocol.tasks) * len(protocol.seeds) * protocol.episodes * len(variants)
     bar = tqdm(total=total, desc="eval", unit="ep", disable=not progress, leave=False)
@@ -102,14 +112,28 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
         rows = [(int(seed), trial, env_seed) for seed in protocol.seeds
                 for trial, env_seed in enumerate(protocol.env_seeds(task, int(seed)))]
         libero = task.startswith("libero:")
+        if book is not None and all(book.done((v.name, task, r[0], r[1])) for v in variants for r in rows):
+            for v in variants:  # finished before an interruption: no environment to build
+                outcomes[v.name].extend(book.outcomes[(v.name, task, r[0], r[1])] for r in rows)
+            bar.update(len(rows) * len(variants))
+            continue
         # one set of environments per task serves every block and variant (every run_batch resets them)
         n_envs = min(protocol.batch, len(rows))
         task_envs = [make_env(task, **protocol.env_kwargs) for _ in range(n_envs)]
         try:
             for start in range(0, len(rows), protocol.batch):
-                block = rows[start: start + protocol.batch]
-                envs = task_envs[: len(block)]
+                full = rows[start: start + protocol.batch]
                 for v in variants:
+                    block = full
+                    if book is not None:
+                        for seed, trial, _ in full:
+                            if book.done((v.name, task, seed, trial)):
+                                outcomes[v.name].append(book.outcomes[(v.name, task, seed, trial)])
+                        block = [r for r in full if not book.done((v.name, task, r[0], r[1]))]
+                        bar.update(len(full) - len(block))
+                        if not block:
+                            continue
+                    envs = task_envs[: len(block)]
                     policy = v.make(block[0][0])
                     try:
                         res = run_batch(task, [r[2] for r in block], policy, replan_every=protocol.replan_every,
@@ -121,9 +145,11 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
                         close = getattr(policy, "close", None)
                         if close is not None:
                             close()
-                    for (seed, trial, _), ep in zip(block, res.episodes, strict=True):
-                        outcomes[v.name].append(EpisodeOutcome(v.name, task, seed, trial, bool(ep.success),
-                                                               ep.num_steps, res.lookups))
+                    new = [EpisodeOutcome(v.name, task, seed, trial, bool(ep.success), ep.num_steps, res.lookups)
+                           for (seed, trial, _), ep in zip(block, res.episodes, strict=True)]
+                    outcomes[v.name].extend(new)
+                    if book is not None:
+                        book.append(new)
                     if traces is not None and v.name in traces and recorded:
                         for tr in recorded:
                             seed, trial, _ = block[tr["row"]]
@@ -145,7 +171,7 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
 
 
 def evaluate(variant: VariantSpec, protocol: ProtocolConfig, *, progress: bool = True,
-             traces: list[dict[str, Any]] | None = None) -> VariantResult:
+             traces: list[dict[str, Any]] | None = None, episode_log: str | Path | None = None) -> VariantResult:
     """One variant through the protocol (see :func:`evaluate_all`)."""
     sink = {variant.name: traces} if traces is not None else None
-    return evaluate_all([variant], protocol, progress=progress, log=None, traces=sink)[0]
+    return evaluate_all([variant], protocol, progress=progress, log=None, traces=sink, episode_log=episode_log)[0]
