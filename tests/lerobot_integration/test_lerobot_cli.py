@@ -93,3 +93,57 @@ def test_eval_cli_runs_vanilla_and_echo_on_libero(saved, tmp_path):
                 "--out", str(tmp_path / "st"))
     assert res.exit_code == 0, res.output
     assert len((tmp_path / "st" / "episodes.jsonl").read_text().splitlines()) == 1
+
+
+def test_train_pathway_cli_on_a_lerobot_dataset(saved, tmp_path):
+    from lerobot_helpers import write_dataset
+
+    data = write_dataset(tmp_path / "dataset", episodes=5, frames=6)
+    res = CliRunner().invoke(app, ["lerobot", "train-pathway", "--policy", f"lerobot:{saved['ckpt']}",
+                                   "--dataset", str(data), "--hae", str(saved["hae"]), "--variant", "short_term",
+                                   "--out", str(tmp_path / "pw"), "--steps", "30", "--lr", "3e-3", "--stride", "2",
+                                   "--alpha-0", "0.5", "--heads", "2", "--k-ret", "2", "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.output[res.output.rindex("{\"out\""):].splitlines()[0])
+    assert summary["moved"] > 0 and summary["val_loss"] < summary["base_val_loss"]
+    assert (tmp_path / "pw" / "echo.safetensors").is_file()
+    # a retrieval variant without a bank is a clear error
+    res = CliRunner().invoke(app, ["lerobot", "train-pathway", "--policy", f"lerobot:{saved['ckpt']}",
+                                   "--dataset", str(data), "--hae", str(saved["hae"]), "--variant", "echo",
+                                   "--out", str(tmp_path / "pw2")])
+    assert res.exit_code == 2 and "needs --memory" in res.output.replace("\n", " ")
+
+
+def test_hae_pairs_and_build_memory_cli_from_recorded_episodes(tmp_path):
+    import numpy as np
+    from lerobot_helpers import ScriptedEnv
+    from safetensors.torch import load_file
+
+    from echo_vla.envs import EpisodeWriter
+    from echo_vla.eval.lerobot import CollectConfig, LeRobotBatchPolicy, record_rollouts
+    from echo_vla.hae import save_hae
+    from echo_vla.memory.store import MemoryBank
+
+    tiny = build_tiny_policy("pi05", tmp_path / "tiny", spec=libero_spec(), seed=0)
+    policy = LeRobotBatchPolicy(tiny)
+    try:
+        eps = record_rollouts(policy, CollectConfig(tasks=["scripted:pick"], episodes=2, replan_every=2),
+                              envs={"scripted:pick": [ScriptedEnv(True), ScriptedEnv(True)]})
+    finally:
+        policy.close()
+    writer = EpisodeWriter(tmp_path / "eps")
+    for ep in eps:
+        writer.write(ep)
+    res = CliRunner().invoke(app, ["lerobot", "hae-pairs", str(tmp_path / "eps"), "--out", str(tmp_path / "pairs.st")])
+    assert res.exit_code == 0, res.output
+    pairs = load_file(str(tmp_path / "pairs.st"))
+    assert pairs["parents"].shape == pairs["children"].shape == (4, 64)  # 2 episodes x 2 transitions, D = 64
+    np.testing.assert_allclose(pairs["children"][0].numpy(), eps[0].hidden[eps[0].events[0].step])
+    hae_dir = save_hae(tiny_hae(64), tmp_path / "hae")
+    # insertion only: no de-duplication, so every committed transition is in the tree
+    res = CliRunner().invoke(app, ["lerobot", "build-memory", str(tmp_path / "eps"), "--hae", str(hae_dir),
+                                   "--out", str(tmp_path / "bank"), "--horizon", "4", "--insertion-only"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output[res.output.rindex('{"entries"'):].splitlines()[0])["entries"] == 4
+    with MemoryBank.open(tmp_path / "bank") as bank:
+        assert len(bank) == 4

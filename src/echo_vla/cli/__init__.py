@@ -15,7 +15,7 @@ app = typer.Typer(
 )
 
 # Each module defines `register(app: typer.Typer) -> None`.
-_VERB_MODULES = ("hae", "memory", "envs", "policy", "serve", "viz", "eval")
+_VERB_MODULES = ("hae", "memory", "envs", "policy", "serve", "viz", "eval", "lerobot")
 
 
 def _register_all() -> None:

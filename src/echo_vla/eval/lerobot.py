@@ -317,25 +317,15 @@ class CollectReport:
     episode_dir: str | None
 
 
-def collect_memory(policy: LeRobotBatchPolicy, hae: Any, bank_path: str | Path, config: CollectConfig, *,
-                   episode_dir: str | Path | None = None, envs: Mapping[str, Sequence[Any]] | None = None,
-                   log: Any = print) -> CollectReport:
-    """Roll ``policy`` out on ``config.tasks``, capture ``h`` at every step (the sub-goal transition frames
-    are the ones memory keeps), judge each episode, and commit the transitions of the verified successes
-    to a new bank at ``bank_path`` (encoded by ``hae``; each entry's action chunk is the policy's own).
-
-    ``episode_dir`` also stores every episode (hidden states included) for HAE training. ``envs`` maps a
-    task to already-built environments (one per episode; tests pass scripted ones). Raises ValueError when
-    no episode is usable (nothing would land in the bank).
-    """
-    from echo_vla.envs import EpisodeWriter
-
-    from .pipeline import build_bank, memory_entries, usable
+def record_rollouts(policy: LeRobotBatchPolicy, config: CollectConfig, *,
+                    envs: Mapping[str, Sequence[Any]] | None = None) -> list[Any]:
+    """Roll ``policy`` out on ``config.tasks`` recording ``h`` at every step, the judge's sub-goal events and
+    its verdict (``Episode.verified``). ``envs`` maps a task to already-built environments (one per
+    episode; tests pass scripted ones)."""
     from .protocols import noise_seed
     from .rollouts import run_batch
 
     episodes = []
-    writer = EpisodeWriter(episode_dir) if episode_dir is not None else None
     for task in config.tasks:
         seeds = list(range(config.init_offset, config.init_offset + config.episodes))
         libero = task.startswith("libero:")
@@ -346,20 +336,60 @@ def collect_memory(policy: LeRobotBatchPolicy, hae: Any, bank_path: str | Path, 
                         init_states=seeds if libero else None)
         for i, ep in enumerate(res.episodes):
             ep.episode_id = f"{task.replace(':', '_')}-{config.seed}-{seeds[i]}"
-            if writer is not None:
-                writer.write(ep)
         episodes += res.episodes
+    return episodes
+
+
+def hae_pairs(episodes: Sequence[Any], recon_stride: int = 5) -> dict[str, torch.Tensor]:
+    """``{"parents", "children", "recon"}`` for ``echo-vla train-hae --data``: per usable episode, the
+    instruction state as parent of each sub-goal transition state, and every ``recon_stride``-th state."""
+    from .pipeline import usable
+
     good = usable(episodes)
-    report = CollectReport(len(episodes), sum(e.success for e in episodes), sum(bool(e.verified) for e in episodes),
-                           0, None, None if episode_dir is None else str(episode_dir))
-    if log is not None:
-        log(f"collected {report.episodes} episodes: {report.successes} successful, {report.verified} verified, "
-            f"{len(good)} usable")
+    if not good:
+        raise ValueError("no verified successful episode with sub-goal transitions: no HAE pairs")
+    parents, children, recon = [], [], []
+    for ep in good:
+        for ev in ep.events:
+            parents.append(ep.instruction_hidden)
+            children.append(ep.hidden[ev.step])
+        recon.append(ep.hidden[::recon_stride])
+    return {"parents": torch.from_numpy(np.stack(parents)).float(),
+            "children": torch.from_numpy(np.stack(children)).float(),
+            "recon": torch.from_numpy(np.concatenate(recon)).float()}
+
+
+def bank_from_episodes(episodes: Sequence[Any], hae: Any, bank_path: str | Path, horizon: int, *,
+                       consolidate: bool = True) -> int:
+    """Commit the sub-goal transitions of the verified successful episodes to a new bank (encoded by
+    ``hae``); returns the number of entries. Raises ValueError when no episode is usable."""
+    from .pipeline import build_bank, memory_entries, usable
+
+    good = usable(episodes)
     if not good:
         raise ValueError(f"none of the {len(episodes)} episodes succeeded and passed the judge's check: no memory "
                          "to commit (more episodes, another judge, or a better policy)")
-    entries = memory_entries(hae, good, policy.chunk_size)
-    bank = build_bank(bank_path, entries, consolidate=config.consolidate)
-    bank.close()
-    report.entries, report.bank = len(entries), str(bank_path)
+    entries = memory_entries(hae, good, horizon)
+    build_bank(bank_path, entries, consolidate=consolidate).close()
+    return len(entries)
+
+
+def collect_memory(policy: LeRobotBatchPolicy, hae: Any, bank_path: str | Path, config: CollectConfig, *,
+                   episode_dir: str | Path | None = None, envs: Mapping[str, Sequence[Any]] | None = None,
+                   log: Any = print) -> CollectReport:
+    """:func:`record_rollouts`, then :func:`bank_from_episodes` at ``bank_path`` (each entry's action chunk
+    is the policy's own). ``episode_dir`` also stores every episode (hidden states included)."""
+    from echo_vla.envs import EpisodeWriter
+
+    episodes = record_rollouts(policy, config, envs=envs)
+    if episode_dir is not None:
+        writer = EpisodeWriter(episode_dir)
+        for ep in episodes:
+            writer.write(ep)
+    report = CollectReport(len(episodes), sum(e.success for e in episodes), sum(bool(e.verified) for e in episodes),
+                           0, None, None if episode_dir is None else str(episode_dir))
+    if log is not None:
+        log(f"collected {report.episodes} episodes: {report.successes} successful, {report.verified} verified")
+    report.entries = bank_from_episodes(episodes, hae, bank_path, policy.chunk_size, consolidate=config.consolidate)
+    report.bank = str(bank_path)
     return report
