@@ -62,6 +62,7 @@ def test_suites_list_official_task_sets():
     assert len(suites["metaworld_ml10_train"]) == 10 and len(suites["metaworld_ml10_test"]) == 5
     assert set(suites["metaworld_ml10_train"]).isdisjoint(suites["metaworld_ml10_test"])
     assert suites["libero_10"][3] == "libero:libero_10:3"
+    assert len(suites["libero_90"]) == 90 and suites["libero_90"][-1] == "libero:libero_90:89"  # cross-suite sources
     specs = expand_env_specs("mt10,libero:libero_goal:1")
     assert len(specs) == 11 and specs[-1] == "libero:libero_goal:1"
     union = expand_env_specs("mt10,ml10_train,ml10_test")  # overlapping suites: each task once

@@ -41,7 +41,8 @@ def demo_cmd(
 
 
 def eval_cmd(
-    tasks: str = typer.Option(..., "--tasks", help="Comma-separated env specs, e.g. metaworld:reach-v3,metaworld:push-v3"),
+    tasks: str = typer.Option(..., "--tasks", help="Comma-separated env specs and/or suite names, e.g. "
+                              "metaworld:reach-v3,metaworld:push-v3 or libero_spatial,libero_object,libero_goal,libero_10"),
     policy: str = typer.Option(..., "--policy", help="TinyPi0 checkpoint folder (e.g. runs/demo/policy/policy), "
                                "lerobot:<repo-or-path> (pi0, pi0.5, SmolVLA; docs/lerobot.md) or ws://host:port."),
     variant: str | None = typer.Option(None, "--variant", help="vanilla|short_term|flat_knn|hyperbolic_knn|cone_tree"
@@ -72,8 +73,13 @@ def eval_cmd(
     from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate
     from echo_vla.eval.results import markdown_table, write_json
 
+    from echo_vla.envs import expand_env_specs
+
     seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-    task_list = [t.strip() for t in tasks.split(",") if t.strip()]
+    try:  # suite names expand to their tasks: --tasks libero_spatial,libero_object,libero_goal,libero_10
+        task_list = expand_env_specs(tasks)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
     if policy.startswith(("ws://", "wss://")):
         given = {"--variant": variant, "--hae": hae, "--memory": memory, "--pathway": pathway, "--alpha-0": alpha_0,
                  "--replan-every": replan_every, "--camera": camera or None, "--device": device,

@@ -64,13 +64,14 @@ def expert_for(env: Env) -> Policy:
 
 def list_suites() -> dict[str, list[str]]:
     """Suite name -> environment specs. Meta-World lists need nothing installed; LIBERO suites list
-    ``libero:<suite>:<i>`` for their 10 tasks (instructions via ``list_suite_tasks``)."""
+    ``libero:<suite>:<i>`` for their 10 tasks (LIBERO-90: 90; instructions via ``list_suite_tasks``)."""
     from .libero import SUITES as LIBERO_SUITES
     from .metaworld import SUITES as MW_SUITES
 
     out = {f"metaworld_{k}": [f"metaworld:{t}" for t in v] for k, v in MW_SUITES.items()}
     for suite in LIBERO_SUITES:
         out[suite] = [f"libero:{suite}:{i}" for i in range(10)]
+    out["libero_90"] = [f"libero:libero_90:{i}" for i in range(90)]  # the cross-suite protocol's source tasks
     return out
 
 
