@@ -70,10 +70,9 @@ def eval_cmd(
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Evaluate one policy + ECHO variant with the standard protocol; writes results.json and results.md."""
+    from echo_vla.envs import expand_env_specs
     from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate
     from echo_vla.eval.results import markdown_table, write_json
-
-    from echo_vla.envs import expand_env_specs
 
     seed_list = [int(s) for s in seeds.split(",") if s.strip()]
     try:  # suite names expand to their tasks: --tasks libero_spatial,libero_object,libero_goal,libero_10

@@ -44,6 +44,10 @@ class ProtocolConfig:
     heldout_offset: int = MW_EVAL_VARIANTS.start
     init_offset: int = 0  # LIBERO: trial i uses init state init_offset + i
     env_kwargs: dict[str, Any] = field(default_factory=dict)  # for make_env (e.g. LIBERO object_state)
+    # simulators on workers, the policy batched here (echo_vla.eval.distributed); results do not depend on it
+    workers: int = 1
+    backend: str = "auto"  # auto | ray | process | local
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -54,6 +58,13 @@ class ProtocolConfig:
             raise ValueError("the protocol needs at least one seed")
         if self.init_offset < 0:
             raise ValueError(f"init_offset must be >= 0, got {self.init_offset}")
+        self.distribution()  # validates workers / backend / ray_address
+
+    def distribution(self) -> Any:
+        """The :class:`~echo_vla.eval.distributed.DistributedConfig` of this protocol."""
+        from .distributed import DistributedConfig
+
+        return DistributedConfig(workers=self.workers, backend=self.backend, address=self.ray_address)
 
     def env_seeds(self, task: str, seed: int) -> list[int]:
         """Environment seeds of the trials of ``task`` under evaluation seed ``seed``.
@@ -100,8 +111,7 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
     where it stopped. A resumed block runs only its missing rows, each with its own seeded noise and init
     state (a batched float result can differ from the full block's in the last bits).
     """
-    from echo_vla.envs import make_env
-
+    from .distributed import EnvPool
     from .episode_log import EpisodeLog, protocol_fingerprint
 
     book = EpisodeLog(episode_log, protocol_fingerprint(protocol)) if episode_log is not None else None
@@ -119,7 +129,8 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
             continue
         # one set of environments per task serves every block and variant (every run_batch resets them)
         n_envs = min(protocol.batch, len(rows))
-        task_envs = [make_env(task, **protocol.env_kwargs) for _ in range(n_envs)]
+        pool = EnvPool(task, n_envs, protocol.distribution(), protocol.env_kwargs)
+        task_envs = pool.envs
         try:
             for start in range(0, len(rows), protocol.batch):
                 full = rows[start: start + protocol.batch]
@@ -160,8 +171,7 @@ def evaluate_all(variants: Sequence[VariantSpec], protocol: ProtocolConfig, *, p
                     bar.update(len(block))
                     bar.set_postfix(variant=v.name)
         finally:
-            for env in task_envs:
-                env.close()
+            pool.close()
     bar.close()
     results = [aggregate(v.name, outcomes[v.name]) for v in variants]
     if log is not None:

@@ -179,8 +179,11 @@ def run_batch(
     t0 = time.perf_counter()
     try:
         inits = list(init_states) if init_states is not None else [None] * B
-        obs = [env.reset(seed=int(s), init_state=None if i is None else int(i))
-               for env, s, i in zip(envs, seeds, inits, strict=True)]
+        # environments on workers (echo_vla.eval.distributed) reset and step concurrently: every request
+        # goes out before the first reply is awaited
+        waits = [_reset_async(env, int(s), None if i is None else int(i)) for env, s, i in zip(envs, seeds, inits,
+                                                                                             strict=True)]
+        obs = [w() for w in waits]
         instruction = envs[0].instruction
         extra: dict[str, Any] = {}
         params = _reset_params(policy)
@@ -225,15 +228,16 @@ def run_batch(
                     hook(step, ~done)
             if record:
                 hid = policy.hidden(inputs)
-            for b in range(B):
-                if done[b]:
-                    continue
-                a = chunk[b, cursor].astype(np.float32)
+            active = [b for b in range(B) if not done[b]]
+            acts = {b: chunk[b, cursor].astype(np.float32) for b in active}
+            replies = [_step_async(envs[b], acts[b]) for b in active]
+            for b, reply in zip(active, replies, strict=True):
+                a = acts[b]
                 states[b].append(current[b])
                 actions[b].append(a)
                 if record:
                     hiddens[b].append(hid[b])
-                o, _, d, _ = envs[b].step(a)
+                o, _, d, _ = reply()
                 obs[b] = o
                 if record:
                     trackers[b].update(len(states[b]) - 1, o)
@@ -269,6 +273,20 @@ def run_batch(
         if own_envs:
             for env in envs:
                 env.close()
+
+
+def _reset_async(env: Any, seed: int, init_state: int | None) -> Any:
+    if hasattr(env, "reset_async"):
+        return env.reset_async(seed=seed, init_state=init_state)
+    obs = env.reset(seed=seed, init_state=init_state)
+    return lambda: obs
+
+
+def _step_async(env: Any, action: np.ndarray) -> Any:
+    if hasattr(env, "step_async"):
+        return env.step_async(action)
+    out = env.step(action)
+    return lambda: out
 
 
 def _reset_params(policy: Any) -> set[str]:
