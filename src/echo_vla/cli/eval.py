@@ -66,6 +66,12 @@ def eval_cmd(
                                      "--camera observation.images.cam0=image (repeatable)."),
     device: str | None = typer.Option(None, "--device", help="lerobot: torch device (default: the checkpoint's)."),
     batch: int = typer.Option(32, "--batch", min=1, help="Trials of one task stepped together (one policy call)."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Simulator workers (the policy stays in this process "
+                                "and batches across all of them); 1: every simulator in this process."),
+    backend: str = typer.Option("auto", "--backend", help="auto (ray if installed, else local processes) | ray | "
+                                "process | local."),
+    ray_address: str | None = typer.Option(None, "--ray-address", help="A Ray cluster to run the simulator workers "
+                                           "on (default: ray.init() on this machine)."),
     out: Path = typer.Option(Path("runs/eval"), "--out", help="Folder for results.json / results.md."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
@@ -82,7 +88,8 @@ def eval_cmd(
     if policy.startswith(("ws://", "wss://")):
         given = {"--variant": variant, "--hae": hae, "--memory": memory, "--pathway": pathway, "--alpha-0": alpha_0,
                  "--replan-every": replan_every, "--camera": camera or None, "--device": device,
-                 "--object-slots": object_slots or None}
+                 "--object-slots": object_slots or None, "--workers": None if workers == 1 else workers,
+                 "--ray-address": ray_address}
         extra = [k for k, v in given.items() if v is not None]
         if extra:
             raise typer.BadParameter(f"{', '.join(extra)} do(es) not apply to a remote server (ws://): the server "
@@ -93,7 +100,7 @@ def eval_cmd(
         if policy.startswith("lerobot:"):
             stack, protocol = _lerobot_stack(policy, variant, hae, memory, pathway, alpha_0, camera, device,
                                              object_slots, task_list, seed_list, episodes, max_steps,
-                                             replan_every or 5, init_offset, batch)
+                                             replan_every or 5, init_offset, batch, workers, backend, ray_address)
         else:
             from echo_vla.eval.stack import load_stack
 
@@ -103,7 +110,8 @@ def eval_cmd(
                 protocol = ProtocolConfig(tasks=task_list, seeds=seed_list, episodes=episodes, max_steps=max_steps,
                                           replan_every=replan_every or 5, init_offset=init_offset, batch=batch,
                                           env_kwargs={"object_state": True, "object_slots": object_slots}
-                                          if object_slots else {})
+                                          if object_slots else {}, workers=workers, backend=backend,
+                                          ray_address=ray_address)
                 stack = load_stack(policy, variant=variant, hae=hae, memory=memory, pathway=pathway)
             except ValueError as exc:
                 raise typer.BadParameter(str(exc)) from None
@@ -143,7 +151,8 @@ def parse_camera_map(items: list[str]) -> dict[str, str]:
 
 
 def _lerobot_stack(policy, variant, hae, memory, pathway, alpha_0, camera, device, object_slots, task_list,
-                   seed_list, episodes, max_steps, replan_every, init_offset, batch):
+                   seed_list, episodes, max_steps, replan_every, init_offset, batch, workers=1, backend="auto",
+                   ray_address=None):
     """The LeRobot stack and its protocol for `eval`; every problem is a BadParameter naming it."""
     from echo_vla.eval.lerobot import check_variant_inputs, load_lerobot_stack
     from echo_vla.eval.protocols import ProtocolConfig
@@ -156,7 +165,8 @@ def _lerobot_stack(policy, variant, hae, memory, pathway, alpha_0, camera, devic
         check_variant_inputs(variant, hae=hae, memory=memory, pathway=pathway, alpha_0=alpha_0)
         protocol = ProtocolConfig(tasks=task_list, seeds=seed_list, episodes=episodes, max_steps=max_steps,
                                   replan_every=replan_every, init_offset=init_offset, batch=batch,
-                                  env_kwargs={"render": True})
+                                  env_kwargs={"render": True}, workers=workers, backend=backend,
+                                  ray_address=ray_address)
         stack = load_lerobot_stack(policy, variant=variant, hae=hae, memory=memory, pathway=pathway,
                                    alpha_0=alpha_0, cameras=cameras, device=device)
     except ValueError as exc:
