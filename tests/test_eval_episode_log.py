@@ -85,3 +85,22 @@ def test_paired_tables_give_wilson_intervals_and_mcnemar_against_the_baseline():
     assert e["vs_baseline"]["p_value"] == pytest.approx(2 * 0.5 ** 10)
     md = paired_markdown(tables, title="t")
     assert "| echo | 70.0% | [48.1, 85.5] | 20 | 10/0 | 0.00195 | +50.0" in md
+
+
+def test_compare_cli_pairs_runs_on_their_episodes(tmp_path):
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    for variant, wins in (("vanilla", range(2)), ("echo", range(6))):
+        log = EpisodeLog(tmp_path / variant / "episodes.jsonl", "fp")
+        log.append(EpisodeOutcome(variant, "t", 0, i, i in wins, 5) for i in range(10))
+    res = CliRunner().invoke(app, ["compare", str(tmp_path / "vanilla"), str(tmp_path / "echo"),
+                                   "--out", str(tmp_path / "cmp")])
+    assert res.exit_code == 0, res.output
+    table = json.loads((tmp_path / "cmp" / "comparison.json").read_text())
+    echo = table["variants"][1]
+    assert table["baseline"] == "vanilla" and echo["vs_baseline"]["wins"] == 4 and echo["vs_baseline"]["losses"] == 0
+    assert echo["vs_baseline"]["p_value"] == pytest.approx(0.125)
+    res = CliRunner().invoke(app, ["compare", str(tmp_path)])
+    assert res.exit_code == 2 and "no episodes.jsonl" in res.output

@@ -11,6 +11,7 @@ def register(app: typer.Typer) -> None:
     app.command(name="demo")(demo_cmd)
     app.command(name="eval")(eval_cmd)
     app.command(name="ablate")(ablate_cmd)
+    app.command(name="compare")(compare_cmd)
 
 
 def demo_cmd(
@@ -270,3 +271,38 @@ def _eval_external(policy: str, tasks: str, episodes: int, seeds: str, max_steps
             close()
         bar.close()
     return aggregate(name, outcomes)
+
+
+def compare_cmd(
+    runs: list[Path] = typer.Argument(..., help="`eval` output folders (each with its episodes.jsonl)."),
+    baseline: str | None = typer.Option(None, "--baseline", help="Variant the others are paired against "
+                                        "(default: the first run's)."),
+    out: Path | None = typer.Option(None, "--out", help="Folder for comparison.json / comparison.md."),
+) -> None:
+    """Paired comparison of `eval` runs on the same episodes: success with 95% Wilson CIs, exact McNemar p
+    and the paired difference with its bootstrap 95% CI against the baseline."""
+    import json
+
+    from echo_vla.eval.episode_log import paired_markdown, paired_tables
+    from echo_vla.eval.results import EpisodeOutcome, aggregate, write_json
+
+    by_variant: dict[str, list[EpisodeOutcome]] = {}
+    for run in runs:
+        log = run / "episodes.jsonl"
+        if not log.is_file():
+            raise typer.BadParameter(f"{run} has no episodes.jsonl (not an `echo-vla eval` output folder)")
+        for line in log.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                by_variant.setdefault(r["variant"], []).append(EpisodeOutcome(
+                    r["variant"], r["task"], int(r["seed"]), int(r["trial"]), bool(r["success"]), int(r["steps"]),
+                    int(r.get("lookups", 0))))
+    try:
+        tables = paired_tables([aggregate(v, o) for v, o in by_variant.items()], baseline=baseline)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    md = paired_markdown(tables, title="Paired comparison")
+    typer.echo(md)
+    if out is not None:
+        write_json(out / "comparison.json", tables)
+        (out / "comparison.md").write_text(md)
