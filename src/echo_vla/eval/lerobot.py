@@ -27,6 +27,17 @@ import torch
 from echo_vla.policies.base import BackboneAdapter
 
 
+class CpuBridge:
+    """Runs a CPU ``ResidualSource`` (an ``EchoMemory``: its bank, retriever and numpy fast path live on the
+    CPU) for a policy on another device: ``h`` comes to the CPU, the adapter moves the residual back."""
+
+    def __init__(self, source: Any) -> None:
+        self.source = source
+
+    def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
+        return self.source.residual(h.detach().cpu(), h_mask.cpu(), suffix.detach()[:, :1].cpu())
+
+
 class NullResidual:
     """A ``ResidualSource`` that adds nothing: the vanilla variant keeps an adapter only to read ``h``."""
 
@@ -72,7 +83,10 @@ class LeRobotBatchPolicy:
         self.generator = torch.Generator().manual_seed(int(seed))
         self.row_generators: list[torch.Generator] | None = None
         self.policy.eval()
-        self.adapter = adapter_for(self.policy).attach(self.policy, echo if echo is not None else NullResidual())
+        source: Any = NullResidual() if echo is None else echo
+        if echo is not None and self.device.type != "cpu":
+            source = CpuBridge(echo)
+        self.adapter = adapter_for(self.policy).attach(self.policy, source)
         self.instruction = ""
         self.lookups = 0
         self._instruction_hidden: np.ndarray | None = None
@@ -277,7 +291,7 @@ def load_lerobot_stack(policy: str | Any, *, variant: str = "vanilla", hae: str 
                              f"action expert is D_expert={expert_width}")
         if alpha_0 is not None:
             echo.injector.alpha_0 = float(alpha_0)
-        echo.to(next(lp.policy.parameters()).device)
+        echo.cpu()  # ECHO runs on the CPU next to its bank (LeRobotBatchPolicy bridges a GPU policy to it)
     except Exception:
         if own is not None:
             own.close()
