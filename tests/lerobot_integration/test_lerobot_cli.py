@@ -147,3 +147,27 @@ def test_hae_pairs_and_build_memory_cli_from_recorded_episodes(tmp_path):
     assert json.loads(res.output[res.output.rindex('{"entries"'):].splitlines()[0])["entries"] == 4
     with MemoryBank.open(tmp_path / "bank") as bank:
         assert len(bank) == 4
+
+
+def test_gpu_check_dry_run_on_the_cpu(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from echo_vla.fusion import VARIANTS
+
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "gpu_check.json"
+    proc = subprocess.run(["bash", str(root / "scripts" / "gpu_check.sh"), "--dry-run", "--python", sys.executable,
+                           "--out", str(out), "--memories", "500"], cwd=root, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["size"] == "tiny" and report["device"] == "cpu" and report["memories"] == 500
+    for kind in ("pi0", "smolvla"):
+        entry = report["policies"][kind]
+        assert list(entry["variants"]) == list(VARIANTS) and entry["D"] == 64
+        for v, row in entry["variants"].items():
+            assert row["p50_ms"] > 0 and row["repeats"] == 3
+            if v != "vanilla":
+                assert set(row["echo_ms"]) == {"encode", "retrieve", "fuse"}
