@@ -95,7 +95,7 @@ def eval_cmd(
         if extra:
             raise typer.BadParameter(f"{', '.join(extra)} do(es) not apply to a remote server (ws://): the server "
                                      "owns its policy, its ECHO and its replanning")
-        result = _eval_external(policy, tasks, episodes, seeds, max_steps, quiet, init_offset)
+        result = _eval_external(policy, ",".join(task_list), episodes, seeds, max_steps, quiet, init_offset)
     else:
         variant = variant or "echo"
         if policy.startswith("lerobot:"):
