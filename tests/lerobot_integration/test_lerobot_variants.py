@@ -195,3 +195,31 @@ def test_every_variant_runs_through_eval_on_libero(world, kind, tmp_path):
         assert diff > 1e-5, (v, diff)
     # the two trials have different seeded noise (and init states): their chunks differ
     assert np.abs(chunks["vanilla"][0][0] - chunks["vanilla"][0][1]).max() > 1e-3
+
+
+@pytest.mark.sim
+def test_ablate_cli_runs_table3_for_a_lerobot_checkpoint(world, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    pytest.importorskip("libero")
+    ckpt, hae_dir, pathways = _save_all(world, "smolvla", tmp_path)  # SmolVLA reloads without patching
+    out = tmp_path / "ablate"
+    args = ["ablate", "--policy", f"lerobot:{ckpt}", "--hae", str(hae_dir), "--memory",
+            str(world["kinds"]["smolvla"]["bank"]), "--pathways", str(tmp_path / "pathway"),
+            "--tasks", "libero:libero_spatial:0", "--episodes", "1", "--seeds", "0", "--max-steps", "2",
+            "--replan-every", "2", "--device", "cpu", "--out", str(out), "--quiet"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    results = json.loads((out / "results.json").read_text())
+    assert [r["variant"] for r in results] == list(VARIANTS) and all(r["episodes"] == 1 for r in results)
+    table = json.loads((out / "table.json").read_text())
+    assert table["baseline"] == "vanilla"
+    assert all(row["vs_baseline"]["pairs"] == 1 for row in table["variants"][1:])
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 6
+    # a missing pathway is named before anything runs
+    res = CliRunner().invoke(app, [*args[:7], "--pathways", str(tmp_path), *args[9:]])
+    assert res.exit_code == 2 and "has no trained pathway for" in res.output.replace("\n", " ")

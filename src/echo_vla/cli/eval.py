@@ -186,8 +186,30 @@ def ablate_cmd(
     seeds: str = typer.Option("0,1,2", "--seeds"),
     out: Path | None = typer.Option(None, "--out", help="Folder for the table (default: RUN/ablate)."),
     quiet: bool = typer.Option(False, "--quiet"),
+    policy: str | None = typer.Option(None, "--policy", help="lerobot:<repo-or-path>: ablate a LeRobot checkpoint "
+                                      "instead of a demo run (needs --hae, --memory, --pathways)."),
+    hae: Path | None = typer.Option(None, "--hae", help="lerobot: HAE checkpoint folder."),
+    memory: Path | None = typer.Option(None, "--memory", help="lerobot: the consolidated bank (flat_knn, "
+                                       "hyperbolic_knn, echo)."),
+    memory_inserted: Path | None = typer.Option(None, "--memory-inserted", help="lerobot: the insertion-only bank "
+                                                "of the cone_tree variant (default: --memory)."),
+    pathways: Path | None = typer.Option(None, "--pathways", help="lerobot: folder with one trained pathway per "
+                                         "variant (PATHWAYS/<variant>, from `echo-vla lerobot train-pathway`)."),
+    replan_every: int = typer.Option(5, "--replan-every", min=1, help="lerobot: actions executed per chunk."),
+    init_offset: int = typer.Option(0, "--init-offset", min=0, help="lerobot: trial i uses init state OFFSET + i."),
+    max_steps: int | None = typer.Option(None, "--max-steps", help="lerobot: step limit (default: the suite's)."),
+    device: str | None = typer.Option(None, "--device", help="lerobot: torch device."),
+    workers: int = typer.Option(1, "--workers", min=1, help="lerobot: simulator workers (see `eval --help`)."),
+    backend: str = typer.Option("auto", "--backend"),
+    ray_address: str | None = typer.Option(None, "--ray-address"),
 ) -> None:
     """The six variants of Table 3 on the same memory bank, retrieval budget, fusion and injection."""
+    if policy is not None:
+        if tasks is None or out is None:
+            raise typer.BadParameter("ablate --policy needs --tasks and --out")
+        _ablate_lerobot(policy, tasks, episodes, seeds, out, quiet, hae, memory, memory_inserted, pathways,
+                        replan_every, init_offset, max_steps, device, workers, backend, ray_address)
+        return
     from echo_vla.eval.demo import DemoConfig, load_summary
     from echo_vla.eval.protocols import VariantSpec, evaluate_all
     from echo_vla.eval.results import markdown_table, write_json
@@ -271,6 +293,64 @@ def _eval_external(policy: str, tasks: str, episodes: int, seeds: str, max_steps
             close()
         bar.close()
     return aggregate(name, outcomes)
+
+
+def _ablate_lerobot(policy, tasks, episodes, seeds, out, quiet, hae, memory, memory_inserted, pathways,
+                    replan_every, init_offset, max_steps, device, workers, backend, ray_address) -> None:
+    """Table 3 for a LeRobot checkpoint: every variant on the same episodes (one set of environments per
+    task serves them all), per-episode JSONL (resumable), paired tables against vanilla."""
+    from echo_vla.envs import expand_env_specs
+    from echo_vla.eval.episode_log import paired_markdown, paired_tables
+    from echo_vla.eval.lerobot import load_lerobot_stack
+    from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate_all
+    from echo_vla.eval.results import markdown_table, write_json
+    from echo_vla.fusion import VARIANTS
+    from echo_vla.memory.store import MemoryBank
+    from echo_vla.policies.lerobot import load_lerobot_policy
+
+    missing = [n for n, v in (("--hae", hae), ("--memory", memory), ("--pathways", pathways)) if v is None]
+    if missing:
+        raise typer.BadParameter(f"ablate --policy needs {', '.join(missing)}")
+    absent = [v for v in VARIANTS[1:] if not (pathways / v / "echo.json").is_file()]
+    if absent:
+        raise typer.BadParameter(f"{pathways} has no trained pathway for {', '.join(absent)} "
+                                 f"(expected {pathways}/<variant>/echo.json)")
+    try:
+        protocol = ProtocolConfig(tasks=expand_env_specs(tasks), seeds=[int(x) for x in seeds.split(",") if x.strip()],
+                                  episodes=episodes, max_steps=max_steps, replan_every=replan_every,
+                                  init_offset=init_offset, env_kwargs={"render": True}, workers=workers,
+                                  backend=backend, ray_address=ray_address)
+        lp = load_lerobot_policy(policy, device=device)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    banks = {"consolidated": MemoryBank.open(memory)}
+    if memory_inserted is not None:
+        banks["inserted"] = MemoryBank.open(memory_inserted)
+    stacks = []
+    try:
+        specs = []
+        for v in VARIANTS:
+            bank = None if v in ("vanilla", "short_term") else banks.get("inserted" if v == "cone_tree" else
+                                                                          "consolidated", banks["consolidated"])
+            extra = {} if v == "vanilla" else {"hae": hae, "pathway": pathways / v, "memory": bank}
+            stack = load_lerobot_stack(lp, variant=v, **extra)
+            stacks.append(stack)
+            specs.append(VariantSpec(v, stack.batch_policy))
+        results = evaluate_all(specs, protocol, progress=not quiet, log=typer.echo,
+                               episode_log=out / "episodes.jsonl")
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    finally:
+        for st in stacks:
+            st.close()
+        for b in banks.values():
+            b.close()
+    tables = paired_tables(results, baseline="vanilla")
+    write_json(out / "results.json", [r.to_json() for r in results])
+    write_json(out / "table.json", tables)
+    md = markdown_table(results, title="Ablation (Table 3 protocol)") + "\n" + paired_markdown(tables)
+    (out / "results.md").write_text(md)
+    typer.echo(md)
 
 
 def compare_cmd(
