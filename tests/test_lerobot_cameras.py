@@ -59,3 +59,18 @@ def test_cpu_bridge_hands_the_source_cpu_tensors():
 
     out = CpuBridge(Source()).residual(torch.zeros(2, 5, 8), torch.ones(2, 5, dtype=torch.bool), torch.zeros(2, 7, 4))
     assert seen == {"h": "cpu", "m": "cpu", "s": (2, 1, 4)} and out.shape == (2, 1, 4)
+
+
+def test_lerobot_policies_without_lerobot_are_a_usage_error_naming_the_fix():
+    pytest.importorskip("typer")
+    import importlib.util
+
+    if importlib.util.find_spec("lerobot") is not None:
+        pytest.skip("LeRobot is installed here")
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    res = CliRunner().invoke(app, ["eval", "--tasks", "libero:libero_spatial:0", "--policy", "lerobot:/nowhere",
+                                   "--variant", "vanilla"])
+    assert res.exit_code == 2 and "LeRobot is not installed" in res.output.replace("\n", " ")

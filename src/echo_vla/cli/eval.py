@@ -170,7 +170,7 @@ def _lerobot_stack(policy, variant, hae, memory, pathway, alpha_0, camera, devic
                                   ray_address=ray_address)
         stack = load_lerobot_stack(policy, variant=variant, hae=hae, memory=memory, pathway=pathway,
                                    alpha_0=alpha_0, cameras=cameras, device=device)
-    except ValueError as exc:
+    except (ValueError, ImportError) as exc:  # ImportError: LeRobot missing (it needs Python >= 3.12)
         raise typer.BadParameter(str(exc)) from None
     chunk = int(stack.lerobot_policy.policy.config.chunk_size)
     if replan_every > chunk:
@@ -321,7 +321,7 @@ def _ablate_lerobot(policy, tasks, episodes, seeds, out, quiet, hae, memory, mem
                                   init_offset=init_offset, env_kwargs={"render": True}, workers=workers,
                                   backend=backend, ray_address=ray_address)
         lp = load_lerobot_policy(policy, device=device)
-    except ValueError as exc:
+    except (ValueError, ImportError) as exc:
         raise typer.BadParameter(str(exc)) from None
     banks = {"consolidated": MemoryBank.open(memory)}
     if memory_inserted is not None:

@@ -28,7 +28,7 @@ def _load(policy: str, device: str | None):
         raise typer.BadParameter(f"--policy {policy!r}: expected lerobot:<repo-or-path>")
     try:
         return load_lerobot_policy(policy, device=device)
-    except ValueError as exc:
+    except (ValueError, ImportError) as exc:  # ImportError: LeRobot missing (it needs Python >= 3.12)
         raise typer.BadParameter(str(exc)) from None
 
 
