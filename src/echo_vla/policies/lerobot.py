@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 
 from echo_vla.policies.base import BackboneAdapter, ResidualSource
@@ -363,7 +364,8 @@ def env_observation_to_lerobot(
     that cannot be matched, or a matched camera the observation lacks (render the env: ``render=True``)."""
     if "state" not in obs:
         raise ValueError("observation has no 'state'")
-    state = torch.as_tensor(obs["state"], dtype=torch.float32).reshape(-1)
+    # np.array copies: arrays that arrive from a worker (Ray's object store) are read-only
+    state = torch.from_numpy(np.array(obs["state"], dtype=np.float32)).reshape(-1)
     want = config.input_features["observation.state"].shape[0]
     if state.shape[0] != want:
         raise ValueError(f"observation state has {state.shape[0]} dims, the checkpoint expects {want}")
@@ -374,7 +376,7 @@ def env_observation_to_lerobot(
             have = [k for k in CAMERA_ALIASES if obs.get(k) is not None]
             raise ValueError(f"the checkpoint's camera {key} is the env camera {env_key!r}, which the observation "
                              f"lacks (it has {have or 'no camera'}; build the env with render=True)")
-        img = torch.as_tensor(image)
+        img = torch.from_numpy(np.array(image)) if isinstance(image, np.ndarray) else torch.as_tensor(image)
         if img.dim() != 3 or img.shape[-1] != 3:
             raise ValueError(f"expected an HxWx3 image for {key}, got shape {tuple(img.shape)}")
         scale = 255.0 if img.dtype == torch.uint8 else 1.0
