@@ -5,8 +5,10 @@ about as much as one. Each row is an independent episode (its own environment, s
 has finished is frozen (its environment is no longer stepped) while the others go on. ECHO's short-term
 buffer and retrieval work on the batch row by row, exactly as they would for B separate robots.
 
-Policies without a batched interface (a LeRobot checkpoint, a remote server) go through
-``echo_vla.envs.rollout.rollout`` one episode at a time instead (``echo-vla eval --policy ws://...``).
+A policy whose ``observes`` attribute is true (``echo_vla.eval.lerobot.LeRobotBatchPolicy``: a VLA that needs
+the cameras) receives the list of observation dicts instead of the stacked states. Policies without a
+batched interface (a remote server) go through ``echo_vla.envs.rollout.rollout`` one episode at a time
+instead (``echo-vla eval --policy ws://...``).
 """
 
 from __future__ import annotations
@@ -177,8 +179,11 @@ def run_batch(
     t0 = time.perf_counter()
     try:
         inits = list(init_states) if init_states is not None else [None] * B
-        obs = [env.reset(seed=int(s), init_state=None if i is None else int(i))
-               for env, s, i in zip(envs, seeds, inits, strict=True)]
+        # environments on workers (echo_vla.eval.distributed) reset and step concurrently: every request
+        # goes out before the first reply is awaited
+        waits = [_reset_async(env, int(s), None if i is None else int(i)) for env, s, i in zip(envs, seeds, inits,
+                                                                                             strict=True)]
+        obs = [w() for w in waits]
         instruction = envs[0].instruction
         extra: dict[str, Any] = {}
         params = _reset_params(policy)
@@ -208,28 +213,31 @@ def run_batch(
         chunk = None
         cursor = every
         lookups = 0
+        observes = bool(getattr(policy, "observes", False))
         for step in range(limit):
             if done.all():
                 break
             current = np.stack([o["state"] for o in obs]).astype(np.float32)
+            inputs = list(obs) if observes else current
             if cursor >= every:
-                chunk = policy.act(current)
+                chunk = policy.act(inputs)
                 cursor = 0
                 lookups += 1
                 hook = getattr(policy, "on_chunk", None)
                 if hook is not None:
                     hook(step, ~done)
             if record:
-                hid = policy.hidden(current)
-            for b in range(B):
-                if done[b]:
-                    continue
-                a = chunk[b, cursor].astype(np.float32)
+                hid = policy.hidden(inputs)
+            active = [b for b in range(B) if not done[b]]
+            acts = {b: chunk[b, cursor].astype(np.float32) for b in active}
+            replies = [_step_async(envs[b], acts[b]) for b in active]
+            for b, reply in zip(active, replies, strict=True):
+                a = acts[b]
                 states[b].append(current[b])
                 actions[b].append(a)
                 if record:
                     hiddens[b].append(hid[b])
-                o, _, d, _ = envs[b].step(a)
+                o, _, d, _ = reply()
                 obs[b] = o
                 if record:
                     trackers[b].update(len(states[b]) - 1, o)
@@ -265,6 +273,20 @@ def run_batch(
         if own_envs:
             for env in envs:
                 env.close()
+
+
+def _reset_async(env: Any, seed: int, init_state: int | None) -> Any:
+    if hasattr(env, "reset_async"):
+        return env.reset_async(seed=seed, init_state=init_state)
+    obs = env.reset(seed=seed, init_state=init_state)
+    return lambda: obs
+
+
+def _step_async(env: Any, action: np.ndarray) -> Any:
+    if hasattr(env, "step_async"):
+        return env.step_async(action)
+    out = env.step(action)
+    return lambda: out
 
 
 def _reset_params(policy: Any) -> set[str]:
