@@ -534,7 +534,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                 b.close()
         write_json(d / "outcomes.json", {"configs": keys, "arms": outcomes})
         groups = [hash(k) % (2**31) for k in keys]
-        summary = {"protocol": _PROTOCOL, "tasks": tasks, "configs_per_task": cfg.eval_configs,
+        summary = {"protocol": _protocol(cfg), "tasks": tasks, "configs_per_task": cfg.eval_configs,
                    "draws": cfg.eval_draws, "alpha_0": chosen, "paper_alpha_0": paper_alpha,
                    "arms": {a: rate_summary(o) for a, o in outcomes.items()},
                    "paired": {f"echo_vs_{a}": paired_summary(outcomes["echo"], outcomes[a], groups)
@@ -573,9 +573,10 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     }
 
 
-_PROTOCOL = ("Meta-World, goal hidden from the policy; per task 'eval_configs' configurations never seen in "
-             "training, 'draws' noise draws each, every arm on the same episodes; memory of each evaluated "
-             "configuration: one earlier expert demo")
+def _protocol(cfg: MemoryMattersConfig) -> str:
+    """A one-line description of the evaluation (figure titles use it)."""
+    return (f"goal hidden; {cfg.eval_configs} unseen configurations x {cfg.eval_draws} noise draws per task; "
+            "paired arms")
 
 
 def _rollout_successes(policy: Any, echo: Any, role: str, cfg: MemoryMattersConfig) -> list[bool]:
