@@ -156,8 +156,9 @@ def lifelong_curves(summary: Mapping[str, Any]) -> list[LifelongCurve]:
         rates = [float(r) for r in rec.get("success_by_trial") or []]
         if not rates:
             raise ValueError(f"{where}: no success_by_trial")
-        # "episodes" of a lifelong arm counts every trial; the band of one trial rests on one trial's episodes
-        n = int(rec.get("episodes_per_trial") or rec.get("episodes", 0) // max(len(rates), 1))
+        # the band of one trial rests on one trial's episodes: "episodes_per_trial" when the run gives it
+        # (echo-vla's lifelong protocol does, its "episodes" counts every trial), else "episodes"
+        n = int(rec.get("episodes_per_trial") or rec.get("episodes", 0))
         cis = rec.get("ci95_by_trial")
         if cis is not None and len(cis) != len(rates):
             raise ValueError(f"{where}: {len(cis)} intervals for {len(rates)} trials")
