@@ -3,6 +3,7 @@
 
 from .consolidation import BackgroundConsolidator
 from .entry import EntryList, EntryTable, MemoryEntry, SearchResult, StringColumn, new_entry_id
+from .live import LiveConeTree
 from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, Retriever
 from .store import ConsolidationReport, MemoryBank
 from .synthesis import synthesis_rho, synthesize
@@ -16,6 +17,7 @@ __all__ = [
     "new_entry_id",
     "ConeTree",
     "ConeTreeConfig",
+    "LiveConeTree",
     "NodeInfo",
     "opens_new_branch",
     "violation_ratio",

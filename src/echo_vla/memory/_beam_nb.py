@@ -18,8 +18,11 @@ from numba import njit
 # reassociation lets LLVM vectorise the dot products; no "nnan"/"ninf" (the code compares with sentinels)
 @njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf, entry_start, entry_count,
-                z, qf, q0, c, bw, k, max_children, max_depth, by_distance):
-    """Returns (rows [<=k] nearest first, their distances, leaves, trace_nodes, trace_cos, trace_sel, depth_end,
+                z, qf, q0, c, bw, k, max_children, max_depth, mode):
+    """``mode``: 0 ranks children contained-first then by ``phi`` (App. C.1), 1 by centroid distance, 2
+    contained-first then by centroid distance (``rank="cone"``).
+
+    Returns (rows [<=k] nearest first, their distances, leaves, trace_nodes, trace_cos, trace_sel, depth_end,
     candidates, fallback); with ``fallback`` (the leaves hold fewer than k entries) rows/distances are unset."""
     dim = qf.shape[0]
     cap = bw * max_children
@@ -56,8 +59,10 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
                 cosphi = (q0 + cip * c_c0[j]) / (snorm[j] * math.sqrt(den))
                 cand[m] = j
                 coss[m] = cosphi
-                if by_distance:  # ablation: nearest centroid first
+                if mode == 1:  # nearest centroid first
                     keys[m] = -np.float64(ipc)
+                elif mode == 2:  # contained first (keys 1/<mu,q>_L < 0), then nearest centroid (keys > 0)
+                    keys[m] = 1.0 / np.float64(ipc) if cosphi >= cos_omega[j] else -np.float64(ipc)
                 else:  # App. C.1: contained first, then by phi
                     keys[m] = -cosphi if cosphi >= cos_omega[j] else 10.0 - cosphi
                 m += 1

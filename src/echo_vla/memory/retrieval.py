@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from .entry import EntryList, EntryTable, SearchResult
+from .live import LiveConeTree, LiveView
 from .lorentz_np import dist_rows
 from .tree import ConeTree
 
@@ -54,6 +55,8 @@ def _check_k(k: int) -> int:
 def _resolve_tree(source: Any) -> ConeTree:
     if isinstance(source, ConeTree):
         return source
+    if isinstance(source, LiveConeTree):  # the current published view (read once per search)
+        return source.live_view()  # type: ignore[return-value]
     tree = getattr(source, "tree", None)  # a MemoryBank: read the current version at every search
     if isinstance(tree, ConeTree):
         return tree
@@ -85,10 +88,35 @@ def _exact_rows(z: np.ndarray, qf: np.ndarray, k: int) -> np.ndarray:
     return np.argpartition(-ip, k - 1)[:k]
 
 
+def _fallback_rows(tree: Any, qf: np.ndarray, k: int) -> np.ndarray:
+    """Exact candidates for a search whose leaves held fewer than ``k`` entries: every entry of a
+    :class:`ConeTree`, or the occupied slots of a :class:`LiveView`."""
+    live = getattr(tree, "live_slots", None)
+    if live is None:
+        return _exact_rows(tree.table.z, qf, k)
+    slots = live()
+    return slots[_exact_rows(tree.table.z[slots], qf, k)] if slots.size else slots
+
+
 def _rank_by_distance(z: np.ndarray, rows: np.ndarray, q: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
     d = dist_rows(z[rows], q, c)
     order = np.argsort(d, kind="stable")
     return rows[order], np.exp(-d[order])
+
+
+_RANK_MODES = {"phi": 0, "distance": 1, "cone": 2}
+
+
+def cone_rank_key(ip: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    r"""Sort key of ``rank="cone"`` (smaller first): children whose cone contains the query
+    (``phi(z_mu, q) <= omega(z_mu)``, App. B.2) first, each group by the distance to its centroid.
+
+    ``d_L = acosh(-c <z_mu, q>_L)/sqrt(c)`` decreases in ``<z_mu, q>_L <= -1/c``, so ``1/<z_mu, q>_L`` (in
+    ``[-c, 0)``) orders the contained children nearest first and ``-<z_mu, q>_L`` (``>= 1/c``) the others;
+    the signs keep the two groups apart. Computed in float64.
+    """
+    ipd = np.asarray(ip, dtype=np.float64)
+    return np.where(inside, 1.0 / np.minimum(ipd, -1e-300), -ipd)
 
 
 _KERNEL: list = []
@@ -151,8 +179,8 @@ class ConeTreeRetriever:
                  trace: bool = True, backend: str = "auto", rank: str = "phi") -> None:
         if int(beam_width) < 1:
             raise ValueError(f"beam_width must be >= 1, got {beam_width}")
-        if rank not in ("phi", "distance"):
-            raise ValueError(f"rank must be 'phi' or 'distance', got {rank!r}")
+        if rank not in _RANK_MODES:
+            raise ValueError(f"rank must be 'phi', 'distance' or 'cone', got {rank!r}")
         self.rank = rank
         if backend not in ("auto", "numpy", "numba"):
             raise ValueError(f"backend must be auto, numpy or numba, got {backend!r}")
@@ -188,6 +216,8 @@ class ConeTreeRetriever:
             rows_list.append(rows)
             scores_list.append(scores)
             traces.append(tr)
+        if isinstance(tree, LiveView):  # rows are slots of the view: the live tree maps them to entries
+            return tree.owner.finish_search(tree, rows_list, scores_list, traces, single, self.count_hits)
         return _finish(tree.table, rows_list, scores_list, traces, single, self.count_hits)
 
     def _search_one(self, tree: ConeTree, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -201,9 +231,9 @@ class ConeTreeRetriever:
         rows, dist, leaves, t_nodes, t_cos, t_sel, depth_end, total, fallback = self._kernel(
             tree.centroid, tree._c_c0, tree.snorm, tree._cos_omega, tree.child_start, cc, tree.is_leaf,
             tree.entry_start, tree.entry_count, tree.table.z, qf, q0, c, self.beam_width, k,
-            tree._max_children, tree.max_depth, self.rank == "distance")
+            tree._max_children, tree.max_depth, _RANK_MODES[self.rank])
         if fallback:
-            rows, scores = _rank_by_distance(tree.table.z, _exact_rows(tree.table.z, qf, k), q, c)
+            rows, scores = _rank_by_distance(tree.table.z, _fallback_rows(tree, qf, k), q, c)
         else:
             scores = np.exp(-dist)
         depths: list[dict] = []
@@ -264,7 +294,9 @@ class ConeTreeRetriever:
             inside = cos_phi >= cos_omega[sl]
             if self.rank == "phi":
                 key = np.where(inside, -cos_phi, 10.0 - cos_phi)  # contained first, then by phi
-            else:  # ablation: nearest centroid first (larger <mu, q>_L = smaller d_L)
+            elif self.rank == "cone":  # contained first, then nearest centroid (see cone_rank_key)
+                key = cone_rank_key(ip, inside)
+            else:  # nearest centroid first (larger <mu, q>_L = smaller d_L)
                 key = -ip.astype(np.float64)
             if idx.size > bw:
                 sel = np.argpartition(key, bw - 1)[:bw]
@@ -286,7 +318,7 @@ class ConeTreeRetriever:
         total = int(counts.sum())
         fallback = total < min(k, len(tree))
         if fallback:
-            rows = _exact_rows(z, qf, k)
+            rows = _fallback_rows(tree, qf, k)
         else:
             # every leaf is a contiguous slice of z: one matrix-vector product per leaf, no gather
             ips = [z[int(a): int(a + n)] @ qf for a, n in zip(starts, counts, strict=True)]

@@ -1,0 +1,781 @@
+r"""A cone tree that grows one entry at a time while searches run (Eq. 4 online, App. B.3 without a rebuild).
+
+:class:`LiveConeTree` holds the same tree as :class:`~echo_vla.memory.tree.ConeTree` in a layout made for
+growth, and :class:`~echo_vla.memory.retrieval.ConeTreeRetriever` searches it with the same kernel:
+
+* every internal node owns a block of ``W = max_children`` contiguous node slots for its children (unused
+  slots are never reached), so a new branch (Eq. 4) is one more child in its parent's block;
+* every leaf owns a region ``[entry_start, entry_start + entry_cap)`` of one slot buffer ``zbuf`` and fills
+  it from the front; a full leaf moves to a region twice as large at the end of the buffer;
+* ``slot_row`` maps a slot to the entry's row (rows are numbered in insertion order and never move).
+
+Readers never block and never see a half-made change (read-copy-update). A search reads the current
+:class:`LiveView` once. The one writer (``insert``, under a lock that readers never take) appends an entry by
+writing its slot and then raising the leaf's ``entry_count`` by one (a single store, which a reader sees either
+before or after); it opens branches, splits leaves and grows buffers on a *copy* of the small integer arrays
+and publishes the copy by replacing one reference. Node centroids are updated in place, row by row, which
+can shift a concurrent search's ranking by one insert's worth of drift and never its validity.
+
+:meth:`LiveConeTree.to_tree` freezes the live tree into an ordinary ``ConeTree`` (exact centroids, labels,
+compaction) for persistence; :meth:`LiveConeTree.from_tree` starts one from a built tree.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from .entry import EntryList, EntryTable, MemoryEntry, SearchResult
+from .lorentz_np import centroid_from_sum, dist_rows, half_aperture_np, two_means_np
+from .tree import ConeTree, ConeTreeConfig, _Builder, _Node
+
+__all__ = ["LiveConeTree", "LiveView", "eq4_choose_child", "cos_exterior_angle"]
+
+
+# ---------------------------------------------------------------------------------------------- pure math
+def cos_exterior_angle(ip: np.ndarray, c_apex0: np.ndarray, apex_snorm: np.ndarray, x0: float,
+                       c: float = 1.0) -> np.ndarray:
+    r"""``cos phi(mu, x)`` from ``ip = <mu, x>_L`` (App. B.2, MERU's exterior angle), in float64.
+
+    ``cos phi = (x_0 + c <mu, x>_L mu_0) / (||mu_s|| sqrt((c <mu, x>_L)^2 - 1))``; ``c_apex0 = c mu_0``.
+    ``phi <= omega`` (the cone at ``mu`` contains ``x``) iff ``cos phi >= cos omega``. The square root's
+    argument is clamped at 1e-12 (``x`` at the apex) and ``||mu_s||`` at 1e-12 (apex at the origin).
+    """
+    cip = c * np.asarray(ip, dtype=np.float64)
+    den = np.maximum(np.asarray(apex_snorm, np.float64), 1e-12) * np.sqrt(np.maximum(cip * cip - 1.0, 1e-12))
+    return (x0 + cip * np.asarray(c_apex0, np.float64)) / den
+
+
+def eq4_choose_child(ip: np.ndarray, cos_phi: np.ndarray, cos_omega: np.ndarray, can_branch: bool) -> int:
+    r"""Eq. 4 at one node: the child an entry descends into, or ``-1`` to open a new branch.
+
+    Children whose cone contains the entry (``phi(z_mu, z) <= omega(z_mu)``) come first and among them the
+    smallest ``phi`` wins; when no cone contains it, Eq. 4 opens a new branch (``can_branch``: the fan-out
+    bound allows one). At the fan-out bound it follows the child with the nearest centroid (largest
+    ``<z_mu, z>_L``), the same order in which ``ConeTreeRetriever`` (``rank="distance"`` or ``"cone"``) will
+    look for it later.
+    """
+    inside = cos_phi >= cos_omega
+    if inside.any():
+        return int(np.argmax(np.where(inside, cos_phi, -np.inf)))
+    if can_branch:
+        return -1
+    return int(np.argmax(ip))
+
+
+# ---------------------------------------------------------------------------------------------- table
+class _LiveIds:
+    __slots__ = ("_table",)
+
+    def __init__(self, table: _LiveTable) -> None:
+        self._table = table
+
+    def __getitem__(self, i: int) -> str:
+        return self._table.id_of(int(i))
+
+    def __len__(self) -> int:
+        return len(self._table)
+
+
+class _LiveTable:
+    """The entries of a live tree by row (insertion order): the base tree's table, then chunks of inserted
+    entries (an ``EntryTable`` per bulk insert, a ``MemoryEntry`` per single insert). ``hits`` and ``count``
+    are growable arrays over all rows; ``entry(i)`` and ``ids[i]`` serve :class:`EntryList`."""
+
+    def __init__(self, base: EntryTable) -> None:
+        self.dim = base.dim
+        self.chunks: list[EntryTable | MemoryEntry] = [base]
+        self.starts: list[int] = [0]
+        self.n = len(base)
+        cap = max(16, self.n + self.n // 4)
+        self._hits = np.zeros(cap, np.int64)
+        self._hits[: self.n] = base.hits
+        self._count = np.zeros(cap, np.int64)
+        self._count[: self.n] = base.count
+        self.ids = _LiveIds(self)
+
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def hits(self) -> np.ndarray:
+        return self._hits[: self.n]
+
+    @property
+    def count(self) -> np.ndarray:
+        return self._count[: self.n]
+
+    def _grow(self, need: int) -> None:
+        if need <= self._hits.size:
+            return
+        cap = max(need, self._hits.size + self._hits.size // 2)
+        for name in ("_hits", "_count"):
+            old = getattr(self, name)
+            new = np.zeros(cap, np.int64)
+            new[: old.size] = old
+            setattr(self, name, new)
+
+    def append(self, chunk: EntryTable | MemoryEntry) -> int:
+        """Append a chunk; returns its first row."""
+        size = len(chunk) if isinstance(chunk, EntryTable) else 1
+        first = self.n
+        self._grow(first + size)
+        if isinstance(chunk, EntryTable):
+            self._hits[first: first + size] = chunk.hits
+            self._count[first: first + size] = chunk.count
+        else:
+            self._hits[first] = chunk.hits
+            self._count[first] = chunk.count
+        self.chunks.append(chunk)
+        self.starts.append(first)
+        self.n = first + size
+        return first
+
+    def _locate(self, i: int) -> tuple[EntryTable | MemoryEntry, int]:
+        if not 0 <= i < self.n:
+            raise IndexError(f"row {i} out of range")
+        k = bisect.bisect_right(self.starts, i) - 1
+        return self.chunks[k], i - self.starts[k]
+
+    def id_of(self, i: int) -> str:
+        chunk, j = self._locate(i)
+        return chunk.ids[j] if isinstance(chunk, EntryTable) else chunk.id
+
+    def entry(self, i: int) -> MemoryEntry:
+        chunk, j = self._locate(i)
+        if isinstance(chunk, EntryTable):
+            e = chunk.entry(j)
+        else:
+            e = MemoryEntry(z=chunk.z.clone(), instruction=chunk.instruction, subgoal=chunk.subgoal,
+                            actions=chunk.actions.clone(), episode_id=chunk.episode_id, step=chunk.step,
+                            source=chunk.source, id=chunk.id, created=chunk.created)
+        e.hits, e.count = int(self._hits[i]), int(self._count[i])
+        return e
+
+    def frozen(self, z_of_rows: np.ndarray) -> EntryTable:
+        """One ``EntryTable`` over all rows (``z`` taken from ``z_of_rows``, hits and counts current)."""
+        parts: list[EntryTable] = []
+        singles: list[MemoryEntry] = []
+        for ch in self.chunks:
+            if isinstance(ch, EntryTable):
+                if singles:
+                    parts.append(EntryTable.from_entries(singles, dim=self.dim))
+                    singles = []
+                parts.append(ch)
+            else:
+                singles.append(ch)
+        if singles:
+            parts.append(EntryTable.from_entries(singles, dim=self.dim))
+        t = EntryTable.concat(parts) if len(parts) > 1 else parts[0].take(np.arange(len(parts[0])))
+        t.z = np.ascontiguousarray(z_of_rows, dtype=np.float32)
+        t.hits = self.hits.copy()
+        t.count = self.count.copy()
+        return t
+
+
+# ---------------------------------------------------------------------------------------------- state
+_INT_KEYS = ("parent", "depth", "child_start", "child_count", "entry_start", "entry_count", "entry_cap")
+
+
+class LiveView:
+    """One published state of a :class:`LiveConeTree`: what a search reads (the attribute names the beam
+    search kernel reads on a :class:`ConeTree`). Only ``entry_count`` (grows by one per append, after the
+    slot is written), ``n_entries`` and the per-node float rows change in place after publication."""
+
+    def __init__(self) -> None:
+        self.c = 1.0
+        self.K = 0.1
+        self.W = 4
+        self.num_nodes = 0
+        self.slot_end = 0
+        self.n_entries = 0
+        self.max_depth = 1
+        # float rows per node slot (shared between views; written in place)
+        self.centroid = np.zeros((0, 0), np.float32)
+        self.sums = np.zeros((0, 0), np.float64)
+        self.snorm = np.zeros(0)
+        self._c_c0 = np.zeros(0)
+        self._cos_omega = np.zeros(0)
+        self.omega = np.zeros(0)
+        # integer structure (copied on every structural change)
+        self.is_leaf = np.zeros(0, bool)
+        for k in _INT_KEYS:
+            setattr(self, k, np.zeros(0, np.int64))
+        # slots
+        self.zbuf = np.zeros((0, 0), np.float32)
+        self.slot_row = np.zeros(0, np.int64)
+        self.table: Any = None  # set to a tiny namespace exposing .z = zbuf for the kernel
+        self.owner: Any = None  # the LiveConeTree that published this view
+
+    def __len__(self) -> int:
+        return self.n_entries
+
+    @property
+    def dim(self) -> int:
+        return self.centroid.shape[1]
+
+    @property
+    def _max_children(self) -> int:
+        return self.W
+
+    def copy_struct(self) -> LiveView:
+        """A new view sharing the float and slot buffers, with its own integer structure."""
+        v = LiveView.__new__(LiveView)
+        v.__dict__.update(self.__dict__)
+        v.is_leaf = self.is_leaf.copy()
+        for k in _INT_KEYS:
+            setattr(v, k, getattr(self, k).copy())
+        return v
+
+    def leaves(self) -> list[int]:
+        """Reachable leaves (depth-first)."""
+        out, stack = [], [0]
+        while stack:
+            n = stack.pop()
+            if self.is_leaf[n]:
+                out.append(n)
+            else:
+                a = int(self.child_start[n])
+                stack.extend(range(a + int(self.child_count[n]) - 1, a - 1, -1))
+        return out
+
+    def live_slots(self) -> np.ndarray:
+        """Slots that hold the current entries (each row once), in depth-first leaf order."""
+        parts = [np.arange(self.entry_start[i], self.entry_start[i] + self.entry_count[i]) for i in self.leaves()]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+
+class _ZView:
+    __slots__ = ("z",)
+
+    def __init__(self, z: np.ndarray) -> None:
+        self.z = z
+
+
+# ---------------------------------------------------------------------------------------------- live tree
+class LiveConeTree:
+    """A cone tree that accepts single entries online (Eq. 4) while ``ConeTreeRetriever`` searches it.
+
+    ``insert(entry)`` descends from the root by :func:`eq4_choose_child`, opens a new leaf where no child's
+    cone contains the entry and the fan-out allows, drops a near-duplicate (within ``dedup_dist`` of an entry
+    of its leaf: that entry's ``count`` grows instead), appends it to its leaf, refreshes the centroids on its
+    path, and splits the leaf by Lorentzian 2-means (App. B.1) when it exceeds ``leaf_capacity`` or, from
+    ``min_split_size`` entries on, when its violation ratio exceeds ``tau_split`` (Eq. 5; checked every
+    ``split_check_every`` appends). A split half takes a free slot of the leaf's parent when there is one
+    (the compaction rule that keeps fan-out instead of depth), else the leaf becomes a node with two leaves.
+    """
+
+    def __init__(self, dim: int, config: ConeTreeConfig | None = None, *, c: float | None = None,
+                 split_check_every: int = 32) -> None:
+        self.config = config or ConeTreeConfig()
+        self.c = float(c if c is not None else self.config.c)
+        self.split_check_every = max(1, int(split_check_every))
+        self.table = _LiveTable(EntryTable.empty(dim))
+        self._write = threading.Lock()
+        self._rng = np.random.default_rng(self.config.seed)
+        v = LiveView()
+        v.c, v.K, v.W, v.owner = self.c, float(self.config.K), int(self.config.max_children), self
+        self._alloc(v, dim, nodes=1 + v.W, slots=64)
+        self._init_node(v, 0, parent=-1, depth=0, leaf=False)
+        v.child_start[0] = 1
+        v.num_nodes = 1 + v.W
+        self._view = v
+        self._since_check: dict[int, int] = {}
+
+    # ------------------------------------------------------------------ construction from a built tree
+    @classmethod
+    def from_tree(cls, tree: ConeTree, *, slack: float = 0.5, split_check_every: int = 32) -> LiveConeTree:
+        """A live copy of ``tree`` (which is left unchanged): each internal node gets ``W`` child slots,
+        each leaf region room for ``slack`` times its entries more (at least 16)."""
+        self = cls(tree.dim, tree.config, c=tree.c, split_check_every=split_check_every)
+        self.table = _LiveTable(tree.table)
+        W = max(int(tree.config.max_children), int(tree._max_children), 2)
+        n = len(tree)
+        # node layout: BFS over the built tree, every internal node's children in a W-slot block
+        old_of: list[int] = [0]
+        is_leaf_old = tree.is_leaf.copy()
+        if tree.num_nodes == 1:  # a one-node tree: the root is a leaf; put its entries under a real leaf
+            is_leaf_old[0] = False
+        starts: list[int] = []
+        parent: list[int] = [-1]
+        depth: list[int] = [0]
+        leaf_new: list[bool] = [False]
+        i = 0
+        nxt = 1
+        while i < len(old_of):
+            o = old_of[i]
+            if is_leaf_old[o]:
+                starts.append(0)
+            else:
+                starts.append(nxt)
+                kids = list(tree.children(o)) if tree.num_nodes > 1 else []
+                for s in range(W):
+                    old_of.append(kids[s] if s < len(kids) else -1)
+                    parent.append(i)
+                    depth.append(depth[i] + 1)
+                    leaf_new.append(s < len(kids) and bool(is_leaf_old[kids[s]]))
+                nxt += W
+            i += 1
+            while i < len(old_of) and old_of[i] == -1:  # unused slots: skip, keep their place
+                starts.append(0)
+                i += 1
+        m = len(old_of)
+        slots = 0
+        caps = {}
+        for j, o in enumerate(old_of):
+            if o >= 0 and leaf_new[j]:
+                cnt = int(tree.entry_count[o])
+                caps[j] = max(cnt + 16, int(math.ceil(cnt * (1.0 + slack))))
+                slots += caps[j]
+        if tree.num_nodes == 1 and n:  # the root's entries under one new leaf
+            caps[1] = max(n + 16, int(math.ceil(n * (1.0 + slack))))
+            slots += caps[1]
+            leaf_new[1] = True
+            old_of[1] = -2
+        v = LiveView()
+        v.c, v.K, v.W, v.owner = self.c, float(tree.config.K), W, self
+        self._alloc(v, tree.dim, nodes=m + 8 * W, slots=slots + 1024)
+        pos = 0
+        for j, o in enumerate(old_of):
+            if j > 0 and o == -1:
+                continue
+            v.parent[j], v.depth[j], v.is_leaf[j] = parent[j], depth[j], leaf_new[j]
+            if not leaf_new[j]:
+                v.child_start[j] = starts[j]
+                if o >= 0:
+                    v.child_count[j] = int(tree.child_count[o]) if tree.num_nodes > 1 else 0
+                if j == 0 and tree.num_nodes == 1:
+                    v.child_count[0] = 1 if n else 0
+            else:
+                a, cnt = (0, n) if o == -2 else (int(tree.entry_start[o]), int(tree.entry_count[o]))
+                v.entry_start[j], v.entry_count[j], v.entry_cap[j] = pos, cnt, caps[j]
+                v.zbuf[pos: pos + cnt] = tree.table.z[a: a + cnt]
+                v.slot_row[pos: pos + cnt] = np.arange(a, a + cnt)
+                w = tree.table.count[a: a + cnt].astype(np.float32)
+                v.sums[j] = (w @ tree.table.z[a: a + cnt]).astype(np.float64) if cnt else 0.0
+                pos += caps[j]
+        for j in range(m - 1, 0, -1):  # children follow parents
+            if old_of[j] != -1 and v.parent[j] >= 0:
+                v.sums[v.parent[j]] += v.sums[j]
+        v.num_nodes, v.slot_end, v.n_entries = m, pos, n
+        v.max_depth = max(1, max(depth))
+        used = np.array([j for j, o in enumerate(old_of) if j == 0 or o != -1], np.int64)
+        self._refresh(v, used)
+        self._view = v
+        return self
+
+    # ------------------------------------------------------------------ buffers
+    @staticmethod
+    def _alloc(v: LiveView, dim: int, *, nodes: int, slots: int) -> None:
+        v.centroid = np.zeros((nodes, dim), np.float32)
+        v.centroid[:, 0] = 1.0
+        v.sums = np.zeros((nodes, dim), np.float64)
+        v.snorm = np.zeros(nodes)
+        v._c_c0 = np.zeros(nodes)
+        v._cos_omega = np.zeros(nodes)
+        v.omega = np.zeros(nodes)
+        v.is_leaf = np.zeros(nodes, bool)
+        for k in _INT_KEYS:
+            setattr(v, k, np.zeros(nodes, np.int64))
+        v.parent[:] = -1
+        v.zbuf = np.zeros((slots, dim), np.float32)
+        v.slot_row = np.full(slots, -1, np.int64)
+        v.table = _ZView(v.zbuf)
+
+    @staticmethod
+    def _grow_nodes(v: LiveView, need: int) -> None:
+        """Reallocate the node buffers of ``v`` (a private copy) to hold ``need`` nodes."""
+        cap = v.centroid.shape[0]
+        if need <= cap:
+            return
+        new_cap = max(need, cap + cap // 2 + 8)
+        for k in ("centroid", "sums", "snorm", "_c_c0", "_cos_omega", "omega", "is_leaf", *_INT_KEYS):
+            old = getattr(v, k)
+            new = np.zeros((new_cap,) + old.shape[1:], old.dtype)
+            new[:cap] = old
+            setattr(v, k, new)
+        v.parent[cap:] = -1
+        v.centroid[cap:, 0] = 1.0
+
+    @staticmethod
+    def _grow_slots(v: LiveView, need: int) -> None:
+        cap = v.zbuf.shape[0]
+        if need <= cap:
+            return
+        new_cap = max(need, cap + cap // 2 + 64)
+        z = np.zeros((new_cap, v.zbuf.shape[1]), np.float32)
+        z[: v.slot_end] = v.zbuf[: v.slot_end]
+        sr = np.full(new_cap, -1, np.int64)
+        sr[: v.slot_end] = v.slot_row[: v.slot_end]
+        v.zbuf, v.slot_row = z, sr
+        v.table = _ZView(z)
+
+    def _refresh(self, v: LiveView, nodes: np.ndarray | Sequence[int]) -> None:
+        """Recompute centroid, space norm, ``c mu_0``, ``omega`` and ``cos omega`` of ``nodes`` from their
+        sums (``centroid_from_sum``, float64; an empty node sits at the origin)."""
+        idx = np.asarray(nodes, dtype=np.int64)
+        s = v.sums[idx]
+        empty = s[:, 0] <= 0
+        s = np.where(empty[:, None], 0.0, s)
+        s[empty, 0] = 1.0
+        cents = centroid_from_sum(s, self.c)
+        v.centroid[idx] = cents.astype(np.float32)
+        c32 = v.centroid[idx].astype(np.float64)
+        sn = np.linalg.norm(c32[:, 1:], axis=1)
+        v.snorm[idx] = sn
+        v._c_c0[idx] = self.c * c32[:, 0]
+        om = half_aperture_np(sn, v.K, self.c)
+        v.omega[idx] = om
+        v._cos_omega[idx] = np.cos(om)
+
+    @staticmethod
+    def _init_node(v: LiveView, i: int, *, parent: int, depth: int, leaf: bool) -> None:
+        v.parent[i], v.depth[i], v.is_leaf[i] = parent, depth, leaf
+        v.child_start[i] = v.child_count[i] = 0
+        v.entry_start[i] = v.entry_count[i] = v.entry_cap[i] = 0
+        v.sums[i] = 0.0
+        v.centroid[i] = 0.0
+        v.centroid[i, 0] = 1.0 / math.sqrt(v.c)
+
+    # ------------------------------------------------------------------ read API
+    def live_view(self) -> LiveView:
+        """The current published state (read it once per search)."""
+        return self._view
+
+    def __len__(self) -> int:
+        return self._view.n_entries
+
+    @property
+    def dim(self) -> int:
+        return self.table.dim
+
+    def z_of_rows(self) -> np.ndarray:
+        """``z`` of every row ``[N, n+1]`` (insertion order)."""
+        v = self._view
+        slots = v.live_slots()
+        out = np.zeros((self.table.n, self.dim), np.float32)
+        out[v.slot_row[slots]] = v.zbuf[slots]
+        return out
+
+    def stats(self) -> dict[str, Any]:
+        v = self._view
+        leaves = v.leaves()
+        sizes = v.entry_count[leaves] if leaves else np.zeros(0, np.int64)
+        return {"entries": len(self), "leaves": len(leaves), "depth": int(v.depth[leaves].max()) if leaves else 0,
+                "leaf_size_mean": float(sizes.mean()) if sizes.size else 0.0,
+                "leaf_size_max": int(sizes.max()) if sizes.size else 0, "slots": int(v.slot_end),
+                "node_slots": int(v.num_nodes)}
+
+    def finish_search(self, v: LiveView, slots_list: list[np.ndarray], scores_list: list[np.ndarray],
+                      traces: list[dict], single: bool, count_hits: bool) -> SearchResult:
+        """A :class:`SearchResult` from the slots a search of view ``v`` returned (rows, hits, vectors)."""
+        rows_list = [v.slot_row[s] for s in slots_list]
+        entries = [EntryList(self.table, r) for r in rows_list]  # type: ignore[arg-type]
+        vecs = [torch.from_numpy(v.zbuf[s]) for s in slots_list]
+        scs = [torch.from_numpy(s.astype(np.float32)) for s in scores_list]
+        if count_hits:
+            for r in rows_list:
+                self.table._hits[r] += 1
+        if single:
+            return SearchResult(entries[0], scs[0], traces[0], vecs[0])
+        same = len({len(r) for r in rows_list}) <= 1
+        return SearchResult(entries, torch.stack(scs) if same and scs else scs, {"per_query": traces},
+                            torch.stack(vecs) if same and vecs else vecs)
+
+    # ------------------------------------------------------------------ insertion
+    def insert(self, entry: MemoryEntry) -> int:
+        """Insert one entry (Eq. 4); returns its row, or the row of the stored entry it duplicates."""
+        if not isinstance(entry, MemoryEntry):
+            raise ValueError(f"insert expects a MemoryEntry, got {type(entry).__name__}")
+        z = self._check_z(entry.z.detach().cpu().numpy())
+        with self._write:
+            dup = self._place(z, None)
+            if dup >= 0:
+                self.table._count[dup] += int(entry.count)
+                return dup
+            row = self.table.append(entry)
+            self._commit(z, row, float(entry.count))
+            return row
+
+    def insert_arrays(self, z: np.ndarray, *, ids: Sequence[str] | None = None, **columns: Any) -> np.ndarray:
+        """Insert rows of ``z [B, n+1]`` one at a time (each by Eq. 4, exactly as :meth:`insert`); extra
+        columns as for ``EntryTable.from_arrays``. Returns each input's row (a duplicate's: the stored one)."""
+        z = np.ascontiguousarray(z, dtype=np.float32)
+        if z.ndim != 2 or z.shape[1] != self.dim:
+            raise ValueError(f"z must be [B, {self.dim}], got shape {z.shape}")
+        chunk = EntryTable.from_arrays(z, ids=ids, **columns)
+        out = np.empty(len(z), np.int64)
+        with self._write:
+            first = self.table.append(chunk)
+            for i in range(len(z)):
+                zi = self._check_z(z[i])
+                dup = self._place(zi, None)
+                if dup >= 0:  # the chunk's row stays (unreachable); its count moves to the stored entry
+                    self.table._count[dup] += int(chunk.count[i])
+                    self.table._count[first + i] = 0
+                    out[i] = dup
+                else:
+                    self._commit(zi, first + i, float(chunk.count[i]))
+                    out[i] = first + i
+        return out
+
+    def _check_z(self, z: np.ndarray) -> np.ndarray:
+        z = np.asarray(z, dtype=np.float64).reshape(-1)
+        if z.shape != (self.dim,) or not np.isfinite(z).all():
+            raise ValueError(f"z must be a finite [{self.dim}] Lorentz vector")
+        z = z.copy()
+        z[0] = math.sqrt(1.0 / self.c + float(z[1:] @ z[1:]))
+        return z
+
+    def _place(self, z: np.ndarray, _unused: Any) -> int:
+        """Descend by Eq. 4 (opening a branch where it says so); remember the path and leaf for
+        :meth:`_commit`. Returns the row of a near-duplicate in the leaf, or -1."""
+        v = self._view
+        c = self.c
+        zf = z.copy()
+        zf[0] = -zf[0]
+        node, path = 0, [0]
+        while not v.is_leaf[node]:
+            a, cnt = int(v.child_start[node]), int(v.child_count[node])
+            if cnt == 0:
+                ch = -1
+            else:
+                ip = v.centroid[a: a + cnt].astype(np.float64) @ zf
+                cphi = cos_exterior_angle(ip, v._c_c0[a: a + cnt], v.snorm[a: a + cnt], z[0], c)
+                can = cnt < v.W and int(v.depth[node]) + 1 <= self.config.max_depth
+                ch = eq4_choose_child(ip, cphi, v._cos_omega[a: a + cnt], can)
+            if ch < 0:
+                node = self._open_branch(node)
+                v = self._view
+                path.append(node)
+                break
+            node = a + ch
+            path.append(node)
+        self._path, self._leaf = path, node
+        tol = self.config.dedup_dist
+        n = int(v.entry_count[node])
+        if tol > 0 and n:
+            s0 = int(v.entry_start[node])
+            ipl = v.zbuf[s0: s0 + n] @ zf.astype(np.float32)
+            j = int(np.argmax(ipl))
+            if -float(ipl[j]) * c < math.cosh(4.0 * tol * math.sqrt(c)) + 1e-4:  # screen, then exact
+                if dist_rows(v.zbuf[s0 + j], z, c) < tol:
+                    return int(v.slot_row[s0 + j])
+        return -1
+
+    def _open_branch(self, node: int) -> int:
+        """Eq. 4: a new (empty) leaf under ``node``, published by copy."""
+        v = self._view.copy_struct()
+        if v.child_count[node] == 0 and v.child_start[node] == 0:  # first child: give it a block
+            self._grow_nodes(v, v.num_nodes + v.W)
+            v.child_start[node] = v.num_nodes
+            v.num_nodes += v.W
+        leaf = int(v.child_start[node] + v.child_count[node])
+        self._init_node(v, leaf, parent=node, depth=int(v.depth[node]) + 1, leaf=True)
+        self._new_region(v, leaf, 16)
+        self._refresh(v, [leaf])
+        v.max_depth = max(v.max_depth, int(v.depth[leaf]))
+        v.child_count[node] += 1
+        self._view = v
+        return leaf
+
+    @staticmethod
+    def _new_region(v: LiveView, leaf: int, cap: int) -> None:
+        LiveConeTree._grow_slots(v, v.slot_end + cap)
+        v.entry_start[leaf], v.entry_cap[leaf] = v.slot_end, cap
+        v.slot_end += cap
+
+    def _commit(self, z: np.ndarray, row: int, count: float) -> None:
+        """Append ``row`` to the leaf found by :meth:`_place` and refresh the path's centroids."""
+        leaf, path = self._leaf, self._path
+        v = self._view
+        n = int(v.entry_count[leaf])
+        if n >= v.entry_cap[leaf]:  # move the leaf to a region twice as large (published by copy)
+            v = v.copy_struct()
+            old, cap = int(v.entry_start[leaf]), max(16, 2 * int(v.entry_cap[leaf]))
+            self._new_region(v, leaf, cap)
+            s = int(v.entry_start[leaf])
+            v.zbuf[s: s + n] = v.zbuf[old: old + n]
+            v.slot_row[s: s + n] = v.slot_row[old: old + n]
+            self._view = v
+        s = int(v.entry_start[leaf]) + n
+        v.zbuf[s] = z.astype(np.float32)
+        v.slot_row[s] = row
+        v.entry_count[leaf] = n + 1  # publication: the slot is written
+        v.n_entries += 1
+        idx = np.asarray(path, np.int64)
+        v.sums[idx] += count * z
+        self._refresh(v, idx)
+        k = self._since_check.get(leaf, 0) + 1
+        self._since_check[leaf] = k
+        cfg = self.config
+        if n + 1 > cfg.leaf_capacity or (n + 1 >= cfg.min_split_size and k >= self.split_check_every):
+            self._since_check[leaf] = 0
+            self._maybe_split(leaf)
+
+    # ------------------------------------------------------------------ Eq. 5 splits
+    def _maybe_split(self, leaf: int) -> None:
+        from .tree import violation_ratio
+
+        v = self._view
+        cfg = self.config
+        n, s = int(v.entry_count[leaf]), int(v.entry_start[leaf])
+        if int(v.depth[leaf]) >= cfg.max_depth or n < 2:
+            return
+        block = v.zbuf[s: s + n]
+        rows = v.slot_row[s: s + n]
+        w = self.table._count[rows].astype(np.float64)
+        if n <= cfg.leaf_capacity:
+            if violation_ratio(v.centroid[leaf], block, w, K=v.K, c=self.c) <= cfg.tau_split:
+                return
+        fit = np.arange(n)
+        if n > cfg.kmeans_sample:
+            fit = np.sort(self._rng.choice(n, cfg.kmeans_sample, replace=False))
+        _, cents = two_means_np(block[fit], w[fit], iters=cfg.kmeans_iters, seed=int(self._rng.integers(1 << 31)),
+                                c=self.c)
+        flip = cents.copy()
+        flip[:, 0] = -flip[:, 0]
+        ip = block @ flip.T
+        mask = ip[:, 1] > ip[:, 0]
+        if mask.all() or not mask.any():
+            return
+        self._split(leaf, mask)
+
+    def _split(self, leaf: int, mask: np.ndarray) -> None:
+        """Publish a copy in which ``leaf``'s entries are two leaves: ``leaf`` keeps ``~mask`` and a sibling
+        takes ``mask`` when the parent has a free slot; otherwise ``leaf`` becomes a node over two leaves."""
+        v = self._view.copy_struct()
+        n, s = int(v.entry_count[leaf]), int(v.entry_start[leaf])
+        block = v.zbuf[s: s + n].copy()
+        rows = v.slot_row[s: s + n].copy()
+        w = self.table._count[rows].astype(np.float32)
+        par = int(v.parent[leaf])
+        halves = [~mask, mask]
+        if par >= 0 and v.child_count[par] < v.W:
+            targets = [leaf, int(v.child_start[par] + v.child_count[par])]
+            self._init_node(v, targets[1], parent=par, depth=int(v.depth[leaf]), leaf=True)
+            v.child_count[par] += 1
+            touched = [par]
+        else:
+            self._grow_nodes(v, v.num_nodes + v.W)
+            a = v.num_nodes
+            v.num_nodes += v.W
+            targets = [a, a + 1]
+            for t in targets:
+                self._init_node(v, t, parent=leaf, depth=int(v.depth[leaf]) + 1, leaf=True)
+            v.is_leaf[leaf] = False
+            v.entry_count[leaf] = v.entry_cap[leaf] = 0
+            v.child_start[leaf], v.child_count[leaf] = a, 2
+            v.max_depth = max(v.max_depth, int(v.depth[leaf]) + 1)
+            touched = [leaf]
+        for t, h in zip(targets, halves, strict=True):
+            cnt = int(h.sum())
+            self._new_region(v, t, max(cnt + 16, cnt + cnt // 2))
+            st = int(v.entry_start[t])
+            v.zbuf[st: st + cnt] = block[h]
+            v.slot_row[st: st + cnt] = rows[h]
+            v.entry_count[t] = cnt
+            v.sums[t] = (w[h] @ block[h]).astype(np.float64)
+            self._since_check[t] = 0
+        self._refresh(v, targets + touched)
+        self._view = v
+
+    # ------------------------------------------------------------------ invariants and freezing
+    def check(self, tol: float = 1e-3) -> None:
+        """Validate the live invariants; raises ValueError on the first violation.
+
+        Parent/depth links, fan-out ``<= W``, internal nodes hold no entries, leaf regions inside the slot
+        buffer and disjoint, every row held by exactly one leaf, no leaf above ``leaf_capacity``, every
+        node's sum the count-weighted sum of its subtree and its centroid ``centroid_from_sum`` of it.
+        """
+        v = self._view
+        cfg = self.config
+        seen = np.zeros(self.table.n, np.int64)
+        regions = []
+        sums = {}
+        order = []
+        stack = [0]
+        while stack:
+            i = stack.pop()
+            order.append(i)
+            if v.is_leaf[i]:
+                a, n, cap = int(v.entry_start[i]), int(v.entry_count[i]), int(v.entry_cap[i])
+                if not (0 <= a and n <= cap and a + cap <= v.slot_end):
+                    raise ValueError(f"leaf {i}: region [{a}, {a + cap}) with {n} entries is invalid")
+                if n > cfg.leaf_capacity:
+                    raise ValueError(f"leaf {i} holds {n} > leaf_capacity entries")
+                regions.append((a, a + cap))
+                rows = v.slot_row[a: a + n]
+                if (rows < 0).any():
+                    raise ValueError(f"leaf {i} holds an unset slot")
+                seen[rows] += 1
+                w = self.table._count[rows].astype(np.float64)
+                sums[i] = w @ v.zbuf[a: a + n].astype(np.float64)
+            else:
+                if v.entry_count[i] != 0:
+                    raise ValueError(f"internal node {i} holds entries")
+                if v.child_count[i] > v.W:
+                    raise ValueError(f"node {i} has {v.child_count[i]} > W children")
+                a = int(v.child_start[i])
+                for j in range(a, a + int(v.child_count[i])):
+                    if v.parent[j] != i or v.depth[j] != v.depth[i] + 1:
+                        raise ValueError(f"node {j}: wrong parent or depth")
+                    if v.depth[j] > v.max_depth:
+                        raise ValueError(f"node {j} is deeper than the view's max_depth")
+                    stack.append(j)
+        for i in reversed(order):
+            if not v.is_leaf[i]:
+                a = int(v.child_start[i])
+                sums[i] = sum((sums[j] for j in range(a, a + int(v.child_count[i]))), np.zeros(self.dim))
+        regions.sort()
+        for (_a0, b0), (a1, _) in zip(regions, regions[1:], strict=False):
+            if a1 < b0:
+                raise ValueError(f"leaf regions overlap at slot {a1}")
+        live = self.table.count > 0
+        if not np.all(seen[live] == 1) or np.any(seen[~live]):
+            raise ValueError("some entries are not held by exactly one leaf")
+        if int(seen.sum()) != v.n_entries:
+            raise ValueError("n_entries does not match the leaves")
+        for i in order:
+            ref = sums[i]
+            scale = max(1.0, float(np.abs(ref).max()))
+            if float(np.abs(v.sums[i] - ref).max()) > tol * scale:
+                raise ValueError(f"node {i}: its sum drifted from its subtree's")
+            if ref[0] > 0:
+                cent = centroid_from_sum(v.sums[i], self.c)
+                if float(np.abs(v.centroid[i] - cent).max()) > tol * max(1.0, float(np.abs(cent).max())):
+                    raise ValueError(f"node {i}: centroid does not match its sum")
+
+    def to_tree(self, *, compact: bool = True) -> ConeTree:
+        """Freeze into an ordinary :class:`ConeTree` (rows in leaf order, exact centroids, labels; with
+        ``compact`` also the compaction rules of consolidation)."""
+        with self._write:
+            v = self._view
+            table = self.table.frozen(self.z_of_rows())
+            b = _Builder(table, self.config)
+            b.count = self.table.count.astype(np.float64).copy()
+
+            def build(i: int, parent: _Node) -> None:
+                if v.is_leaf[i]:
+                    a, n = int(v.entry_start[i]), int(v.entry_count[i])
+                    leaf = _Node(parent, v.slot_row[a: a + n].copy(), b.dim)
+                    parent.children.append(leaf)
+                    return
+                node = _Node(parent, None, b.dim)
+                parent.children.append(node)
+                a = int(v.child_start[i])
+                for j in range(a, a + int(v.child_count[i])):
+                    build(j, node)
+
+            a0 = int(v.child_start[0])
+            for j in range(a0, a0 + int(v.child_count[0])):
+                build(j, b.root)
+            if compact:
+                b.compact(b.root)
+            return b.freeze()
