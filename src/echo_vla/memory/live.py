@@ -427,7 +427,7 @@ class LiveConeTree:
         cents = centroid_from_sum(s, self.c)
         v.centroid[idx] = cents.astype(np.float32)
         c32 = v.centroid[idx].astype(np.float64)
-        sn = np.linalg.norm(c32[:, 1:], axis=1)
+        sn = np.maximum(np.linalg.norm(c32[:, 1:], axis=1), 1e-12)  # the search divides by it
         v.snorm[idx] = sn
         v._c_c0[idx] = self.c * c32[:, 0]
         om = half_aperture_np(sn, v.K, self.c)
@@ -497,7 +497,7 @@ class LiveConeTree:
         with self._write:
             dup = self._place(z, None)
             if dup >= 0:
-                self.table._count[dup] += int(entry.count)
+                self._merge_duplicate(dup, int(entry.count))
                 return dup
             row = self.table.append(entry)
             self._commit(z, row, float(entry.count))
@@ -517,7 +517,7 @@ class LiveConeTree:
                 zi = self._check_z(z[i])
                 dup = self._place(zi, None)
                 if dup >= 0:  # the chunk's row stays (unreachable); its count moves to the stored entry
-                    self.table._count[dup] += int(chunk.count[i])
+                    self._merge_duplicate(dup, int(chunk.count[i]))
                     self.table._count[first + i] = 0
                     out[i] = dup
                 else:
@@ -551,7 +551,7 @@ class LiveConeTree:
                 can = cnt < v.W and int(v.depth[node]) + 1 <= self.config.max_depth
                 ch = eq4_choose_child(ip, cphi, v._cos_omega[a: a + cnt], can)
             if ch < 0:
-                node = self._open_branch(node)
+                node = self._open_branch(node, z)
                 v = self._view
                 path.append(node)
                 break
@@ -566,11 +566,22 @@ class LiveConeTree:
             j = int(np.argmax(ipl))
             if -float(ipl[j]) * c < math.cosh(4.0 * tol * math.sqrt(c)) + 1e-4:  # screen, then exact
                 if dist_rows(v.zbuf[s0 + j], z, c) < tol:
+                    self._dup_slot = s0 + j
                     return int(v.slot_row[s0 + j])
         return -1
 
-    def _open_branch(self, node: int) -> int:
-        """Eq. 4: a new (empty) leaf under ``node``, published by copy."""
+    def _merge_duplicate(self, row: int, count: int) -> None:
+        """The stored entry ``row`` (found by :meth:`_place`) absorbs ``count`` near-duplicates: its count
+        grows and the path's sums gain ``count`` times its vector."""
+        v = self._view
+        self.table._count[row] += count
+        idx = np.asarray(self._path, np.int64)
+        v.sums[idx] += count * v.zbuf[self._dup_slot].astype(np.float64)
+        self._refresh(v, idx)
+
+    def _open_branch(self, node: int, z: np.ndarray) -> int:
+        """Eq. 4: a new leaf under ``node``, published by copy. Until :meth:`_commit` appends ``z`` it holds
+        no entry but already has ``z`` as its centroid (a search never sees an empty node at the origin)."""
         v = self._view.copy_struct()
         if v.child_count[node] == 0 and v.child_start[node] == 0:  # first child: give it a block
             self._grow_nodes(v, v.num_nodes + v.W)
@@ -579,7 +590,9 @@ class LiveConeTree:
         leaf = int(v.child_start[node] + v.child_count[node])
         self._init_node(v, leaf, parent=node, depth=int(v.depth[node]) + 1, leaf=True)
         self._new_region(v, leaf, 16)
+        v.sums[leaf] = z
         self._refresh(v, [leaf])
+        v.sums[leaf] = 0.0  # the centroid row stays z; _commit adds z to the sums
         v.max_depth = max(v.max_depth, int(v.depth[leaf]))
         v.child_count[node] += 1
         self._view = v

@@ -1,0 +1,217 @@
+"""LiveConeTree: single-entry insertion (Eq. 4) into a live tree, its invariants, recall after growth against
+a fresh build, searches during insertion, freezing back into a ConeTree; the rank="cone" ordering."""
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from echo_vla import geometry as G
+from echo_vla.memory import (
+    ConeTree,
+    ConeTreeConfig,
+    ConeTreeRetriever,
+    EntryTable,
+    HyperbolicKNN,
+    LiveConeTree,
+    MemoryEntry,
+)
+from echo_vla.memory.live import cos_exterior_angle, eq4_choose_child
+from echo_vla.memory.lorentz_np import exterior_angle_from_inner, flip_time
+from echo_vla.memory.retrieval import cone_rank_key
+from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+
+SMALL = ConeTreeConfig(leaf_capacity=96, min_split_size=24, max_children=4, seed=0)
+SYN = SyntheticConfig(dim=65, branching=(4, 4, 4, 8))
+
+
+@pytest.fixture(scope="module")
+def data():
+    z, _ = synthetic_memories(3000, SYN, seed=0)
+    q, _ = synthetic_memories(100, SYN, seed=1)
+    return z, q
+
+
+def _recall(src, queries, gt, **kw):
+    r = ConeTreeRetriever(src, count_hits=False, trace=False, **kw)
+    return float(np.mean([len(set(r.search(x, 10).entries.ids) & g) / 10 for x, g in zip(queries, gt, strict=True)]))
+
+
+def test_cos_exterior_angle_matches_the_geometry_module():
+    z, _ = synthetic_memories(20, SYN, seed=3)
+    mu, x = z[:10].astype(np.float64), z[10:].astype(np.float64)
+    ip = np.einsum("ij,ij->i", mu, flip_time(x).astype(np.float64))
+    snorm = np.linalg.norm(mu[:, 1:], axis=1)
+    ours = np.arccos(np.clip(cos_exterior_angle(ip, mu[:, 0], snorm, x[:, 0]), -1, 1))
+    ref = G.exterior_angle(torch.from_numpy(mu), torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(ours, ref, atol=1e-5)
+    np.testing.assert_allclose(ours, exterior_angle_from_inner(ip, mu[:, 0], snorm, x[:, 0]), atol=1e-5)
+
+
+def test_eq4_rule_contained_first_new_branch_else_nearest():
+    ip = np.array([-3.0, -1.5, -2.0])
+    cos_omega = np.cos(np.array([0.1, 0.1, 0.1]))
+    # child 2 contains the point (phi 0.05 <= 0.1), child 0 too but with a larger phi: smallest phi wins
+    assert eq4_choose_child(ip, np.cos(np.array([0.08, 0.5, 0.05])), cos_omega, True) == 2
+    outside = np.cos(np.array([0.5, 0.4, 0.3]))
+    assert eq4_choose_child(ip, outside, cos_omega, True) == -1  # Eq. 4: a new branch
+    assert eq4_choose_child(ip, outside, cos_omega, False) == 1  # fan-out bound: the nearest centroid
+
+
+def test_cone_rank_key_puts_contained_children_first_then_orders_by_distance():
+    ip = np.array([-1.2, -5.0, -1.01, -3.0])  # distances increase with -ip
+    inside = np.array([False, True, False, True])
+    order = np.argsort(cone_rank_key(ip, inside), kind="stable").tolist()
+    assert order == [3, 1, 2, 0]
+
+
+def test_single_inserts_from_empty_keep_every_invariant(data):
+    z, _ = data
+    live = LiveConeTree(z.shape[1], SMALL)
+    live.check()
+    rows = []
+    for i in range(1500):
+        rows.append(live.insert(MemoryEntry(z=torch.from_numpy(z[i]), subgoal=f"s{i % 7}", id=f"e{i}")))
+        if i % 100 == 99:
+            live.check()
+    live.check()
+    assert rows == list(range(1500))
+    st = live.stats()
+    assert st["entries"] == 1500 and st["leaves"] > 15 and st["depth"] >= 2  # splits and branches happened
+    assert st["leaf_size_max"] <= SMALL.leaf_capacity
+    tree = live.to_tree()
+    tree.check()
+    assert len(tree) == 1500 and sorted(tree.table.ids.to_list()) == sorted(f"e{i}" for i in range(1500))
+    assert live.table.entry(7).subgoal == "s0" and live.table.entry(7).id == "e7"
+
+
+def test_every_inserted_entry_is_found_by_its_own_vector(data):
+    z, _ = data
+    live = LiveConeTree.from_tree(ConeTree.build(EntryTable.from_arrays(z[:1000], ids=[str(i) for i in range(1000)]),
+                                                 SMALL))
+    live.insert_arrays(z[1000:1400], ids=[str(i) for i in range(1000, 1400)])
+    live.check()
+    r = ConeTreeRetriever(live, beam_width=1, count_hits=False, rank="distance")
+    found = [r.search(z[i], 1).entries.ids[0] == str(i) for i in range(1000, 1400)]
+    assert np.mean(found) >= 0.99  # beam 1: the entry sits where the search descends
+    res = r.search(z[1234], 3)
+    np.testing.assert_allclose(res.vectors[0].numpy(), z[1234], atol=1e-6)
+    assert res.entries[0].id == "1234"
+
+
+@pytest.mark.parametrize("rank", ["distance", "cone"])
+def test_recall_after_growing_the_last_tenth_matches_a_fresh_build(rank):
+    """Grow the last 10% one entry at a time; recall@10 against exact kNN, averaged over beam widths 2-6
+    (one tree's 2-means draws move a single beam width's recall by +-0.03 either way), stays within 0.005
+    of a tree built from scratch over all entries."""
+    cfg = ConeTreeConfig(leaf_capacity=256, min_split_size=64, max_children=4, seed=0)
+    z, _ = synthetic_memories(4000, SYN, seed=0)
+    q, _ = synthetic_memories(200, SYN, seed=10)
+    n, n0 = len(z), int(0.9 * len(z))
+    ids = [str(i) for i in range(n)]
+    fresh = ConeTree.build(EntryTable.from_arrays(z, ids=ids), cfg)
+    live = LiveConeTree.from_tree(ConeTree.build(EntryTable.from_arrays(z[:n0], ids=ids[:n0]), cfg))
+    for i in range(n0, n):
+        live.insert(MemoryEntry(z=torch.from_numpy(z[i]), id=ids[i]))
+    live.check()
+    gt = [set(HyperbolicKNN(fresh, count_hits=False).search(x, 10).entries.ids) for x in q]
+    beams = (2, 3, 4, 6)
+    a = np.mean([_recall(fresh, q, gt, beam_width=bw, rank=rank) for bw in beams])
+    b = np.mean([_recall(live, q, gt, beam_width=bw, rank=rank) for bw in beams])
+    assert b >= a - 0.005, (a, b)
+    assert a > 0.85  # the comparison is made where the tree is useful
+    frozen = live.to_tree()
+    frozen.check()
+    c = np.mean([_recall(frozen, q, gt, beam_width=bw, rank=rank) for bw in beams])
+    assert c >= a - 0.005, (a, c)
+
+
+def test_near_duplicate_grows_the_stored_count(data):
+    z, _ = data
+    live = LiveConeTree(z.shape[1], SMALL)
+    live.insert_arrays(z[:200])
+    again = z[17].copy()
+    again[1] += 1e-6
+    again[0] = np.sqrt(1.0 + float(again[1:].astype(np.float64) @ again[1:]))
+    row = live.insert(MemoryEntry(z=torch.from_numpy(again), id="dup"))
+    assert row == 17 and live.table.count[17] == 2 and len(live) == 200
+    live.check()
+    assert live.to_tree().table.count.sum() == 201
+
+
+def test_numba_and_numpy_searches_agree_on_a_live_tree(data):
+    pytest.importorskip("numba")
+    z, q = data
+    live = LiveConeTree(z.shape[1], SMALL)
+    live.insert_arrays(z[:1200])
+    for rank in ("phi", "distance", "cone"):
+        a = ConeTreeRetriever(live, beam_width=2, count_hits=False, backend="numba", rank=rank)
+        b = ConeTreeRetriever(live, beam_width=2, count_hits=False, backend="numpy", rank=rank)
+        same = sum(a.search(x, 10).entries.ids == b.search(x, 10).entries.ids for x in q)
+        assert same >= len(q) - 1
+
+
+def test_fewer_entries_than_k_falls_back_to_the_occupied_slots(data):
+    z, q = data
+    live = LiveConeTree(z.shape[1], SMALL)
+    live.insert_arrays(z[:5], ids=list("abcde"))
+    res = ConeTreeRetriever(live, count_hits=True).search(q[0], 10)
+    assert sorted(res.entries.ids) == list("abcde") and res.trace["fallback"]
+    assert int(live.table.hits.sum()) == 5
+
+
+@pytest.mark.parametrize("backend", ["auto", "numpy"])
+def test_searches_run_and_stay_valid_while_entries_are_inserted(data, backend):
+    z, q = data
+    live = LiveConeTree.from_tree(ConeTree.build(EntryTable.from_arrays(z[:500], ids=[str(i) for i in range(500)]),
+                                                 SMALL))
+    errors: list[str] = []
+    done = threading.Event()
+    searches = [0]
+
+    def reader() -> None:
+        try:
+            read()
+        except Exception as exc:  # noqa: BLE001 - reported by the test
+            errors.append(repr(exc))
+
+    def read() -> None:
+        r = ConeTreeRetriever(live, beam_width=2, count_hits=False, backend=backend)
+        while not done.is_set():
+            for x in q[:20]:
+                res = r.search(x, 10)
+                ids = res.entries.ids
+                if len(set(ids)) != len(ids) or len(ids) != 10:
+                    errors.append(f"bad hit list {ids}")
+                for e_id, vec in zip(ids, res.vectors.numpy(), strict=True):
+                    if not np.allclose(vec, z[int(e_id)], atol=1e-6):
+                        errors.append(f"vector of {e_id} is not its entry's")
+                searches[0] += 1
+
+    th = threading.Thread(target=reader)
+    th.start()
+    try:
+        for i in range(500, 2500):
+            live.insert(MemoryEntry(z=torch.from_numpy(z[i]), id=str(i)))
+    finally:
+        done.set()
+        th.join()
+    assert not errors, errors[:3]
+    assert searches[0] > 0
+    live.check()
+    assert len(live) == 2500
+
+
+def test_from_tree_of_small_and_empty_trees(data):
+    z, q = data
+    for n in (0, 1, 3):
+        tree = ConeTree.build(EntryTable.from_arrays(z[:n], ids=[str(i) for i in range(n)]), SMALL) if n else \
+            ConeTree.empty(z.shape[1], SMALL)
+        live = LiveConeTree.from_tree(tree)
+        live.check()
+        assert len(live) == n
+        live.insert_arrays(z[10:40], ids=[str(i) for i in range(10, 40)])
+        live.check()
+        assert len(ConeTreeRetriever(live, count_hits=False).search(q[0], 10).entries) == 10
+        assert len(live.to_tree()) == n + 30
