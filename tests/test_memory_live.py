@@ -215,3 +215,19 @@ def test_from_tree_of_small_and_empty_trees(data):
         live.check()
         assert len(ConeTreeRetriever(live, count_hits=False).search(q[0], 10).entries) == 10
         assert len(live.to_tree()) == n + 30
+
+
+def test_numba_and_numpy_insertion_build_the_same_tree(data):
+    pytest.importorskip("numba")
+    z, _ = data
+    trees = []
+    for backend in ("numba", "numpy"):
+        live = LiveConeTree(z.shape[1], SMALL, backend=backend)
+        assert live.backend == backend
+        live.insert_arrays(z[:1500], ids=[str(i) for i in range(1500)])
+        live.check()
+        v = live.live_view()
+        trees.append(([sorted(v.slot_row[v.entry_start[i]: v.entry_start[i] + v.entry_count[i]].tolist())
+                       for i in v.leaves()], v.centroid[: v.num_nodes].copy()))
+    assert trees[0][0] == trees[1][0]
+    np.testing.assert_allclose(trees[0][1], trees[1][1], atol=1e-5)

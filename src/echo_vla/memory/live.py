@@ -38,6 +38,21 @@ from .tree import ConeTree, ConeTreeConfig, _Builder, _Node
 __all__ = ["LiveConeTree", "LiveView", "eq4_choose_child", "cos_exterior_angle"]
 
 
+_KERNELS: list = []
+
+
+def _live_kernels() -> tuple | None:
+    """``(descend, add_to_path)`` of :mod:`._live_nb`, or None without numba (or when they cannot build)."""
+    if not _KERNELS:
+        try:
+            from ._live_nb import add_to_path, descend
+
+            _KERNELS.append((descend, add_to_path))
+        except ImportError:
+            _KERNELS.append(None)
+    return _KERNELS[0]
+
+
 # ---------------------------------------------------------------------------------------------- pure math
 def cos_exterior_angle(ip: np.ndarray, c_apex0: np.ndarray, apex_snorm: np.ndarray, x0: float,
                        c: float = 1.0) -> np.ndarray:
@@ -272,7 +287,13 @@ class LiveConeTree:
     """
 
     def __init__(self, dim: int, config: ConeTreeConfig | None = None, *, c: float | None = None,
-                 split_check_every: int = 32) -> None:
+                 split_check_every: int = 32, backend: str = "auto") -> None:
+        if backend not in ("auto", "numpy", "numba"):
+            raise ValueError(f"backend must be auto, numpy or numba, got {backend!r}")
+        if backend == "numba" and _live_kernels() is None:
+            raise ValueError("backend='numba' needs numba (pip install echo-vla[fast])")
+        self.backend = "numba" if backend != "numpy" and _live_kernels() is not None else "numpy"
+        self._path_buf = np.zeros(64, np.int64)
         self.config = config or ConeTreeConfig()
         self.c = float(c if c is not None else self.config.c)
         self.split_check_every = max(1, int(split_check_every))
@@ -290,10 +311,12 @@ class LiveConeTree:
 
     # ------------------------------------------------------------------ construction from a built tree
     @classmethod
-    def from_tree(cls, tree: ConeTree, *, slack: float = 0.5, split_check_every: int = 32) -> LiveConeTree:
+    def from_tree(cls, tree: ConeTree, *, slack: float = 0.5, reserve: int = 0, split_check_every: int = 32,
+                  backend: str = "auto") -> LiveConeTree:
         """A live copy of ``tree`` (which is left unchanged): each internal node gets ``W`` child slots,
-        each leaf region room for ``slack`` times its entries more (at least 16)."""
-        self = cls(tree.dim, tree.config, c=tree.c, split_check_every=split_check_every)
+        each leaf region room for ``slack`` times its entries more (at least 16), and the slot buffer room for
+        ``reserve`` more entries beyond that (so that growing by them moves no buffer)."""
+        self = cls(tree.dim, tree.config, c=tree.c, split_check_every=split_check_every, backend=backend)
         self.table = _LiveTable(tree.table)
         W = max(int(tree.config.max_children), int(tree._max_children), 2)
         n = len(tree)
@@ -340,7 +363,8 @@ class LiveConeTree:
             old_of[1] = -2
         v = LiveView()
         v.c, v.K, v.W, v.owner = self.c, float(tree.config.K), W, self
-        self._alloc(v, tree.dim, nodes=m + 8 * W, slots=slots + 1024)
+        self._alloc(v, tree.dim, nodes=m + 8 * W + 2 * W * (int(reserve) // max(1, tree.config.min_split_size)),
+                    slots=slots + 1024 + 3 * int(reserve))
         pos = 0
         for j, o in enumerate(old_of):
             if j > 0 and o == -1:
@@ -540,34 +564,54 @@ class LiveConeTree:
         c = self.c
         zf = z.copy()
         zf[0] = -zf[0]
-        node, path = 0, [0]
-        while not v.is_leaf[node]:
-            a, cnt = int(v.child_start[node]), int(v.child_count[node])
-            if cnt == 0:
-                ch = -1
-            else:
-                ip = v.centroid[a: a + cnt].astype(np.float64) @ zf
-                cphi = cos_exterior_angle(ip, v._c_c0[a: a + cnt], v.snorm[a: a + cnt], z[0], c)
-                can = cnt < v.W and int(v.depth[node]) + 1 <= self.config.max_depth
-                ch = eq4_choose_child(ip, cphi, v._cos_omega[a: a + cnt], can)
-            if ch < 0:
-                node = self._open_branch(node, z)
-                v = self._view
+        kern = _live_kernels() if self.backend == "numba" else None
+        if kern is not None:
+            buf = self._path_buf
+            if buf.size < v.max_depth + 2:
+                buf = self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
+            ln, branch_at, dslot, dip = kern[0](
+                v.centroid, v._c_c0, v.snorm, v._cos_omega, v.child_start, v.child_count, v.is_leaf, v.depth,
+                v.entry_start, v.entry_count, v.zbuf, zf.astype(np.float32), float(z[0]), c, int(v.W), int(self.config.max_depth), buf,
+                self.config.dedup_dist > 0)
+            path = buf[:ln].tolist()
+            if branch_at >= 0:
+                path.append(self._open_branch(branch_at, z))
+                dslot = -1
+            node = path[-1]
+        else:
+            node, path = 0, [0]
+            while not v.is_leaf[node]:
+                a, cnt = int(v.child_start[node]), int(v.child_count[node])
+                if cnt == 0:
+                    ch = -1
+                else:
+                    ip = (v.centroid[a: a + cnt] @ zf.astype(np.float32)).astype(np.float64)  # as the search
+                    cphi = cos_exterior_angle(ip, v._c_c0[a: a + cnt], v.snorm[a: a + cnt], z[0], c)
+                    can = cnt < v.W and int(v.depth[node]) + 1 <= self.config.max_depth
+                    ch = eq4_choose_child(ip, cphi, v._cos_omega[a: a + cnt], can)
+                if ch < 0:
+                    node = self._open_branch(node, z)
+                    v = self._view
+                    path.append(node)
+                    break
+                node = a + ch
                 path.append(node)
-                break
-            node = a + ch
-            path.append(node)
+            dslot, dip = -1, -np.inf
+            n = int(v.entry_count[node])
+            if n and self.config.dedup_dist > 0:
+                s0 = int(v.entry_start[node])
+                ipl = v.zbuf[s0: s0 + n] @ zf.astype(np.float32)
+                j = int(np.argmax(ipl))
+                dslot, dip = s0 + j, float(ipl[j])
         self._path, self._leaf = path, node
         tol = self.config.dedup_dist
-        n = int(v.entry_count[node])
-        if tol > 0 and n:
-            s0 = int(v.entry_start[node])
-            ipl = v.zbuf[s0: s0 + n] @ zf.astype(np.float32)
-            j = int(np.argmax(ipl))
-            if -float(ipl[j]) * c < math.cosh(4.0 * tol * math.sqrt(c)) + 1e-4:  # screen, then exact
-                if dist_rows(v.zbuf[s0 + j], z, c) < tol:
-                    self._dup_slot = s0 + j
-                    return int(v.slot_row[s0 + j])
+        # near-duplicate: screen by the float32 inner product (d < tol iff -c<x, z>_L < cosh(sqrt(c) tol)),
+        # with a margin for its rounding, then confirm in float64
+        if tol > 0 and dslot >= 0 and -dip * c < math.cosh(4.0 * tol * math.sqrt(c)) + 1e-4:
+            v = self._view
+            if dist_rows(v.zbuf[dslot], z, c) < tol:
+                self._dup_slot = int(dslot)
+                return int(v.slot_row[dslot])
         return -1
 
     def _merge_duplicate(self, row: int, count: int) -> None:
@@ -575,9 +619,18 @@ class LiveConeTree:
         grows and the path's sums gain ``count`` times its vector."""
         v = self._view
         self.table._count[row] += count
-        idx = np.asarray(self._path, np.int64)
-        v.sums[idx] += count * v.zbuf[self._dup_slot].astype(np.float64)
-        self._refresh(v, idx)
+        self._add_to_path(v, self._path, v.zbuf[self._dup_slot].astype(np.float64), float(count))
+
+    def _add_to_path(self, v: LiveView, path: list[int], z: np.ndarray, count: float) -> None:
+        """``sums[path] += count z`` and the path's centroids refreshed (in place: see the module doc)."""
+        kern = _live_kernels() if self.backend == "numba" else None
+        idx = np.asarray(path, np.int64)
+        if kern is not None:
+            kern[1](v.sums, v.centroid, v.snorm, v._c_c0, v.omega, v._cos_omega, idx, idx.size,
+                    np.ascontiguousarray(z, np.float64), float(count), self.c, float(v.K))
+        else:
+            v.sums[idx] += count * z
+            self._refresh(v, idx)
 
     def _open_branch(self, node: int, z: np.ndarray) -> int:
         """Eq. 4: a new leaf under ``node``, published by copy. Until :meth:`_commit` appends ``z`` it holds
@@ -622,9 +675,7 @@ class LiveConeTree:
         v.slot_row[s] = row
         v.entry_count[leaf] = n + 1  # publication: the slot is written
         v.n_entries += 1
-        idx = np.asarray(path, np.int64)
-        v.sums[idx] += count * z
-        self._refresh(v, idx)
+        self._add_to_path(v, path, z, count)
         k = self._since_check.get(leaf, 0) + 1
         self._since_check[leaf] = k
         cfg = self.config

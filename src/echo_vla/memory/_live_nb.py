@@ -1,0 +1,114 @@
+r"""Optional numba kernels of :class:`~echo_vla.memory.live.LiveConeTree` insertion (Eq. 4), used when numba
+is installed. They compute exactly what the numpy path of ``live.py`` computes (``tests/test_memory_live.py``
+checks that both build the same tree): the Eq. 4 descent (``eq4_choose_child`` at every node, through
+``cos_exterior_angle``), the near-duplicate screen of the leaf, and the centroid refresh of the path
+(``centroid_from_sum``, ``half_aperture_np``). Import fails cleanly without numba.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+def descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf, depth, entry_start, entry_count,
+            zbuf, zf, z0, c, W, max_depth, path, scan_leaf):
+    # zf: the time-flipped point in float32 (inner products are float32 BLAS, as in the search kernel)
+    """Eq. 4 descent of the time-flipped point ``zf`` from the root; fills ``path`` (root first).
+
+    Returns ``(length, branch_at, dup_slot, dup_ip)``: ``branch_at >= 0`` is the node under which Eq. 4 opens a
+    new branch (the path ends there); otherwise the path ends at a leaf and ``dup_slot`` is its entry with the
+    largest ``<x, z>_L`` (``dup_ip``; -1 / -inf for an empty leaf or without ``scan_leaf``)."""
+    node = 0
+    path[0] = 0
+    ln = 1
+    while not is_leaf[node]:
+        a = child_start[node]
+        cnt = child_count[node]
+        if cnt == 0:
+            return ln, node, -1, -np.inf
+        best_in = -1
+        best_cos = -np.inf
+        best_ip = -1
+        best_ipv = -np.inf
+        ips = np.dot(centroid[a: a + cnt], zf)  # BLAS gemv on the contiguous children
+        for j in range(a, a + cnt):
+            ip = np.float64(ips[j - a])
+            cip = c * ip
+            den = cip * cip - 1.0
+            if den < 1e-12:
+                den = 1e-12
+            sn = snorm[j]
+            if sn < 1e-12:
+                sn = 1e-12
+            cphi = (z0 + cip * c_c0[j]) / (sn * math.sqrt(den))
+            if cphi >= cos_omega[j] and cphi > best_cos:
+                best_cos = cphi
+                best_in = j
+            if ip > best_ipv:
+                best_ipv = ip
+                best_ip = j
+        if best_in >= 0:
+            node = best_in
+        elif cnt < W and depth[node] + 1 <= max_depth:
+            return ln, node, -1, -np.inf
+        else:
+            node = best_ip
+        path[ln] = node
+        ln += 1
+    s0 = entry_start[node]
+    n = entry_count[node]
+    dup = -1
+    dip = -np.inf
+    if n > 0 and scan_leaf:
+        ips = np.dot(zbuf[s0: s0 + n], zf)  # BLAS gemv on the leaf's contiguous region
+        for r in range(n):
+            if ips[r] > dip:
+                dip = np.float64(ips[r])
+                dup = s0 + r
+    return ln, -1, dup, dip
+
+
+@njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+def add_to_path(sums, centroid, snorm, c_c0, omega, cos_omega, path, ln, z, count, c, K):
+    """``sums[path] += count * z`` and the path's centroids, ``||mu_s||``, ``c mu_0``, ``omega``, ``cos omega``
+    recomputed from the sums: ``mu = s / (sqrt(c) |<s, s>_L|^(1/2))`` with ``mu_0`` from the space part
+    (``centroid_from_sum``), ``omega = asin(min(2K / (sqrt(c) ||mu_s||), 1 - 1e-6))`` (``half_aperture_np``),
+    in float64; the centroid row is stored in float32 and the cached quantities are taken from that row."""
+    dim = z.shape[0]
+    sc = math.sqrt(c)
+    for p in range(ln):
+        i = path[p]
+        sq = 0.0
+        for t in range(dim):
+            sums[i, t] += count * z[t]
+        ss = 0.0
+        for t in range(1, dim):
+            ss += sums[i, t] * sums[i, t]
+        sq = ss - sums[i, 0] * sums[i, 0]
+        if -sq < 1e-30:
+            sq = -1e-30
+        scale = 1.0 / (sc * math.sqrt(-sq))
+        xs2 = 0.0
+        for t in range(1, dim):
+            x = sums[i, t] * scale
+            centroid[i, t] = np.float32(x)
+            xf = np.float64(centroid[i, t])
+            xs2 += xf * xf
+        x0 = math.sqrt(1.0 / c + ss * scale * scale)
+        centroid[i, 0] = np.float32(x0)
+        sn = math.sqrt(xs2)
+        if sn < 1e-12:
+            sn = 1e-12
+        snorm[i] = sn
+        c_c0[i] = c * np.float64(centroid[i, 0])
+        r = sn if sn > 1e-6 else 1e-6
+        ratio = 2.0 * K / (sc * r)
+        if ratio > 1.0 - 1e-6:
+            ratio = 1.0 - 1e-6
+        om = math.asin(ratio)
+        omega[i] = om
+        cos_omega[i] = math.cos(om)
