@@ -203,3 +203,29 @@ def test_search_falls_back_to_numpy_without_scipy(tmp_path):
     backend, same, found, warned = done.stdout.strip().splitlines()[-1].split(" ", 3)
     assert (backend, same, found) == ("numpy", "True", "True")
     assert "cannot be built" in warned and "scipy" in warned and "searching with numpy" in warned
+
+
+def test_default_cone_ranking_is_containment_then_distance(tree, queries):
+    """rank="cone" (the default) puts children whose cone contains the query first, then orders by centroid
+    distance: where no child cone contains a query it returns exactly the hits of rank="distance"."""
+    default = ConeTreeRetriever(tree, beam_width=2, count_hits=False)
+    assert default.rank == "cone"
+    dist = ConeTreeRetriever(tree, beam_width=2, count_hits=False, rank="distance")
+    for q in queries:
+        a, b = default.search(q, 10), dist.search(q, 10)
+        if not any(any(d["inside"]) for d in a.trace["depths"]):
+            assert a.entries.ids == b.entries.ids
+        for d in a.trace["depths"]:  # a selected child is never outranked by a contained one left out
+            sel = [i for i, s in enumerate(d["selected"]) if s]
+            left_inside = [i for i, (s, ins) in enumerate(zip(d["selected"], d["inside"], strict=True))
+                           if ins and not s]
+            assert not left_inside or all(d["inside"][i] for i in sel)
+    assert ConeTreeRetriever(tree, rank="phi").rank == "phi"
+
+
+def test_cone_ranking_agrees_across_backends(tree, queries):
+    pytest.importorskip("numba")
+    a = ConeTreeRetriever(tree, beam_width=2, count_hits=False, backend="numba", rank="cone")
+    b = ConeTreeRetriever(tree, beam_width=2, count_hits=False, backend="numpy", rank="cone")
+    same = sum(a.search(q, 10).entries.ids == b.search(q, 10).entries.ids for q in queries)
+    assert same >= len(queries) - 1

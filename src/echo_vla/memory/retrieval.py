@@ -163,20 +163,28 @@ def warm_up_kernels() -> str:
 class ConeTreeRetriever:
     r"""Hierarchical beam search over a :class:`ConeTree` (Sec. 3.3, App. C.1).
 
-    From the root, the children of every node in the beam are ranked -- those whose cone contains the query
-    (``phi(z_mu, q) <= omega(z_mu)``) first, then by ``phi`` -- and the best ``beam_width`` are kept;
+    From the root, the children of every node in the beam are ranked and the best ``beam_width`` are kept;
     leaves that enter the beam are collected. The collected leaves' entries are re-ranked by exact Lorentz
-    distance. ``source`` is a tree or a :class:`~echo_vla.memory.store.MemoryBank` (whose current tree is
-    read at each search, so a consolidation swap is picked up without locks). When the collected leaves
-    hold fewer than ``k`` entries the search falls back to an exact scan (``trace["fallback"]``).
-    ``backend``: ``"numba"`` runs the whole search in one compiled kernel (needs numba, the ``bench`` extra),
+    distance. ``source`` is a tree, a :class:`~echo_vla.memory.live.LiveConeTree` (searched while it grows),
+    or a :class:`~echo_vla.memory.store.MemoryBank` (whose current tree is read at each search, so a
+    consolidation swap is picked up without locks). When the collected leaves hold fewer than ``k`` entries
+    the search falls back to an exact scan (``trace["fallback"]``).
+    ``rank`` orders a node's children:
+
+    * ``"cone"`` (default): children whose cone contains the query (``phi(z_mu, q) <= omega(z_mu)``) first,
+      then the rest, each group by the Lorentz distance to the child's centroid (:func:`cone_rank_key`);
+    * ``"phi"``: contained first, then by ``phi`` (App. C.1 as written);
+    * ``"distance"``: by the distance to the centroid alone.
+
+    On the project's benchmark data no child cone ever contains a query (``omega`` is ~0.05 rad at radius 3),
+    so ``"cone"`` returns exactly the hits of ``"distance"``; both reach recall@10 0.975 at 1e5 with beam 4
+    where ``"phi"`` needs beam 6-8 (docs/memory.md, BENCHMARKS.md).
+    ``backend``: ``"numba"`` runs the whole search in one compiled kernel (needs numba, the ``fast`` extra),
     ``"numpy"`` in numpy; ``"auto"`` picks numba when it is installed. Both return the same hits.
-    ``rank="distance"`` ranks children by the Lorentz distance to their centroid instead of by ``phi`` (an
-    ablation of App. C.1's rule; see docs/memory.md for how the two compare).
     """
 
     def __init__(self, source: ConeTree | Any, beam_width: int = 3, *, count_hits: bool = True,
-                 trace: bool = True, backend: str = "auto", rank: str = "phi") -> None:
+                 trace: bool = True, backend: str = "auto", rank: str = "cone") -> None:
         if int(beam_width) < 1:
             raise ValueError(f"beam_width must be >= 1, got {beam_width}")
         if rank not in _RANK_MODES:
