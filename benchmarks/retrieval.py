@@ -7,7 +7,16 @@ Exact Lorentz kNN is maximum-inner-product search with the query's time coordina
 with ``q'``; usearch-Lorentz uses a numba-compiled ``acosh(-<x, y>_L)`` metric.
 
 Every search runs on one thread, one query at a time (the control-loop case); builds may use two threads.
-Writes rows ``{method, n, param, recall_at_10, p50_ms, p99_ms, build_s, ...}`` to --out.
+Writes rows ``{method, n, param, recall_at_10, p50_ms, p99_ms, build_s, dataset, ...}`` to --out.
+
+Two data generators (``--datasets``): ``echo`` (``SyntheticConfig()``: 4 levels, branching 8/8/8/16, radius 3)
+and ``alt`` (an independently parameterised hierarchy: 3 levels, branching 6/10/12, other spreads, noise,
+latent factors, radius 2.5 +- 0.3, another hierarchy seed). Cone-tree rows: ``cone_tree`` (the default
+ranking, ``rank="cone"``), ``cone_tree_phi`` (App. C.1's phi ranking), ``cone_tree_dist`` (distance only);
+``cone_tree_insert`` rows grow a tree built on the first 90% by single ``LiveConeTree.insert`` calls (Eq. 4)
+and report ``inserts_per_s`` and the recall after growth beside the fresh build's (``fresh_recall_at_10``).
+``faiss_ivf_hyp`` assigns vectors to their nearest centroid by the Lorentz inner product and probes the lists
+nearest the query in the same sense (``search_preassigned``); ``faiss_ivf`` is plain FAISS on the raw vectors.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/retrieval.py --sizes 1000 10000 100000 1000000
 """
@@ -29,10 +38,25 @@ import numpy as np
 import torch
 
 from echo_vla import geometry as G
-from echo_vla.memory import ConeTree, ConeTreeConfig, ConeTreeRetriever, EntryTable, MemoryBank
+from echo_vla.memory import (
+    ConeTree,
+    ConeTreeConfig,
+    ConeTreeRetriever,
+    EntryTable,
+    LiveConeTree,
+    MemoryBank,
+    MemoryEntry,
+)
 from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
 
 K = 10
+
+# (config, hierarchy seed) of each generator; "alt" differs in depth, branching, spreads, noise and radius
+DATASETS = {
+    "echo": (lambda dim: SyntheticConfig(dim=dim), 0),
+    "alt": (lambda dim: SyntheticConfig(dim=dim, branching=(6, 10, 12), spread=(0.8, 0.4, 0.25), instance_spread=0.08,
+                                        latent_dims=4, latent_spread=0.2, instance_radius=2.5, radius_jitter=0.3), 7),
+}
 
 
 def log(msg: str) -> None:
@@ -95,17 +119,18 @@ def lorentz_metric(ndim: int):
     return CompiledMetric(pointer=lorentz.address, kind=MetricKind.Unknown, signature=MetricSignature.ArrayArray)
 
 
-def run_size(n: int, args, rows: list) -> None:
-    cfg = SyntheticConfig(dim=args.dim)
-    log(f"N={n}: generating data")
-    z, _ = synthetic_memories(n, cfg, seed=0)
-    q, _ = synthetic_memories(args.queries, cfg, seed=1)
+def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
+    make_cfg, hseed = DATASETS[dataset]
+    cfg = make_cfg(args.dim)
+    log(f"N={n} ({dataset}): generating data")
+    z, _ = synthetic_memories(n, cfg, seed=0, hierarchy_seed=hseed)
+    q, _ = synthetic_memories(args.queries, cfg, seed=1, hierarchy_seed=hseed)
     gt = ground_truth(z, q)
     slow_q = q[: min(len(q), args.slow_queries)] if n >= 1_000_000 else q
     slow_gt = gt[: len(slow_q)]
 
     def add(method, param, res, build_s=None, **extra):
-        row = {"method": method, "n": n, "param": param, **res, "build_s": build_s, **extra}
+        row = {"method": method, "n": n, "param": param, **res, "build_s": build_s, "dataset": dataset, **extra}
         rows.append(row)
         log(f"  {method:16s} {param:22s} recall {res['recall_at_10']:.3f}  p50 {res['p50_ms']:.3f} ms  "
             f"p99 {res['p99_ms']:.3f} ms" + (f"  build {build_s:.1f} s" if build_s is not None else ""))
@@ -121,16 +146,19 @@ def run_size(n: int, args, rows: list) -> None:
     build_s = time.perf_counter() - t0
     stats = tree.stats()
     log(f"  cone tree built in {build_s:.1f} s: {stats}")
-    for bw in args.beams:
-        r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False)
-        add("cone_tree", f"beam_width={bw}", measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries.ids], q, gt),
-            build_s, beam_width=bw, backend=r.backend, rank="phi", tree=stats, config=tree.config.to_dict())
-    for bw in args.beams:  # ablation: children ranked by distance to their centroid instead of by phi
-        r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, rank="distance")
-        add("cone_tree_dist", f"beam_width={bw}",
-            measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries.ids], q, gt),
-            build_s, beam_width=bw, backend=r.backend, rank="distance")
+    fresh: dict[tuple[str, int], float] = {}
+    for method, rank in (("cone_tree", "cone"), ("cone_tree_phi", "phi"), ("cone_tree_dist", "distance")):
+        if rank not in args.ranks:
+            continue
+        for bw in args.beams:
+            r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, rank=rank)
+            res = measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries.ids], q, gt)
+            fresh[(rank, bw)] = res["recall_at_10"]
+            add(method, f"beam_width={bw}", res, build_s, beam_width=bw, backend=r.backend, rank=rank,
+                **({"tree": stats, "config": tree.config.to_dict()} if method == "cone_tree" else {}))
 
+    if args.insert and n >= 1000:
+        grow(n, z, q, gt, args, rows, fresh, dataset)
     if n <= args.bank_max_n:
         d = Path(tempfile.mkdtemp(prefix="echo-bench-bank-", dir=args.tmp))
         try:
@@ -178,7 +206,37 @@ def run_size(n: int, args, rows: list) -> None:
         ivf.nprobe = nprobe
         add("faiss_ivf", f"nlist={nlist},nprobe={nprobe}", measure(lambda x, ivf=ivf: ivf.search(flip(x)[None], K)[1][0], q, gt),
             build_s, nlist=nlist, nprobe=nprobe)
-    del ivf, quant, train
+    del ivf, quant
+    gc.collect()
+
+    # FAISS IVF with hyperbolic assignment: k-means centroids lifted onto L^n, every vector in the list of
+    # its nearest centroid by <x, mu>_L (the quantizer stores the time-flipped centroids), and the lists probed
+    # in order of <q, mu>_L; the lists are then scanned with the time-flipped query
+    faiss.omp_set_num_threads(args.build_threads)
+    t0 = time.perf_counter()
+    km = faiss.Kmeans(args.dim, nlist, niter=10, seed=0, spherical=False)
+    km.train(train)
+    mu = km.centroids.astype(np.float64)
+    mu[:, 0] = np.sqrt(1.0 + (mu[:, 1:] ** 2).sum(1))
+    quant = faiss.IndexFlatIP(args.dim)
+    quant.add(flip(mu.astype(np.float32)))
+    ivf = faiss.IndexIVFFlat(quant, args.dim, nlist, faiss.METRIC_INNER_PRODUCT)
+    ivf.is_trained = True
+    ivf.add(z)
+    build_s = time.perf_counter() - t0
+    faiss.omp_set_num_threads(1)
+
+    def ivf_hyp(x, nprobe, ivf=ivf, quant=quant):
+        dq, iq = quant.search(x[None], nprobe)
+        return ivf.search_preassigned(flip(x)[None], K, iq, dq)[1][0]
+
+    for nprobe in (1, 2, 4, 8, 16):
+        if nprobe > nlist:
+            break
+        ivf.nprobe = nprobe
+        add("faiss_ivf_hyp", f"nlist={nlist},nprobe={nprobe}", measure(lambda x, p=nprobe: ivf_hyp(x, p), q, gt),
+            build_s, nlist=nlist, nprobe=nprobe)
+    del ivf, quant, train, km
     gc.collect()
 
     if n <= args.graph_max_n:
@@ -235,14 +293,51 @@ def run_size(n: int, args, rows: list) -> None:
     gc.collect()
 
 
+def grow(n: int, z: np.ndarray, q: np.ndarray, gt: np.ndarray, args, rows: list, fresh: dict,
+         dataset: str) -> None:
+    """Build on the first 90%, insert the last 10% one ``LiveConeTree.insert`` call at a time (Eq. 4), then
+    search the grown tree; ``fresh_recall_at_10`` is the tree built over all N at the same beam width."""
+    n0 = int(round(0.9 * n))
+    base = ConeTree.build(EntryTable.from_arrays(z[:n0], ids=[str(i) for i in range(n0)]), ConeTreeConfig(seed=0))
+    live = LiveConeTree.from_tree(base, reserve=n - n0)
+    del base
+    entries = [MemoryEntry(z=torch.from_numpy(z[i]), id=str(i)) for i in range(n0, n)]
+    live.insert(entries[0])
+    t0 = time.perf_counter()
+    for e in entries[1:]:
+        live.insert(e)
+    dt = time.perf_counter() - t0
+    rate = (len(entries) - 1) / dt
+    live.check()
+    stats = live.stats()
+    log(f"  grew {n0} -> {n} by single inserts at {rate:,.0f} entries/s: {stats}")
+    for rank in args.ranks:
+        for bw in args.beams:
+            if (rank, bw) not in fresh:
+                continue
+            r = ConeTreeRetriever(live, beam_width=bw, count_hits=False, rank=rank)
+            res = measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries.ids], q, gt)
+            rows.append({"method": "cone_tree_insert", "n": n, "param": f"beam_width={bw},rank={rank}", **res,
+                         "build_s": None, "dataset": dataset, "beam_width": bw, "rank": rank, "n_base": n0,
+                         "n_inserted": n - n0, "inserts_per_s": round(rate, 1),
+                         "fresh_recall_at_10": fresh[(rank, bw)], "backend": live.backend, "tree": stats})
+            log(f"  cone_tree_insert beam {bw} {rank:8s} recall {res['recall_at_10']:.3f} (fresh "
+                f"{fresh[(rank, bw)]:.3f})  p50 {res['p50_ms']:.3f} ms  p99 {res['p99_ms']:.3f} ms")
+    del live, entries
+    gc.collect()
+
+
 def markdown(rows: list) -> str:
-    lines = ["| method | N | param | recall@10 | p50 ms | p99 ms | build s |", "|---|---|---|---|---|---|---|"]
+    lines = ["| dataset | method | N | param | recall@10 | p50 ms | p99 ms | build s |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["method"] == "bank_open":
             continue
         b = "" if r.get("build_s") is None else f"{r['build_s']:.1f}"
-        lines.append(f"| {r['method']} | {r['n']:,} | {r['param']} | {r['recall_at_10']:.3f} | {r['p50_ms']:.3f} | "
-                     f"{r['p99_ms']:.3f} | {b} |")
+        if r["method"] == "cone_tree_insert":
+            b = f"{r['inserts_per_s']:,.0f}/s (fresh {r['fresh_recall_at_10']:.3f})"
+        lines.append(f"| {r.get('dataset', 'echo')} | {r['method']} | {r['n']:,} | {r['param']} | "
+                     f"{r['recall_at_10']:.3f} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {b} |")
     return "\n".join(lines)
 
 
@@ -253,6 +348,9 @@ def main() -> None:
     ap.add_argument("--slow-queries", type=int, default=50, help="queries for the exact scans at N >= 1e6")
     ap.add_argument("--dim", type=int, default=513)
     ap.add_argument("--beams", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8, 12, 16])
+    ap.add_argument("--datasets", nargs="+", choices=sorted(DATASETS), default=["echo", "alt"])
+    ap.add_argument("--ranks", nargs="+", choices=["cone", "phi", "distance"], default=["cone", "phi", "distance"])
+    ap.add_argument("--no-insert", dest="insert", action="store_false", help="skip the cone_tree_insert rows")
     ap.add_argument("--nlist-max", type=int, default=1000)
     ap.add_argument("--graph-max-n", type=int, default=100_000, help="largest N for hnswlib/usearch-IP/FAISS-HNSW")
     ap.add_argument("--usearch-lorentz-max-n", type=int, default=1_000_000)
@@ -271,13 +369,16 @@ def main() -> None:
         pass
     kept: list = []
     if args.merge and Path(args.out).exists():
-        kept = [r for r in json.loads(Path(args.out).read_text()) if r["n"] not in args.sizes]
+        kept = [r for r in json.loads(Path(args.out).read_text())
+                if not (r["n"] in args.sizes and r.get("dataset", "echo") in args.datasets)]
     rows: list = []
+    load0 = [round(x, 2) for x in os.getloadavg()]
     t_all = time.perf_counter()
     for n in args.sizes:
-        run_size(n, args, rows)
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(sorted(kept + rows, key=lambda r: r["n"]), indent=1))
+        for dataset in args.datasets:
+            run_size(n, args, rows, dataset)
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps(sorted(kept + rows, key=lambda r: r["n"]), indent=1))
     cpu = platform.processor()
     try:
         for line in open("/proc/cpuinfo"):
@@ -286,8 +387,9 @@ def main() -> None:
                 break
     except OSError:
         pass
-    meta = {"cpu": cpu, "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d"),
-            "seconds": round(time.perf_counter() - t_all, 1)}
+    meta = {"cpu": cpu, "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "seconds": round(time.perf_counter() - t_all, 1), "load_avg_start": load0,
+            "load_avg_end": [round(x, 2) for x in os.getloadavg()]}
     log(f"done in {meta['seconds']} s on {cpu} ({os.cpu_count()} cores)")
     print(markdown(sorted(kept + rows, key=lambda r: r["n"])))
     print(json.dumps(meta))
