@@ -66,9 +66,10 @@ def test_cone_rank_key_puts_contained_children_first_then_orders_by_distance():
     assert order == [3, 1, 2, 0]
 
 
-def test_single_inserts_from_empty_keep_every_invariant(data):
+@pytest.mark.parametrize("new_branches", [False, True])
+def test_single_inserts_from_empty_keep_every_invariant(data, new_branches):
     z, _ = data
-    live = LiveConeTree(z.shape[1], SMALL)
+    live = LiveConeTree(z.shape[1], SMALL, new_branches=new_branches)
     live.check()
     rows = []
     for i in range(1500):
@@ -125,6 +126,30 @@ def test_recall_after_growing_the_last_tenth_matches_a_fresh_build(rank):
     frozen.check()
     c = np.mean([_recall(frozen, q, gt, beam_width=bw, rank=rank) for bw in beams])
     assert c >= a - 0.005, (a, c)
+
+
+def test_eq4_new_branch_rule_opens_a_leaf_for_a_point_outside_every_cone():
+    """With new_branches=True a point that no child cone contains opens a one-entry leaf where the fan-out
+    allows; by default it joins the leaf with the nearest centroid."""
+    dim = 33
+    g = torch.Generator().manual_seed(0)
+
+    def cluster(axis: int, n: int) -> np.ndarray:
+        d = torch.zeros(n, dim - 1)
+        d[:, axis] = 1.0
+        return G.expmap0(2.0 * (d + 0.02 * torch.randn(n, dim - 1, generator=g))).numpy()
+
+    cfg = ConeTreeConfig(leaf_capacity=11, min_split_size=2, tau_split=1.0, max_children=8)
+    tree = ConeTree.build(EntryTable.from_arrays(np.concatenate([cluster(0, 10), cluster(1, 10)])), cfg)
+    far = G.expmap0(2.0 * torch.eye(dim - 1)[2]).numpy()
+    for new_branches, leaves in ((True, 3), (False, 2)):
+        live = LiveConeTree.from_tree(tree, new_branches=new_branches)
+        live.insert(MemoryEntry(z=torch.from_numpy(far), id="far"))
+        live.check()
+        v = live.live_view()
+        assert len(v.leaves()) == leaves
+        holder = next(i for i in v.leaves() if 20 in v.slot_row[v.entry_start[i]: v.entry_start[i] + v.entry_count[i]])
+        assert (v.entry_count[holder] == 1) == new_branches
 
 
 def test_near_duplicate_grows_the_stored_count(data):

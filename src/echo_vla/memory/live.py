@@ -72,9 +72,9 @@ def eq4_choose_child(ip: np.ndarray, cos_phi: np.ndarray, cos_omega: np.ndarray,
 
     Children whose cone contains the entry (``phi(z_mu, z) <= omega(z_mu)``) come first and among them the
     smallest ``phi`` wins; when no cone contains it, Eq. 4 opens a new branch (``can_branch``: the fan-out
-    bound allows one). At the fan-out bound it follows the child with the nearest centroid (largest
-    ``<z_mu, z>_L``), the same order in which ``ConeTreeRetriever`` (``rank="distance"`` or ``"cone"``) will
-    look for it later.
+    bound allows one and the caller applies the rule). Otherwise it follows the child with the nearest
+    centroid (largest ``<z_mu, z>_L``), the order in which ``ConeTreeRetriever`` (``rank="cone"`` or
+    ``"distance"``) will look for it later.
     """
     inside = cos_phi >= cos_omega
     if inside.any():
@@ -277,23 +277,32 @@ class _ZView:
 class LiveConeTree:
     """A cone tree that accepts single entries online (Eq. 4) while ``ConeTreeRetriever`` searches it.
 
-    ``insert(entry)`` descends from the root by :func:`eq4_choose_child`, opens a new leaf where no child's
-    cone contains the entry and the fan-out allows, drops a near-duplicate (within ``dedup_dist`` of an entry
-    of its leaf: that entry's ``count`` grows instead), appends it to its leaf, refreshes the centroids on its
-    path, and splits the leaf by Lorentzian 2-means (App. B.1) when it exceeds ``leaf_capacity`` or, from
-    ``min_split_size`` entries on, when its violation ratio exceeds ``tau_split`` (Eq. 5; checked every
-    ``split_check_every`` appends). A split half takes a free slot of the leaf's parent when there is one
-    (the compaction rule that keeps fan-out instead of depth), else the leaf becomes a node with two leaves.
+    ``insert(entry)`` descends from the root by :func:`eq4_choose_child`: into the contained child with the
+    smallest ``phi`` where a child's cone contains the entry, else into the child with the nearest centroid.
+    With ``new_branches=True`` it also applies Eq. 4's new-branch rule: where no child's cone contains the
+    entry and the fan-out allows, a new one-entry leaf. That is off by default because it costs recall: at
+    radius 2.5-3 no cone ever contains an entry, so the rule opens a singleton leaf at every node with a free
+    slot, and a distance-ranked beam then prefers those tight leaves to the real clusters (growing 1e5 trees
+    by their last 10%, beam-1 recall fell by 0.07-0.15 and, on one seed, beam-4 recall by 0.02-0.18; without
+    the rule it stays within the seed-to-seed spread of fresh builds -- docs/memory.md). New branches then
+    come from Eq. 5 splits. A near-duplicate (within ``dedup_dist`` of the nearest entry of its leaf) is
+    merged into that entry (its ``count`` grows); otherwise the entry is appended to its leaf, the centroids
+    on its path are refreshed, and the leaf is split by Lorentzian 2-means (App. B.1) when it exceeds
+    ``leaf_capacity`` or, from ``min_split_size`` entries on, when its violation ratio exceeds ``tau_split``
+    (Eq. 5; checked every ``split_check_every`` appends). A split half takes a free slot of the leaf's parent
+    when there is one (the compaction rule that keeps fan-out instead of depth), else the leaf becomes a node
+    with two leaves.
     """
 
     def __init__(self, dim: int, config: ConeTreeConfig | None = None, *, c: float | None = None,
-                 split_check_every: int = 32, backend: str = "auto") -> None:
+                 split_check_every: int = 32, backend: str = "auto", new_branches: bool = False) -> None:
         if backend not in ("auto", "numpy", "numba"):
             raise ValueError(f"backend must be auto, numpy or numba, got {backend!r}")
         if backend == "numba" and _live_kernels() is None:
             raise ValueError("backend='numba' needs numba (pip install echo-vla[fast])")
         self.backend = "numba" if backend != "numpy" and _live_kernels() is not None else "numpy"
         self._path_buf = np.zeros(64, np.int64)
+        self.new_branches = bool(new_branches)
         self.config = config or ConeTreeConfig()
         self.c = float(c if c is not None else self.config.c)
         self.split_check_every = max(1, int(split_check_every))
@@ -312,11 +321,12 @@ class LiveConeTree:
     # ------------------------------------------------------------------ construction from a built tree
     @classmethod
     def from_tree(cls, tree: ConeTree, *, slack: float = 0.5, reserve: int = 0, split_check_every: int = 32,
-                  backend: str = "auto") -> LiveConeTree:
+                  backend: str = "auto", new_branches: bool = False) -> LiveConeTree:
         """A live copy of ``tree`` (which is left unchanged): each internal node gets ``W`` child slots,
         each leaf region room for ``slack`` times its entries more (at least 16), and the slot buffer room for
         ``reserve`` more entries beyond that (so that growing by them moves no buffer)."""
-        self = cls(tree.dim, tree.config, c=tree.c, split_check_every=split_check_every, backend=backend)
+        self = cls(tree.dim, tree.config, c=tree.c, split_check_every=split_check_every, backend=backend,
+                   new_branches=new_branches)
         self.table = _LiveTable(tree.table)
         W = max(int(tree.config.max_children), int(tree._max_children), 2)
         n = len(tree)
@@ -571,7 +581,7 @@ class LiveConeTree:
                 buf = self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
             ln, branch_at, dslot, dip = kern[0](
                 v.centroid, v._c_c0, v.snorm, v._cos_omega, v.child_start, v.child_count, v.is_leaf, v.depth,
-                v.entry_start, v.entry_count, v.zbuf, zf.astype(np.float32), float(z[0]), c, int(v.W), int(self.config.max_depth), buf,
+                v.entry_start, v.entry_count, v.zbuf, zf.astype(np.float32), float(z[0]), c, int(v.W) if self.new_branches else 1, int(self.config.max_depth), buf,
                 self.config.dedup_dist > 0)
             path = buf[:ln].tolist()
             if branch_at >= 0:
@@ -587,7 +597,7 @@ class LiveConeTree:
                 else:
                     ip = (v.centroid[a: a + cnt] @ zf.astype(np.float32)).astype(np.float64)  # as the search
                     cphi = cos_exterior_angle(ip, v._c_c0[a: a + cnt], v.snorm[a: a + cnt], z[0], c)
-                    can = cnt < v.W and int(v.depth[node]) + 1 <= self.config.max_depth
+                    can = self.new_branches and cnt < v.W and int(v.depth[node]) + 1 <= self.config.max_depth
                     ch = eq4_choose_child(ip, cphi, v._cos_omega[a: a + cnt], can)
                 if ch < 0:
                     node = self._open_branch(node, z)
@@ -596,13 +606,7 @@ class LiveConeTree:
                     break
                 node = a + ch
                 path.append(node)
-            dslot, dip = -1, -np.inf
-            n = int(v.entry_count[node])
-            if n and self.config.dedup_dist > 0:
-                s0 = int(v.entry_start[node])
-                ipl = v.zbuf[s0: s0 + n] @ zf.astype(np.float32)
-                j = int(np.argmax(ipl))
-                dslot, dip = s0 + j, float(ipl[j])
+            dslot, dip = self._nearest_in_leaf(v, node, zf)
         self._path, self._leaf = path, node
         tol = self.config.dedup_dist
         # near-duplicate: screen by the float32 inner product (d < tol iff -c<x, z>_L < cosh(sqrt(c) tol)),
@@ -613,6 +617,17 @@ class LiveConeTree:
                 self._dup_slot = int(dslot)
                 return int(v.slot_row[dslot])
         return -1
+
+    def _nearest_in_leaf(self, v: LiveView, leaf: int, zf: np.ndarray) -> tuple[int, float]:
+        """The slot of ``leaf``'s entry with the largest ``<x, z>_L`` and that value (for the near-duplicate
+        screen); ``(-1, -inf)`` for an empty leaf or without de-duplication."""
+        n = int(v.entry_count[leaf])
+        if not n or self.config.dedup_dist <= 0:
+            return -1, -np.inf
+        s0 = int(v.entry_start[leaf])
+        ipl = v.zbuf[s0: s0 + n] @ zf.astype(np.float32)
+        j = int(np.argmax(ipl))
+        return s0 + j, float(ipl[j])
 
     def _merge_duplicate(self, row: int, count: int) -> None:
         """The stored entry ``row`` (found by :meth:`_place`) absorbs ``count`` near-duplicates: its count
