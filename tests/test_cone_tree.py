@@ -168,3 +168,13 @@ def test_empty_tree():
     t = ConeTree.empty(DIM)
     assert len(t) == 0 and t.num_nodes == 1
     t.check()
+
+
+def test_segment_sums_match_float64_sums():
+    from echo_vla.memory.tree import segment_sums
+
+    z, _ = synthetic_memories(500, SyntheticConfig(dim=DIM), seed=2)
+    w = np.arange(1, 501) % 7 + 1
+    starts, counts = np.array([0, 10, 10, 300]), np.array([10, 0, 290, 200])
+    ref = np.stack([(w[a:a + n, None] * z[a:a + n].astype(np.float64)).sum(0) for a, n in zip(starts, counts, strict=True)])
+    np.testing.assert_allclose(segment_sums(z, starts, counts, w), ref, rtol=1e-5, atol=1e-4)

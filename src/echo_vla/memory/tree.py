@@ -737,12 +737,7 @@ class _Builder:
         if leaf_idx.size:
             leaf_idx = leaf_idx[np.argsort(entry_start[leaf_idx])]  # the leaves tile [0, N) in this order
             starts = entry_start[leaf_idx]
-            if np.all(table.count == 1):
-                sums[leaf_idx] = np.add.reduceat(table.z, starts, axis=0, dtype=np.float64)
-            else:
-                zw = table.z * table.count[:, None].astype(np.float32)
-                sums[leaf_idx] = np.add.reduceat(zw, starts, axis=0, dtype=np.float64)
-                del zw
+            sums[leaf_idx] = segment_sums(table.z, starts, entry_count[leaf_idx], table.count)
             weight[leaf_idx] = np.add.reduceat(table.count, starts)
         par = np.array(parent_idx, np.int64)
         for k in range(m - 1, 0, -1):
@@ -759,6 +754,22 @@ class _Builder:
             "entry_count": entry_count, "sub_lo": sub_lo, "sub_hi": sub_hi, "weight": weight.astype(np.int64),
         }
         return ConeTree(table, arrays, labels, self.cfg)
+
+
+def segment_sums(z: np.ndarray, starts: np.ndarray, counts: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    r"""``sum_{i in [a, a+n)} w_i z_i`` for every segment ``(a, n)`` of the rows of ``z``, ``[S, n+1]`` float64.
+
+    The weighted sums a node's Lorentzian centroid is made from (``centroid_from_sum``). One float32 BLAS
+    product per segment (``w[a:a+n] @ z[a:a+n]``; float32 weights are exact for counts below 2^24),
+    returned in float64: about 20x faster than ``np.add.reduceat(..., dtype=float64)`` and as accurate here
+    (relative difference ~4e-7 on 120-row segments of 513-d entries).
+    """
+    out = np.zeros((len(starts), z.shape[1]), np.float64)
+    w32 = np.asarray(weights, dtype=np.float32)
+    for k, (a, n) in enumerate(zip(np.asarray(starts).tolist(), np.asarray(counts).tolist(), strict=True)):
+        if n:
+            out[k] = w32[a: a + n] @ z[a: a + n]
+    return out
 
 
 def _mode_labels(table: EntryTable, lo: np.ndarray, hi: np.ndarray) -> StringColumn:
