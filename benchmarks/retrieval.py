@@ -13,8 +13,10 @@ Two data generators (``--datasets``): ``echo`` (``SyntheticConfig()``: 4 levels,
 and ``alt`` (an independently parameterised hierarchy: 3 levels, branching 6/10/12, other spreads, noise,
 latent factors, radius 2.5 +- 0.3, another hierarchy seed). Cone-tree rows: ``cone_tree`` (the default
 ranking, ``rank="cone"``), ``cone_tree_phi`` (App. C.1's phi ranking), ``cone_tree_dist`` (distance only);
-``cone_tree_insert`` rows grow a tree built on the first 90% by single ``LiveConeTree.insert`` calls (Eq. 4)
-and report ``inserts_per_s`` and the recall after growth beside the fresh build's (``fresh_recall_at_10``).
+``cone_tree_insert`` rows grow a tree built on the first 90% by single ``LiveConeTree.insert`` calls (Eq. 4):
+the first half of them alone (``inserts_per_s``), the second half from a writer thread while the main thread
+searches the growing tree (``p50_ms_during_inserts``, ``p99_ms_during_inserts``, ``inserts_per_s_with_reader``);
+then the grown tree's recall beside the fresh build's (``fresh_recall_at_10``).
 ``faiss_ivf_hyp`` assigns vectors to their nearest centroid by the Lorentz inner product and probes the lists
 nearest the query in the same sense (``search_preassigned``); ``faiss_ivf`` is plain FAISS on the raw vectors.
 
@@ -31,6 +33,7 @@ import os
 import platform
 import shutil
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -156,9 +159,6 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
             fresh[(rank, bw)] = res["recall_at_10"]
             add(method, f"beam_width={bw}", res, build_s, beam_width=bw, backend=r.backend, rank=rank,
                 **({"tree": stats, "config": tree.config.to_dict()} if method == "cone_tree" else {}))
-
-    if args.insert and n >= 1000:
-        grow(n, z, q, gt, args, rows, fresh, dataset)
     if n <= args.bank_max_n:
         d = Path(tempfile.mkdtemp(prefix="echo-bench-bank-", dir=args.tmp))
         try:
@@ -180,6 +180,8 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
             shutil.rmtree(d, ignore_errors=True)
     del tree
     gc.collect()
+    if args.insert and n >= 1000:  # after the fresh tree is gone: at 1e6 both would not fit beside the peers
+        grow(n, z, q, gt, args, rows, fresh, dataset)
 
     import faiss
 
@@ -302,15 +304,45 @@ def grow(n: int, z: np.ndarray, q: np.ndarray, gt: np.ndarray, args, rows: list,
     live = LiveConeTree.from_tree(base, reserve=n - n0)
     del base
     entries = [MemoryEntry(z=torch.from_numpy(z[i]), id=str(i)) for i in range(n0, n)]
+    half = len(entries) // 2
     live.insert(entries[0])
     t0 = time.perf_counter()
-    for e in entries[1:]:
+    for e in entries[1:half]:
         live.insert(e)
     dt = time.perf_counter() - t0
-    rate = (len(entries) - 1) / dt
+    rate = (half - 1) / dt
+    # the second half is inserted by a writer thread while this thread searches (beam 4, default ranking)
+    reader = ConeTreeRetriever(live, beam_width=4, count_hits=False)
+    for x in q[:5]:
+        reader.search(x, K)
+    done = threading.Event()
+    t_w: list[float] = []
+
+    def writer() -> None:
+        t1 = time.perf_counter()
+        for e in entries[half:]:
+            live.insert(e)
+        t_w.append(time.perf_counter() - t1)
+        done.set()
+
+    th = threading.Thread(target=writer)
+    lat: list[float] = []
+    th.start()
+    while not done.is_set():
+        for x in q:
+            t1 = time.perf_counter_ns()
+            reader.search(x, K)
+            lat.append((time.perf_counter_ns() - t1) / 1e6)
+            if done.is_set():
+                break
+    th.join()
+    during = {"p50_ms_during_inserts": round(float(np.percentile(lat, 50)), 4),
+              "p99_ms_during_inserts": round(float(np.percentile(lat, 99)), 4), "searches_during_inserts": len(lat),
+              "inserts_per_s_with_reader": round((len(entries) - half) / t_w[0], 1)}
     live.check()
     stats = live.stats()
-    log(f"  grew {n0} -> {n} by single inserts at {rate:,.0f} entries/s: {stats}")
+    log(f"  grew {n0} -> {n} by single inserts at {rate:,.0f} entries/s alone; with a reader searching: {during}")
+    log(f"  grown tree: {stats}")
     for rank in args.ranks:
         for bw in args.beams:
             if (rank, bw) not in fresh:
@@ -320,10 +352,9 @@ def grow(n: int, z: np.ndarray, q: np.ndarray, gt: np.ndarray, args, rows: list,
             rows.append({"method": "cone_tree_insert", "n": n, "param": f"beam_width={bw},rank={rank}", **res,
                          "build_s": None, "dataset": dataset, "beam_width": bw, "rank": rank, "n_base": n0,
                          "n_inserted": n - n0, "inserts_per_s": round(rate, 1),
-                         "fresh_recall_at_10": fresh[(rank, bw)], "backend": live.backend, "tree": stats})
+                         "fresh_recall_at_10": fresh[(rank, bw)], "backend": live.backend, "tree": stats, **during})
             log(f"  cone_tree_insert beam {bw} {rank:8s} recall {res['recall_at_10']:.3f} (fresh "
                 f"{fresh[(rank, bw)]:.3f})  p50 {res['p50_ms']:.3f} ms  p99 {res['p99_ms']:.3f} ms")
-    del live, entries
     gc.collect()
 
 

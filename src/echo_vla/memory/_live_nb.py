@@ -3,6 +3,10 @@ is installed. They compute exactly what the numpy path of ``live.py`` computes (
 checks that both build the same tree): the Eq. 4 descent (``eq4_choose_child`` at every node, through
 ``cos_exterior_angle``), the near-duplicate screen of the leaf, and the centroid refresh of the path
 (``centroid_from_sum``, ``half_aperture_np``). Import fails cleanly without numba.
+
+Both release the GIL (``nogil``), so that a search in another thread runs while the writer descends; neither
+changes the tree's structure (``add_to_path`` rewrites float rows in place, which a concurrent search may see
+half-written: a ranking drift of one insert, never an invalid node; see ``live.py``).
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf, depth, entry_start, entry_count,
             zbuf, zf, z0, c, W, max_depth, path, scan_leaf):
     # zf: the time-flipped point in float32 (inner products are float32 BLAS, as in the search kernel)
@@ -72,7 +76,7 @@ def descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf,
     return ln, -1, dup, dip
 
 
-@njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def add_to_path(sums, centroid, snorm, c_c0, omega, cos_omega, path, ln, z, count, c, K):
     """``sums[path] += count * z`` and the path's centroids, ``||mu_s||``, ``c mu_0``, ``omega``, ``cos omega``
     recomputed from the sums: ``mu = s / (sqrt(c) |<s, s>_L|^(1/2))`` with ``mu_0`` from the space part
