@@ -256,3 +256,16 @@ def test_numba_and_numpy_insertion_build_the_same_tree(data):
                        for i in v.leaves()], v.centroid[: v.num_nodes].copy()))
     assert trees[0][0] == trees[1][0]
     np.testing.assert_allclose(trees[0][1], trees[1][1], atol=1e-5)
+
+
+def test_batched_search_of_a_live_tree_matches_single_searches(data):
+    z, q = data
+    live = LiveConeTree(z.shape[1], SMALL)
+    live.insert_arrays(z[:800], ids=[str(i) for i in range(800)])
+    r = ConeTreeRetriever(live, beam_width=2, count_hits=False)
+    batch = r.search(torch.from_numpy(q[:4]), 5)
+    assert batch.scores.shape == (4, 5) and batch.vectors.shape == (4, 5, z.shape[1])
+    for i in range(4):
+        one = r.search(q[i], 5)
+        assert batch.entries[i].ids == one.entries.ids
+        torch.testing.assert_close(batch.vectors[i], one.vectors)
