@@ -132,6 +132,22 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
     slow_q = q[: min(len(q), args.slow_queries)] if n >= 1_000_000 else q
     slow_gt = gt[: len(slow_q)]
 
+    def add_batch(method, param, search, **extra):
+        """Queries/s over batches of 64 (one thread) and the recall of the batch results."""
+        search(q[:64])
+        t0 = time.perf_counter()
+        hits = []
+        for a in range(0, len(q) - len(q) % 64, 64):
+            hits.extend(search(q[a: a + 64]))
+        dt = time.perf_counter() - t0
+        rec = float(np.mean([len(set(np.asarray(h).tolist()) & set(g.tolist())) / K
+                             for h, g in zip(hits, gt, strict=False)]))
+        row = {"method": method, "n": n, "param": param, "recall_at_10": round(rec, 4), "p50_ms": None,
+               "p99_ms": None, "build_s": None, "dataset": dataset, "batch": 64,
+               "queries_per_s": round(len(hits) / dt, 1), **extra}
+        rows.append(row)
+        log(f"  {method:16s} {param:22s} recall {rec:.3f}  {row['queries_per_s']:,.0f} queries/s at batch 64")
+
     def add(method, param, res, build_s=None, **extra):
         row = {"method": method, "n": n, "param": param, **res, "build_s": build_s, "dataset": dataset, **extra}
         rows.append(row)
@@ -159,6 +175,11 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
             fresh[(rank, bw)] = res["recall_at_10"]
             add(method, f"beam_width={bw}", res, build_s, beam_width=bw, backend=r.backend, rank=rank,
                 **({"tree": stats, "config": tree.config.to_dict()} if method == "cone_tree" else {}))
+    for bw in args.batch_beams:  # many robots at once: batches of 64 queries, one thread
+        r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, trace=False)
+        add_batch("cone_tree_batch64", f"beam_width={bw}", lambda xb, r=r: [[int(i) for i in e.ids]
+                                                                            for e in r.search(xb, K).entries],
+                  beam_width=bw, rank="cone")
     if n <= args.bank_max_n:
         d = Path(tempfile.mkdtemp(prefix="echo-bench-bank-", dir=args.tmp))
         try:
@@ -238,6 +259,16 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
         ivf.nprobe = nprobe
         add("faiss_ivf_hyp", f"nlist={nlist},nprobe={nprobe}", measure(lambda x, p=nprobe: ivf_hyp(x, p), q, gt),
             build_s, nlist=nlist, nprobe=nprobe)
+
+    def ivf_hyp_batch(xb, nprobe, ivf=ivf, quant=quant):
+        dq, iq = quant.search(xb, nprobe)
+        return list(ivf.search_preassigned(flip(xb), K, iq, dq)[1])
+
+    for nprobe in args.batch_nprobes:
+        if nprobe <= nlist:
+            ivf.nprobe = nprobe
+            add_batch("faiss_ivf_hyp_batch64", f"nlist={nlist},nprobe={nprobe}",
+                      lambda xb, p=nprobe: ivf_hyp_batch(xb, p), nprobe=nprobe)
     del ivf, quant, train, km
     gc.collect()
 
@@ -362,7 +393,7 @@ def markdown(rows: list) -> str:
     lines = ["| dataset | method | N | param | recall@10 | p50 ms | p99 ms | build s |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        if r["method"] == "bank_open":
+        if r["method"] == "bank_open" or r.get("p50_ms") is None:
             continue
         b = "" if r.get("build_s") is None else f"{r['build_s']:.1f}"
         if r["method"] == "cone_tree_insert":
@@ -379,6 +410,8 @@ def main() -> None:
     ap.add_argument("--slow-queries", type=int, default=50, help="queries for the exact scans at N >= 1e6")
     ap.add_argument("--dim", type=int, default=513)
     ap.add_argument("--beams", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8, 12, 16])
+    ap.add_argument("--batch-beams", type=int, nargs="*", default=[4, 6], help="beams of the batch-64 rows")
+    ap.add_argument("--batch-nprobes", type=int, nargs="*", default=[2, 4], help="nprobes of the batch-64 rows")
     ap.add_argument("--datasets", nargs="+", choices=sorted(DATASETS), default=["echo", "alt"])
     ap.add_argument("--ranks", nargs="+", choices=["cone", "phi", "distance"], default=["cone", "phi", "distance"])
     ap.add_argument("--no-insert", dest="insert", action="store_false", help="skip the cone_tree_insert rows")
