@@ -103,4 +103,6 @@ def test_compare_cli_pairs_runs_on_their_episodes(tmp_path):
     assert table["baseline"] == "vanilla" and echo["vs_baseline"]["wins"] == 4 and echo["vs_baseline"]["losses"] == 0
     assert echo["vs_baseline"]["p_value"] == pytest.approx(0.125)
     res = CliRunner().invoke(app, ["compare", str(tmp_path)])
-    assert res.exit_code == 2 and "no episodes.jsonl" in res.output
+    # rich wraps the error box at the terminal width: compare the words, not the layout
+    words = " ".join(res.output.replace("│", " ").split())
+    assert res.exit_code == 2 and "no episodes.jsonl" in words

@@ -169,8 +169,9 @@ def parse_latency(data: Any, where: str = "latency") -> list[LatencyRow]:
         w = f"{where}[{i}]"
         if not isinstance(r, Mapping) or "method" not in r:
             raise ValueError(f"{w}: a benchmark row must be an object with a 'method'")
-        if "recall_at_10" in r and r["recall_at_10"] is None:
-            continue  # not a search result (e.g. the bank save/open timings the benchmark also records)
+        if ("recall_at_10" in r and r["recall_at_10"] is None) or ("p50_ms" in r and r["p50_ms"] is None):
+            # not a single-query search result: bank save/open timings, insert-rate or batch-throughput rows
+            continue
         n = _number(r, "n", w)
         if n < 1:
             raise ValueError(f"{w}: n must be >= 1")
