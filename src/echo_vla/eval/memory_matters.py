@@ -43,6 +43,7 @@ from __future__ import annotations
 import copy
 import json
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -197,7 +198,8 @@ def collect_role_demos(role: str, tasks: Sequence[str], n_configs: int, per_conf
     for t, task in enumerate(tasks):
         env = make_env(f"metaworld:{task}", **env_kwargs(role))
         try:
-            actor = NoisyExpert(expert_for(env), noise, seed=hash((role, t, seed)) % (2**31))
+            # crc32, not hash(): str hashes change with every process (PYTHONHASHSEED), seeds must not
+            actor = NoisyExpert(expert_for(env), noise, seed=zlib.crc32(f"{role}/{t}/{seed}".encode()))
             ok = 0
             for v in range(n_configs):
                 for k in range(per_config):
@@ -533,7 +535,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
             for b in banks.values():
                 b.close()
         write_json(d / "outcomes.json", {"configs": keys, "arms": outcomes})
-        groups = [hash(k) % (2**31) for k in keys]
+        groups = keys  # the bootstrap resamples whole configurations (every draw of one together)
         summary = {"protocol": _protocol(cfg), "tasks": tasks, "configs_per_task": cfg.eval_configs,
                    "draws": cfg.eval_draws, "alpha_0": chosen, "paper_alpha_0": paper_alpha,
                    "arms": {a: rate_summary(o) for a, o in outcomes.items()},

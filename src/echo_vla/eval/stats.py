@@ -58,7 +58,7 @@ def paired_counts(a: Sequence[bool], b: Sequence[bool]) -> tuple[int, int]:
 
 
 def paired_bootstrap_ci(a: Sequence[float], b: Sequence[float], *, resamples: int = 10000, seed: int = 0,
-                        level: float = 0.95, groups: Sequence[int] | None = None) -> tuple[float, float]:
+                        level: float = 0.95, groups: Sequence[int | str] | None = None) -> tuple[float, float]:
     """Percentile bootstrap interval of ``mean(a) - mean(b)`` resampling the pairs.
 
     ``groups`` (one id per pair) resamples whole groups instead, e.g. every episode of one configuration
@@ -92,7 +92,7 @@ def rate_summary(outcomes: Sequence[bool]) -> dict[str, float | int | list[float
     return {"success_rate": k / n if n else 0.0, "ci95": [lo, hi], "episodes": n, "successes": k}
 
 
-def paired_summary(a: Sequence[bool], b: Sequence[bool], groups: Sequence[int] | None = None) -> dict[str, float | int | list[float]]:
+def paired_summary(a: Sequence[bool], b: Sequence[bool], groups: Sequence[int | str] | None = None) -> dict[str, float | int | list[float]]:
     """``{"wins", "losses", "p_value", "diff", "diff_ci95"}`` of arm ``a`` against arm ``b``."""
     wins, losses = paired_counts(a, b)
     diff = float(np.mean(np.asarray(a, float)) - np.mean(np.asarray(b, float)))
