@@ -54,7 +54,7 @@ import torch
 
 from .results import write_json
 from .stages import StageRunner
-from .stats import paired_bootstrap_ci, paired_summary, rate_summary
+from .stats import paired_summary, rate_summary
 
 MM_TASKS = ("reach-v3", "push-v3", "pick-place-v3")
 # one Meta-World MT1 draw of 50 goal/object variations per role: disjoint configurations by construction
@@ -750,11 +750,9 @@ def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], ou
         summary["arms"][arm] = {"success_by_trial": [r["success_rate"] for r in rates],
                                 "ci95_by_trial": [r["ci95"] for r in rates], "episodes": sum(len(r) for r in rows),
                                 "episodes_per_trial": len(rows[0])}
-    first, last = outcomes["echo"][0], outcomes["echo"][-1]
-    lo, hi = paired_bootstrap_ci(last, first)
-    summary["echo_last_minus_first"] = {"diff": float(np.mean(last) - np.mean(first)), "ci95": [lo, hi],
-                                        **{k: v for k, v in paired_summary(last, first).items()
-                                           if k in ("wins", "losses", "p_value")}}
+    rise = paired_summary(outcomes["echo"][-1], outcomes["echo"][0])
+    summary["echo_last_minus_first"] = {"diff": rise["diff"], "ci95": rise["diff_ci95"],
+                                        **{k: rise[k] for k in ("wins", "losses", "p_value")}}
     pooled = {a: [x for r in rows[1:] for x in r] for a, rows in outcomes.items()}
     summary["paired_trials_2_on"] = {f"echo_vs_{a}": paired_summary(pooled["echo"], pooled[a])
                                      for a in arms if a != "echo"}
