@@ -9,6 +9,7 @@ import pytest
 
 pytest.importorskip("metaworld")
 
+from cli_text import words
 from echo_vla.envs import expert_for, make_env, read_episodes  # noqa: E402
 from echo_vla.envs.metaworld import ML10_TEST, ML10_TRAIN, MT10  # noqa: E402
 from echo_vla.envs.rollout import rollout  # noqa: E402
@@ -112,4 +113,4 @@ def test_collect_cli_writes_readable_episodes(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["tasks"]["metaworld:reach-v3"]["success"] == 2
     bad = CliRunner().invoke(app, ["collect", "--env", "nope", "--out", str(out)])
-    assert bad.exit_code != 0 and "bad environment spec" in bad.output
+    assert bad.exit_code != 0 and "bad environment spec" in words(bad.output)

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from cli_text import words
 from echo_vla.eval.episode_log import EpisodeLog, paired_markdown, paired_tables, protocol_fingerprint
 from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate_all
 from echo_vla.eval.results import EpisodeOutcome, aggregate
@@ -103,6 +104,4 @@ def test_compare_cli_pairs_runs_on_their_episodes(tmp_path):
     assert table["baseline"] == "vanilla" and echo["vs_baseline"]["wins"] == 4 and echo["vs_baseline"]["losses"] == 0
     assert echo["vs_baseline"]["p_value"] == pytest.approx(0.125)
     res = CliRunner().invoke(app, ["compare", str(tmp_path)])
-    # rich wraps the error box at the terminal width: compare the words, not the layout
-    words = " ".join(res.output.replace("│", " ").split())
-    assert res.exit_code == 2 and "no episodes.jsonl" in words
+    assert res.exit_code == 2 and "no episodes.jsonl" in words(res.output)

@@ -7,6 +7,7 @@ import json
 import torch
 from typer.testing import CliRunner
 
+from cli_text import words
 from echo_vla.cli import app
 from echo_vla.hae import HierarchyGenerator, load_hae, save_pairs
 
@@ -41,7 +42,7 @@ def test_train_hae_from_a_pair_file(tmp_path):
 
     # an existing checkpoint is not replaced without --overwrite
     again = runner.invoke(app, ["train-hae", "--data", str(pairs), "--out", str(out), *ARGS])
-    assert again.exit_code != 0 and "--overwrite" in again.output
+    assert again.exit_code != 0 and "--overwrite" in words(again.output)
     # fine-tuning from it with --init, into another folder
     tuned = runner.invoke(
         app, ["train-hae", "--data", str(pairs), "--out", str(tmp_path / "t"), "--init", str(out), *ARGS]
@@ -52,18 +53,18 @@ def test_train_hae_from_a_pair_file(tmp_path):
 def test_train_hae_rejects_bad_input(tmp_path):
     runner = CliRunner()
     neither = runner.invoke(app, ["train-hae", "--out", str(tmp_path / "o")])
-    assert neither.exit_code != 0 and "exactly one of --data FILE or --synthetic" in neither.output
+    assert neither.exit_code != 0 and "exactly one of --data FILE or --synthetic" in words(neither.output)
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a safetensors file")
     res = runner.invoke(app, ["train-hae", "--data", str(bad), "--out", str(tmp_path / "o")])
-    assert res.exit_code != 0 and "not a readable safetensors file" in res.output
+    assert res.exit_code != 0 and "not a readable safetensors file" in words(res.output)
     from safetensors.torch import save_file
 
     save_file({"parents": torch.randn(4, 8)}, str(tmp_path / "half.safetensors"))
     res = runner.invoke(
         app, ["train-hae", "--data", str(tmp_path / "half.safetensors"), "--out", str(tmp_path / "o")]
     )
-    assert res.exit_code != 0 and "no 'children' tensor" in res.output
+    assert res.exit_code != 0 and "no 'children' tensor" in words(res.output)
 
 
 def test_train_hae_synthetic_smoke(tmp_path):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from cli_text import words
 from echo_vla.eval.lerobot import CpuBridge, check_variant_inputs, language_offset
 from echo_vla.policies.lerobot import match_cameras
 
@@ -73,4 +74,4 @@ def test_lerobot_policies_without_lerobot_are_a_usage_error_naming_the_fix():
 
     res = CliRunner().invoke(app, ["eval", "--tasks", "libero:libero_spatial:0", "--policy", "lerobot:/nowhere",
                                    "--variant", "vanilla"])
-    assert res.exit_code == 2 and "LeRobot is not installed" in res.output.replace("\n", " ")
+    assert res.exit_code == 2 and "LeRobot is not installed" in words(res.output)

@@ -4,6 +4,7 @@ import json
 
 from typer.testing import CliRunner
 
+from cli_text import words
 from echo_vla.cli import app
 from echo_vla.memory import MemoryBank
 
@@ -37,6 +38,6 @@ def test_build_inspect_search_consolidate(tmp_path):
 
 def test_bad_arguments_give_clear_errors(tmp_path):
     res = runner.invoke(app, ["memory", "inspect", str(tmp_path / "missing")])
-    assert res.exit_code != 0 and "no memory bank" in res.output
+    assert res.exit_code != 0 and "no memory bank" in words(res.output)
     res = runner.invoke(app, ["memory", "build", str(tmp_path / "b")])
-    assert res.exit_code != 0 and "exactly one" in res.output
+    assert res.exit_code != 0 and "exactly one" in words(res.output)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from cli_text import words
 from echo_vla import geometry as G
 from echo_vla.memory import ConeTreeConfig, MemoryBank, MemoryEntry
 from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
@@ -293,8 +294,8 @@ def test_memory_cli_reports_bank_problems_in_one_line(tmp_path):
     q = _bank_with_tree(tmp_path / "q")
     (q / "pool.sqlite").unlink()
     res = runner.invoke(app, ["memory", "consolidate", str(q)])
-    assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1 and "is missing" in res.output
+    assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1 and "is missing" in words(res.output)
     res = runner.invoke(app, ["memory", "new-pool", str(q)])
     assert res.exit_code == 0 and "new empty pool; tree version 1 with 40 entries kept" in res.output
     res = runner.invoke(app, ["memory", "new-pool", str(q)])
-    assert res.exit_code == 1 and "only replaces a missing pool" in res.output
+    assert res.exit_code == 1 and "only replaces a missing pool" in words(res.output)

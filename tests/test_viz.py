@@ -13,6 +13,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from cli_text import words
 from echo_vla.geometry import dist, expmap, expmap0, lorentz_centroid, lorentz_norm, project_tangent
 from echo_vla.viz import (
     EntryColumns,
@@ -398,7 +399,7 @@ def test_cli_verbs(snap, traces, tmp_path):
     assert json.loads((tmp_path / "s" / "sweep_alpha.json").read_text())["chosen"] == 0.03
     assert (tmp_path / "s" / "alpha_sweep.png").read_bytes()[:8] == PNG
     res = runner.invoke(app, ["viz", str(tmp_path / "missing"), "--out", str(tmp_path / "g")])
-    assert res.exit_code == 2 and "no memory bank" in res.output
+    assert res.exit_code == 2 and "no memory bank" in words(res.output)
 
 
 def test_load_bank_reads_a_real_memory_bank(tree, tmp_path):
@@ -501,4 +502,4 @@ def test_sweep_alpha_calls_the_eval_engine_and_plots(tmp_path, monkeypatch):
     assert "alpha_0 0.03     success 0.530" in res.output
     res = CliRunner().invoke(app, ["sweep-alpha", "--out", str(tmp_path), "--alphas", "0.1,0.1",
                                    "--tasks", "x", "--policy", "p"])
-    assert res.exit_code != 0 and "distinct" in res.output
+    assert res.exit_code != 0 and "distinct" in words(res.output)

@@ -17,6 +17,7 @@ matplotlib.use("Agg")
 
 from matplotlib.text import Text  # noqa: E402
 
+from cli_text import words
 from echo_vla.geometry import dist, expmap, expmap0, lorentz_centroid, lorentz_norm, project_tangent  # noqa: E402
 from echo_vla.viz import EntryColumns, NodeView, TreeSnapshot, icicle_layout, visits_per_depth  # noqa: E402
 from echo_vla.viz.adapter import snapshot_from_tree  # noqa: E402
@@ -543,4 +544,4 @@ def test_cli_report(tmp_path):
     assert page.count('<figure data-figure="') == len(json.loads((run / "figures" / "results_figures.json")
                                                                  .read_text())["files"])
     res = CliRunner().invoke(app, ["report", str(tmp_path / "nothing")])
-    assert res.exit_code == 2 and "no summary.json" in res.output
+    assert res.exit_code == 2 and "no summary.json" in words(res.output)

@@ -12,6 +12,7 @@ pytest.importorskip("lerobot")
 from lerobot_helpers import libero_spec, tiny_echo_config, tiny_hae, widths  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
+from cli_text import words
 from echo_vla.cli import app  # noqa: E402
 from echo_vla.fusion import EchoMemory  # noqa: E402
 from echo_vla.hae import save_hae  # noqa: E402
@@ -56,21 +57,21 @@ def _eval(*args):
 ])
 def test_flags_that_do_not_apply_are_clear_errors(saved, args, message):
     res = _eval("--tasks", LIBERO, "--policy", f"lerobot:{saved['ckpt']}", *args)
-    assert res.exit_code == 2 and message in res.output.replace("\n", " ").replace("│", ""), res.output
+    assert res.exit_code == 2 and message in words(res.output), res.output
 
 
 def test_remote_server_rejects_echo_flags(saved):
     res = _eval("--tasks", LIBERO, "--policy", "ws://127.0.0.1:1", "--variant", "echo", "--replan-every", "2")
-    assert res.exit_code == 2 and "do(es) not apply to a remote server" in res.output.replace("\n", " ")
+    assert res.exit_code == 2 and "do(es) not apply to a remote server" in words(res.output)
 
 
 def test_replan_every_beyond_the_chunk_and_unmatched_cameras_are_errors(saved):
     res = _eval("--tasks", LIBERO, "--policy", f"lerobot:{saved['ckpt']}", "--variant", "vanilla",
                 "--replan-every", "5")
-    assert res.exit_code == 2 and "more than the policy's chunk of 4 actions" in res.output.replace("\n", " ")
+    assert res.exit_code == 2 and "more than the policy's chunk of 4 actions" in words(res.output)
     res = _eval("--tasks", LIBERO, "--policy", f"lerobot:{saved['ckpt']}", "--variant", "vanilla",
                 "--camera", "observation.images.cam9=image")
-    assert res.exit_code == 2 and "does not have" in res.output.replace("\n", " ")
+    assert res.exit_code == 2 and "does not have" in words(res.output)
 
 
 @pytest.mark.sim
@@ -111,7 +112,7 @@ def test_train_pathway_cli_on_a_lerobot_dataset(saved, tmp_path):
     res = CliRunner().invoke(app, ["lerobot", "train-pathway", "--policy", f"lerobot:{saved['ckpt']}",
                                    "--dataset", str(data), "--hae", str(saved["hae"]), "--variant", "echo",
                                    "--out", str(tmp_path / "pw2")])
-    assert res.exit_code == 2 and "needs --memory" in res.output.replace("\n", " ")
+    assert res.exit_code == 2 and "needs --memory" in words(res.output)
 
 
 def test_hae_pairs_and_build_memory_cli_from_recorded_episodes(tmp_path):

@@ -18,6 +18,7 @@ from lerobot_helpers import (  # noqa: E402
     write_dataset,
 )
 
+from cli_text import words
 from echo_vla.eval.lerobot import CollectConfig, LeRobotBatchPolicy, collect_memory  # noqa: E402
 from echo_vla.fusion import VARIANTS, EchoMemory  # noqa: E402
 from echo_vla.fusion.lerobot_training import (  # noqa: E402
@@ -222,4 +223,4 @@ def test_ablate_cli_runs_table3_for_a_lerobot_checkpoint(world, tmp_path):
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 6
     # a missing pathway is named before anything runs
     res = CliRunner().invoke(app, [*args[:7], "--pathways", str(tmp_path), *args[9:]])
-    assert res.exit_code == 2 and "has no trained pathway for" in res.output.replace("\n", " ")
+    assert res.exit_code == 2 and "has no trained pathway for" in words(res.output)
