@@ -79,11 +79,23 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     assert len(life["committed_per_trial"]) == cfg.lifelong_trials
     assert life["final_entries"] >= life["start_entries"]
     assert (life["final_entries"] > life["start_entries"]) == (sum(life["committed_per_trial"]) > 0)
+    # the pathway trained on every draw of pathway configurations, and its bank holds memories of each
+    from echo_vla.memory.store import MemoryBank
+
+    hist = json.loads((tmp_path / "mm" / "pathway" / "short_term" / "history.json").read_text())
+    demos = json.loads((tmp_path / "mm" / "demos" / "stage.json").read_text())["summary"]
+    assert set(demos) >= {"pathway", "pathway2"} and "pathway3" not in demos
+    usable = sum(demos[r][t]["verified_successes"] for r in ("pathway", "pathway2") for t in demos[r])
+    assert hist["train_episodes"] == usable
+    bank = MemoryBank.open(tmp_path / "mm" / "memory" / "first_frame_train")
+    try:
+        roles = {e.split("__")[0] for e in bank.tree.table.episode_id.to_list()}
+    finally:
+        bank.close()
+    assert roles == {"pathway", "pathway2", "val"}
     table = summary_markdown(out)
     assert "| echo |" in table and "Lifelong" in table
     # the evaluation banks were read-only: evaluating committed nothing
-    from echo_vla.memory.store import MemoryBank
-
     for name in ("first_frame_eval", "first_frame_wrong"):
         bank = MemoryBank.open(tmp_path / "mm" / "memory" / name)
         try:

@@ -14,7 +14,9 @@ policy's demos, the pathway's training demos, the validation set, the evaluated 
 wrong-memory bank never share a configuration:
 
 * ``policy``    one noisy expert demo per configuration: behaviour cloning of the goal-blind policy
-* ``pathway``   two demos per configuration: the pathway learns with memories of the *other* demo
+* ``pathway``   two demos per configuration: the pathway learns with memories of the *other* demo; its
+                configurations come from ``pathway_draws`` Meta-World draws (roles ``pathway``, ``pathway2``, ...),
+                because a pathway fitted on 40 configurations per task did not carry the goal to unseen ones
 * ``val``       two demos per configuration: the validation loss that picks alpha_0 (never evaluated)
 * ``eval``      evaluated configurations; their bank holds one earlier demo of each (never an evaluated episode)
 * ``wrong``     as many memories of other configurations: the wrong-memory control's bank
@@ -58,7 +60,9 @@ from .stats import paired_summary, rate_summary
 
 MM_TASKS = ("reach-v3", "push-v3", "pick-place-v3")
 # one Meta-World MT1 draw of 50 goal/object variations per role: disjoint configurations by construction
-ROLE_SEEDS = {"policy": 101, "pathway": 102, "val": 103, "eval": 104, "wrong": 105, "lifelong": 106}
+ROLE_SEEDS = {"policy": 101, "pathway": 102, "val": 103, "eval": 104, "wrong": 105, "lifelong": 106,
+              "pathway2": 107, "pathway3": 108, "pathway4": 109, "pathway5": 110, "pathway6": 111}
+MAX_PATHWAY_DRAWS = 6
 ENV_KWARGS = {"hide_goal": True, "initial_obs": True}
 STATE_DIM = 57  # 39-d observation (goal zeroed) + the 18-d first frame
 ARMS = ("vanilla", "short_term", "echo", "wrong_memory", "echo_paper_alpha")
@@ -71,14 +75,20 @@ class MemoryMattersConfig:
 
     tasks: tuple[str, ...] = MM_TASKS
     policy_configs: int = 50  # per task
-    pathway_configs: int = 40
+    pathway_configs: int = 40  # per task and draw
+    # Meta-World draws of pathway configurations (each its own variant seed): the pathway's validation loss
+    # with the goal-carrying memory given fell from 0.176 to 0.161 going from 1 to 4 draws (docs/eval.md)
+    pathway_draws: int = 4
     val_configs: int = 15
     eval_configs: int = 50
     eval_draws: int = 2  # noise draws per evaluated configuration
     lifelong_configs: int = 30
-    lifelong_trials: int = 5
+    lifelong_trials: int = 4
     demo_noise: float = 0.1  # std of the noise on the expert's executed actions (labels stay clean)
     bc_steps: int = 2000
+    # the goal-seeing policy of the information-gap stage: fewer steps than the goal-blind one can only shrink
+    # the measured gap (it is a lower bound), and it halves the stage's cost
+    gap_bc_steps: int = 1000
     bc_batch: int = 64
     hae_steps: int = 1500
     hae_before_steps: int = 600  # the paper-objective HAE that only serves the "before" precision rows
@@ -90,7 +100,7 @@ class MemoryMattersConfig:
     hae_hidden: int = 256
     pathway_steps: int = 800
     pathway_module_lr: float | None = None  # PathwayTrainConfig.module_lr (alignment, gate, null slot)
-    alphas: tuple[float, ...] = (0.03, 0.1, 0.3, 1.0)
+    alphas: tuple[float, ...] = (0.03, 0.3, 1.0)
     k_ret: int = 4
     max_steps: int = 150
     replan_every: int = 5
@@ -103,6 +113,8 @@ class MemoryMattersConfig:
             v = getattr(self, name)
             if not 1 <= v <= 50:
                 raise ValueError(f"{name} must be in [1, 50] (one Meta-World draw has 50 variations), got {v}")
+        if not 1 <= self.pathway_draws <= MAX_PATHWAY_DRAWS:
+            raise ValueError(f"pathway_draws must be in [1, {MAX_PATHWAY_DRAWS}], got {self.pathway_draws}")
         if self.eval_draws < 1 or self.lifelong_trials < 2:
             raise ValueError("eval_draws must be >= 1 and lifelong_trials >= 2 (a curve needs two points)")
         if not self.alphas or any(not 0 < a <= 1 for a in self.alphas):
@@ -142,7 +154,8 @@ class MemoryMattersConfig:
     def small(cls) -> MemoryMattersConfig:
         """A reduced size for the end-to-end test."""
         return cls(tasks=("reach-v3",), policy_configs=6, pathway_configs=4, val_configs=2, eval_configs=4,
-                   eval_draws=1, lifelong_configs=3, lifelong_trials=2, bc_steps=60, hae_steps=40,
+                   eval_draws=1, lifelong_configs=3, lifelong_trials=2, bc_steps=60, gap_bc_steps=30,
+                   pathway_draws=2, hae_steps=40,
                    hae_before_steps=20, latent_dim=32,
                    hae_hidden=32, pathway_steps=20, alphas=(0.1, 1.0), max_steps=80)
 
@@ -159,6 +172,11 @@ def config_id(role: str, task: str, variant: int) -> str:
 def config_of_episode(episode_id: str) -> str:
     """``"eval__reach-v3__v3__d0"`` -> ``"eval__reach-v3__v3"`` (an episode id is its configuration + a suffix)."""
     return episode_id.rsplit(SEP, 1)[0]
+
+
+def pathway_role_names(draws: int) -> list[str]:
+    """The roles holding the pathway's configurations: ``pathway``, then ``pathway2`` ... (one draw each)."""
+    return ["pathway"] + [f"pathway{k}" for k in range(2, draws + 1)]
 
 
 def env_kwargs(role: str) -> dict[str, Any]:
@@ -326,8 +344,9 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
             "seeds": ROLE_SEEDS, "env": ENV_KWARGS}
 
     # 1. expert demos per role ---------------------------------------------------------------------------
-    roles = {"policy": (cfg.policy_configs, 1), "pathway": (cfg.pathway_configs, 2), "val": (cfg.val_configs, 2),
-             "eval": (cfg.eval_configs, 1), "wrong": (cfg.eval_configs, 1)}
+    pathway_roles = pathway_role_names(cfg.pathway_draws)
+    roles = {"policy": (cfg.policy_configs, 1), **{r: (cfg.pathway_configs, 2) for r in pathway_roles},
+             "val": (cfg.val_configs, 2), "eval": (cfg.eval_configs, 1), "wrong": (cfg.eval_configs, 1)}
 
     def demos(d: Path) -> dict[str, Any]:
         return {role: collect_role_demos(role, tasks, n, per, d / role, noise=cfg.demo_noise,
@@ -356,12 +375,14 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
 
     policy = TinyPi0.load(runner.dir("policy") / "policy").eval()
     hidden = {role: with_policy_hidden(policy, role_eps(role)) for role in ("pathway", "val", "eval", "wrong")}
+    # the HAE fits on the first pathway draw and the val configurations; the pathway trains on every draw
+    extra_pathway = [ep for r in pathway_roles[1:] for ep in with_policy_hidden(policy, role_eps(r))]
 
     # 3. the information gap: held-out BC loss and success of goal-blind vs goal-seeing cloning -------------
     def gap_stage(d: Path) -> dict[str, Any]:
         return information_gap(policy, role_eps("policy"), role_eps("val"), cfg, d)
 
-    runner.run("gap", {"steps": cfg.bc_steps, "batch": cfg.bc_batch}, gap_stage, after=("policy",))
+    runner.run("gap", {"steps": cfg.gap_bc_steps, "batch": cfg.bc_batch}, gap_stage, after=("policy",))
 
     # 4. HAE: "first_frame" (after: scene parents, every lookup state a child, the contrastive term) and
     #    "instruction" (before: the paper's objective with instruction parents) for the precision comparison
@@ -410,7 +431,9 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     horizon = policy.config.chunk_size
 
     def bank_entries(model: Any) -> dict[str, list[Any]]:
-        return {role: memory_entries(model, hidden[role], horizon) for role in ("pathway", "val", "eval", "wrong")}
+        ent = {role: memory_entries(model, hidden[role], horizon) for role in ("pathway", "val", "eval", "wrong")}
+        ent["pathway"] += memory_entries(model, extra_pathway, horizon)
+        return ent
 
     def memory_stage(d: Path) -> dict[str, Any]:
         out = {}
@@ -425,7 +448,8 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                 bank.close()
         return out
 
-    runner.run("memory", {"leaf": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split}, memory_stage,
+    runner.run("memory", {"leaf": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split,
+                          "draws": cfg.pathway_draws}, memory_stage,
                after=("hae",))
 
     def open_bank(name: str, parent: str = "first_frame") -> Any:
@@ -459,7 +483,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     def pathway_stage(d: Path) -> dict[str, Any]:
         from echo_vla.fusion.training import train_memory_pathway
 
-        train_eps, val_eps = hidden["pathway"], hidden["val"]
+        train_eps, val_eps = hidden["pathway"] + extra_pathway, hidden["val"]
         sweep = {}
         bank = open_bank("train")
         try:
@@ -488,7 +512,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
         return {"sweep": sweep, "chosen_alpha": chosen, "vanilla_val": base,
                 "short_term": {"alpha_0": chosen, "val_loss": hist["val_loss"][-1]}}
 
-    runner.run("pathway", {"steps": cfg.pathway_steps, "module_lr": cfg.pathway_module_lr, "alphas": cfg.alphas,
+    runner.run("pathway", {"steps": cfg.pathway_steps, "draws": cfg.pathway_draws, "module_lr": cfg.pathway_module_lr, "alphas": cfg.alphas,
                            "k": cfg.k_ret, "rank": "distance",
                            "select": "val_success", "vanilla_val": True}, pathway_stage, after=("memory",))
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
@@ -639,7 +663,7 @@ def _online_precision(lookups: list[dict[str, Any]]) -> dict[str, Any]:
 def information_gap(policy: Any, policy_eps: Sequence[Any], val_eps: Sequence[Any], cfg: MemoryMattersConfig,
                     out: Path) -> dict[str, Any]:
     """What hiding the goal costs: held-out behaviour-cloning loss (on the val configurations) of the
-    goal-blind ``policy`` and of one cloned from the same demos with the goal visible (same steps), and the
+    goal-blind ``policy`` and of one cloned from the same demos with the goal visible (``gap_bc_steps``), and the
     success of each on the evaluated configurations (one noise draw)."""
     from echo_vla.policies.tiny_pi0 import (
         ChunkDataset,
@@ -662,7 +686,7 @@ def information_gap(policy: Any, policy_eps: Sequence[Any], val_eps: Sequence[An
     torch.manual_seed(cfg.seed)
     seeing = TinyPi0.from_config(state_dim=STATE_DIM, action_dim=4, state_last=True)
     train_policy(seeing, visible([e for e in policy_eps if e.success]),
-                 PolicyTrainConfig(steps=cfg.bc_steps, batch_size=cfg.bc_batch, seed=cfg.seed))
+                 PolicyTrainConfig(steps=cfg.gap_bc_steps, batch_size=cfg.bc_batch, seed=cfg.seed))
     seeing.save(out / "goal_visible_policy")
     result: dict[str, Any] = {}
     for name, pol, eps in (("hidden", policy, list(val_eps)), ("visible", seeing, visible(val_eps))):
