@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from echo_vla import geometry as G
+from echo_vla.geometry import kernels
 from echo_vla.memory import lorentz_np as L
 
 
@@ -22,7 +23,7 @@ def test_distance_and_inner_agree(c):
     np.testing.assert_allclose(L.dist_rows(x.numpy(), q.numpy(), c), ref, rtol=1e-5, atol=1e-5)
     ip = L.minkowski_rows(x.numpy(), q.numpy())
     np.testing.assert_allclose(ip, G.inner(x, q.expand_as(x)).numpy(), rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(L.dist_from_inner(ip, c), ref, rtol=1e-3, atol=2e-3)
+    np.testing.assert_allclose(kernels.np_dist_from_inner(ip, c), ref, rtol=1e-3, atol=2e-3)
 
 
 def test_time_flip_turns_lorentz_knn_into_mips():

@@ -8,7 +8,9 @@ Points are full ``n+1`` vectors with the time coordinate first. Tangent vectors 
 ``o = (1/sqrt(c), 0, ..., 0)`` are given by their ``n`` space coordinates (the 513 -> 512 of App. C.2);
 tangent vectors at any other base point are ``n+1`` vectors.
 
-Float32 safety lives here, not in callers:
+The formulas themselves, with their float32 safety, are the unchecked functions of
+:mod:`echo_vla.geometry.kernels`; the functions here validate their arguments (curvature, dtype, shape,
+finiteness), run half precision in float32, and call them. The safety measures:
 
 * distances use ``2/sqrt(c) * asinh(sqrt(c * L) / 2)`` on the squared chord ``L = <x-y, x-y>_L``, whose
   time difference is computed without cancellation, instead of ``acosh(-c <x, y>_L)``: no clamp around 1
@@ -28,6 +30,9 @@ from typing import TypeVar
 
 import torch
 from torch import Tensor
+
+from . import kernels as _k
+from .kernels import time_from_space
 
 __all__ = [
     "check_curvature",
@@ -59,29 +64,8 @@ F = TypeVar("F", bound=Callable[..., Tensor])
 
 
 # --------------------------------------------------------------------------------------------------
-# numerics helpers
+# half precision
 # --------------------------------------------------------------------------------------------------
-def _eps(dtype: torch.dtype) -> float:
-    """Smallest squared quantity treated as non-zero (clamps that are meaningful in this dtype)."""
-    return 1e-12 if dtype == torch.float32 else 1e-30
-
-
-def _angle_eps(dtype: torch.dtype) -> float:
-    """Margin that keeps acos/asin arguments away from +-1, where their gradients are infinite."""
-    return 1e-6 if dtype == torch.float32 else 1e-12
-
-
-def _max_tangent_norm(dtype: torch.dtype) -> float:
-    """Largest ``sqrt(c)|v|`` fed to sinh/cosh before the square of the result overflows."""
-    return 40.0 if dtype == torch.float32 else 300.0
-
-
-def _safe_norm(x: Tensor, dim: int = -1, keepdim: bool = True) -> Tensor:
-    """Euclidean norm with a finite gradient at zero (the clamp zeroes it there)."""
-    sq = (x * x).sum(dim=dim, keepdim=keepdim)
-    return torch.sqrt(torch.clamp_min(sq, _eps(x.dtype)))
-
-
 def fp32_safe(fn: F) -> F:
     """Run ``fn`` in float32 or float64 with autocast off; half-precision tensor args are upcast."""
 
@@ -165,13 +149,8 @@ def lorentz_norm(u: Tensor, *, keepdim: bool = False) -> Tensor:
     """``||u||_L = sqrt(max(<u, u>_L, 0))`` of a tangent vector (space-like, so ``<u, u>_L >= 0``)."""
     check_points(u, "u")
     sq = (u[..., 1:] * u[..., 1:]).sum(-1, keepdim=True) - u[..., :1] * u[..., :1]
-    out = torch.sqrt(torch.clamp_min(sq, _eps(u.dtype)))
+    out = torch.sqrt(torch.clamp_min(sq, _k.eps(u.dtype)))
     return out if keepdim else out.squeeze(-1)
-
-
-def time_from_space(x_space: Tensor, *, c: float = 1.0) -> Tensor:
-    """``x_0 = sqrt(1/c + ||x_space||^2)``, shape ``[..., 1]``: the time coordinate that puts a point on L^n."""
-    return torch.sqrt(1.0 / c + (x_space * x_space).sum(-1, keepdim=True))
 
 
 @fp32_safe
@@ -179,8 +158,7 @@ def project(x: Tensor, *, c: float = 1.0) -> Tensor:
     """Project onto ``L^n`` by recomputing the time coordinate from the space part."""
     c = check_curvature(c)
     check_points(x, "x")
-    xs = x[..., 1:]
-    return torch.cat([time_from_space(xs, c=c), xs], dim=-1)
+    return _k.project(x, c)
 
 
 @fp32_safe
@@ -188,13 +166,6 @@ def project_tangent(x: Tensor, u: Tensor, *, c: float = 1.0) -> Tensor:
     """Project ``u`` onto the tangent space at ``x``: ``u + c <x, u>_L x`` (so that ``<x, u>_L = 0``)."""
     c = check_curvature(c)
     return u + c * inner(x, u, keepdim=True) * x
-
-
-def _time_diff(x: Tensor, y: Tensor, c: float) -> Tensor:
-    """``x_0 - y_0`` without cancellation: ``(x_s - y_s).(x_s + y_s) / (x_0 + y_0)`` (both on L^n)."""
-    xs, ys = x[..., 1:], y[..., 1:]
-    x0, y0 = time_from_space(xs, c=c), time_from_space(ys, c=c)
-    return ((xs - ys) * (xs + ys)).sum(-1, keepdim=True) / (x0 + y0)
 
 
 @fp32_safe
@@ -208,9 +179,7 @@ def sq_chord(x: Tensor, y: Tensor, *, c: float = 1.0, keepdim: bool = False) -> 
     check_points(x, "x")
     check_points(y, "y")
     _check_same_dim(x, y)
-    ds = x[..., 1:] - y[..., 1:]
-    dt = _time_diff(x, y, c)
-    out = torch.clamp_min((ds * ds).sum(-1, keepdim=True) - dt * dt, 0.0)
+    out = _k.sq_chord(x, y, c)
     return out if keepdim else out.squeeze(-1)
 
 
@@ -223,11 +192,10 @@ def dist(x: Tensor, y: Tensor, *, c: float = 1.0, keepdim: bool = False) -> Tens
     ``x == y``.
     """
     c = check_curvature(c)
-    L = sq_chord(x, y, c=c, keepdim=True)
-    s = torch.sqrt(torch.clamp_min(c * L, _eps(L.dtype))) / 2.0
-    out = (2.0 / math.sqrt(c)) * torch.asinh(s)
-    out = torch.where(c * L > _eps(L.dtype), out, torch.zeros_like(out))
-    return out if keepdim else out.squeeze(-1)
+    check_points(x, "x")
+    check_points(y, "y")
+    _check_same_dim(x, y)
+    return _k.dist(x, y, c, keepdim=keepdim)
 
 
 @fp32_safe
@@ -235,8 +203,7 @@ def dist0(x: Tensor, *, c: float = 1.0, keepdim: bool = False) -> Tensor:
     """Distance from the origin, ``asinh(sqrt(c) ||x_space||) / sqrt(c)``."""
     c = check_curvature(c)
     check_points(x, "x")
-    r = _safe_norm(x[..., 1:], keepdim=keepdim)
-    return torch.asinh(math.sqrt(c) * r) / math.sqrt(c)
+    return _k.dist0(x, c, keepdim=keepdim)
 
 
 @fp32_safe
@@ -256,10 +223,7 @@ def pairwise_dist(x: Tensor, y: Tensor, *, c: float = 1.0) -> Tensor:
     xs, ys = x[..., 1:], y[..., 1:]
     x0, y0 = time_from_space(xs, c=c), time_from_space(ys, c=c)
     ip = xs @ ys.transpose(-1, -2) - x0 @ y0.transpose(-1, -2)
-    L = torch.clamp_min(-2.0 / c - 2.0 * ip, 0.0)
-    s = torch.sqrt(torch.clamp_min(c * L, _eps(L.dtype))) / 2.0
-    out = (2.0 / math.sqrt(c)) * torch.asinh(s)
-    return torch.where(c * L > _eps(L.dtype), out, torch.zeros_like(out))
+    return _k.dist_from_chord(torch.clamp_min(-2.0 / c - 2.0 * ip, 0.0), c)
 
 
 def similarity(x: Tensor, y: Tensor, *, c: float = 1.0) -> Tensor:
@@ -280,11 +244,7 @@ def expmap0(v: Tensor, *, c: float = 1.0) -> Tensor:
     """
     c = check_curvature(c)
     check_points(v, "v", min_dim=1)
-    sc = math.sqrt(c)
-    r = _safe_norm(v)
-    rc = torch.clamp_max(sc * r, _max_tangent_norm(v.dtype))
-    xs = (torch.sinh(rc) / (sc * r)) * v
-    return torch.cat([time_from_space(xs, c=c), xs], dim=-1)
+    return _k.expmap0(v, c)
 
 
 @fp32_safe
@@ -297,10 +257,7 @@ def logmap0(x: Tensor, *, c: float = 1.0) -> Tensor:
     """
     c = check_curvature(c)
     check_points(x, "x")
-    sc = math.sqrt(c)
-    xs = x[..., 1:]
-    r = _safe_norm(xs)
-    return (torch.asinh(sc * r) / (sc * r)) * xs
+    return _k.logmap0(x, c)
 
 
 @fp32_safe
@@ -317,7 +274,7 @@ def expmap(x: Tensor, u: Tensor, *, c: float = 1.0) -> Tensor:
     u = project_tangent(x, u, c=c)
     sc = math.sqrt(c)
     n = lorentz_norm(u, keepdim=True)
-    nc = torch.clamp_max(sc * n, _max_tangent_norm(u.dtype))
+    nc = torch.clamp_max(sc * n, _k.max_tangent_norm(u.dtype))
     y = torch.cosh(nc) * x + (torch.sinh(nc) / (sc * n)) * u
     return project(y, c=c)
 
@@ -342,23 +299,13 @@ def logmap(x: Tensor, y: Tensor, *, c: float = 1.0) -> Tensor:
     return project_tangent(x, factor * u, c=c)
 
 
-def _sinh_ratio(frac: Tensor, t: Tensor) -> Tensor:
-    """``sinh(frac t) / sinh(t)`` for ``0 <= frac <= 1``, ``t >= 0``, without overflow:
-    ``exp(a - t) expm1(-2a) / expm1(-2t)`` with ``a = frac t``, and ``frac`` in the limit ``t -> 0``."""
-    tiny = 1e-4
-    t_safe = torch.clamp_min(t, tiny)
-    a = frac * t_safe
-    ratio = torch.exp(a - t_safe) * torch.expm1(-2.0 * a) / torch.expm1(-2.0 * t_safe)
-    return torch.where(t > tiny, ratio, frac + torch.zeros_like(t))
-
-
 @fp32_safe
 def geodesic(x: Tensor, y: Tensor, rho: Tensor | float, *, c: float = 1.0) -> Tensor:
     r"""Point at fraction ``rho`` along the geodesic from ``x`` to ``y``: ``Exp_x(rho Log_x(y))`` (Eq. 6).
 
-    Evaluated in the closed form ``(sinh((1 - rho) t) x + sinh(rho t) y) / sinh(t)`` with
-    ``t = sqrt(c) d_L(x, y)``, which equals the exp/log composition but adds two points with non-negative
-    weights, so it keeps float32 precision far from the origin where ``expmap(x, logmap(x, y))`` cancels.
+    For rho in [0, 1], the closed form of :func:`echo_vla.geometry.kernels.geodesic` (the hyperbolic slerp),
+    which keeps float32 precision far from the origin where ``expmap(x, logmap(x, y))`` cancels; outside
+    [0, 1] the exp/log composition.
     ``rho`` broadcasts against the leading dimensions (a float or a tensor of shape ``[...]``); ``rho = 0``
     gives ``x``, ``rho = 1`` gives ``y``, and ``d(x, geodesic(x, y, rho)) = rho d(x, y)`` for rho in [0, 1].
     """
@@ -371,12 +318,7 @@ def geodesic(x: Tensor, y: Tensor, rho: Tensor | float, *, c: float = 1.0) -> Te
         raise ValueError("rho contains NaN or Inf")
     if bool(((rho_t < 0) | (rho_t > 1)).any()):
         return expmap(x, (rho_t.unsqueeze(-1) if rho_t.dim() else rho_t) * logmap(x, y, c=c), c=c)
-    if rho_t.dim() > 0:
-        rho_t = rho_t.unsqueeze(-1)
-    x, y = project(x, c=c), project(y, c=c)
-    t = math.sqrt(c) * dist(x, y, c=c, keepdim=True)
-    out = _sinh_ratio(1.0 - rho_t, t) * x + _sinh_ratio(rho_t, t) * y
-    return project(out, c=c)
+    return _k.geodesic(x, y, rho_t, c)
 
 
 @fp32_safe
@@ -412,9 +354,9 @@ def half_aperture(x: Tensor, K: float = 0.1, *, c: float = 1.0) -> Tensor:
     check_points(x, "x")
     if not K > 0:
         raise ValueError(f"cone constant K must be > 0, got {K}")
-    r = _safe_norm(x[..., 1:], keepdim=False)
+    r = _k.safe_norm(x[..., 1:], keepdim=False)
     ratio = 2.0 * K / (math.sqrt(c) * r)
-    return torch.asin(torch.clamp(ratio, max=1.0 - _angle_eps(x.dtype)))
+    return torch.asin(torch.clamp(ratio, max=1.0 - _k.angle_eps(x.dtype)))
 
 
 @fp32_safe
@@ -433,17 +375,17 @@ def exterior_angle(apex: Tensor, x: Tensor, *, c: float = 1.0) -> Tensor:
     check_points(apex, "apex")
     check_points(x, "x")
     _check_same_dim(apex, x, "apex", "x")
-    eps = _eps(apex.dtype)
+    eps = _k.eps(apex.dtype)
     L = sq_chord(apex, x, c=c, keepdim=True)
     zm1 = 0.5 * c * L  # z - 1, with z = -c <apex, x>_L >= 1
     apex0 = time_from_space(apex[..., 1:], c=c)
     # x_0 - z apex_0 = (x_0 - apex_0) - (z - 1) apex_0
-    numer = -_time_diff(apex, x, c) - zm1 * apex0
+    numer = -_k.time_diff(apex, x, c) - zm1 * apex0
     # sqrt(z^2 - 1) = sqrt(z - 1) sqrt(z + 1): the product form would overflow float32 beyond d ~ 44
     sinh_term = torch.sqrt(torch.clamp_min(zm1, eps)) * torch.sqrt(zm1 + 2.0)
-    denom = _safe_norm(apex[..., 1:]) * sinh_term
+    denom = _k.safe_norm(apex[..., 1:]) * sinh_term
     cos_phi = numer / denom
-    a = _angle_eps(apex.dtype)
+    a = _k.angle_eps(apex.dtype)
     return torch.acos(torch.clamp(cos_phi, -1.0 + a, 1.0 - a)).squeeze(-1)
 
 
@@ -459,7 +401,7 @@ def exterior_angle_logmap(apex: Tensor, x: Tensor, *, c: float = 1.0) -> Tensor:
     u = logmap(apex, x, c=c)
     a = logmap(apex, o, c=c)
     cos_int = inner(u, a) / (lorentz_norm(u) * lorentz_norm(a))
-    e = _angle_eps(apex.dtype)
+    e = _k.angle_eps(apex.dtype)
     return math.pi - torch.acos(torch.clamp(cos_int, -1.0 + e, 1.0 - e))
 
 

@@ -14,6 +14,11 @@ import math
 import numpy as np
 from numba import njit
 
+from echo_vla.geometry.kernels import scalar_dist_from_norms
+
+# the one formula of the hit distances (geometry.kernels), compiled into the search
+_dist_from_norms = njit(cache=True, inline="always")(scalar_dist_from_norms)
+
 
 # reassociation lets LLVM vectorise the dot products; no "nnan"/"ninf" (the code compares with sentinels)
 @njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
@@ -100,13 +105,12 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
                     for s in range(kk):  # k is small: find the new worst by a scan
                         if top_ip[s] < top_ip[worst]:
                             worst = s
-    # exact distances of the hits in float64 through the squared chord (as lorentz_np.dist_rows)
+    # exact distances of the hits in float64 through the squared chord (geometry.kernels, as lorentz_np.dist_rows)
     dist = np.zeros(kk, np.float64)
     if not fallback:
         sy = 0.0
         for t in range(1, dim):
             sy += np.float64(qf[t]) * np.float64(qf[t])
-        y0 = math.sqrt(1.0 / c + sy)
         for s in range(kk):
             r = top_row[s]
             sx = 0.0
@@ -115,12 +119,7 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
                 xv = np.float64(z[r, t])
                 sx += xv * xv
                 dot += xv * np.float64(qf[t])
-            x0 = math.sqrt(1.0 / c + sx)
-            dt = (sx - sy) / (x0 + y0)
-            L = sx + sy - 2.0 * dot - dt * dt
-            if L < 0.0:
-                L = 0.0
-            dist[s] = (2.0 / math.sqrt(c)) * math.asinh(math.sqrt(c * L) / 2.0)
+            dist[s] = _dist_from_norms(sx, sy, dot, c)
         order = np.argsort(dist, kind="mergesort")
         top_row = top_row[order]
         dist = dist[order]

@@ -1,8 +1,10 @@
 r"""NumPy fast paths of a few :mod:`echo_vla.geometry` functions, for the batch-size-1 control loop.
 
 Torch dispatch costs a few microseconds per op, which dominates a search that touches a handful of small
-matrices. These functions compute the same quantities on numpy arrays; each docstring names the geometry
-function it mirrors, and ``tests/test_memory_geometry_np.py`` checks that they agree. They take the
+matrices. These functions compute the same quantities on numpy arrays in the layouts the memory keeps
+(cached norms, precomputed inner products); the distance formulas themselves are the numpy kernels of
+:mod:`echo_vla.geometry.kernels`. Each docstring names the geometry function it mirrors, and
+``tests/test_memory_geometry_np.py`` checks that they agree. They take the
 Minkowski inner products precomputed by one matrix product against the *time-flipped* query
 ``q' = (-q_0, q_1, ..., q_n)``, because ``z @ q' = <z, q>_L`` for every row ``z`` at once (Eq. 1).
 """
@@ -11,10 +13,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from echo_vla.geometry.kernels import np_dist_from_inner, np_dist_from_norms
+
 __all__ = [
     "flip_time",
     "minkowski_rows",
-    "dist_from_inner",
     "dist_rows",
     "half_aperture_np",
     "exterior_angle_from_inner",
@@ -37,23 +40,11 @@ def minkowski_rows(z: np.ndarray, q: np.ndarray) -> np.ndarray:
     return z @ flip_time(q)
 
 
-def dist_from_inner(ip: np.ndarray, c: float = 1.0) -> np.ndarray:
-    """``d_L = acosh(-c <x, y>_L) / sqrt(c)`` from the inner product (mirrors ``geometry.dist``).
-
-    Loses precision for near-identical points; rankings use it, reported scores use :func:`dist_rows`.
-    """
-    zz = np.maximum(-c * np.asarray(ip, dtype=np.float64), 1.0)
-    return np.arccosh(zz) / np.sqrt(c)
-
-
 def dist_rows(x: np.ndarray, y: np.ndarray, c: float = 1.0) -> np.ndarray:
-    r"""``d_L(x_i, y)`` in float64 through the squared chord (mirrors ``geometry.dist``).
-
-    ``L = ||x_s - y_s||^2 - (x_0 - y_0)^2`` with ``x_0 - y_0 = (|x_s|^2 - |y_s|^2) / (x_0 + y_0)``, then
-    ``d = 2/sqrt(c) asinh(sqrt(c L)/2)``; time coordinates are recomputed from the space parts, as the
-    geometry module does. Written with dot products in float64 (cancellation-safe to ~1e-14 here) so that
-    the k hits of a search are scored in microseconds.
-    """
+    r"""``d_L(x_i, y)`` in float64 through the squared chord (mirrors ``geometry.dist``), for rows ``x [k, n+1]``
+    (or one point) and one point or matching rows ``y``: the norms and dot products of
+    :func:`~echo_vla.geometry.kernels.np_dist_from_norms`, so that the k hits of a search are scored in
+    microseconds."""
     single = np.ndim(x) == 1
     xs = np.atleast_2d(x)[:, 1:].astype(np.float64)
     ys = np.asarray(y)[..., 1:].astype(np.float64)
@@ -65,11 +56,7 @@ def dist_rows(x: np.ndarray, y: np.ndarray, c: float = 1.0) -> np.ndarray:
         ys = np.broadcast_to(ys, xs.shape)
         sy = np.einsum("ij,ij->i", ys, ys)
         dot = np.einsum("ij,ij->i", xs, ys)
-    x0 = np.sqrt(1.0 / c + sx)
-    y0 = np.sqrt(1.0 / c + sy)
-    dt = (sx - sy) / (x0 + y0)
-    L = np.maximum(sx + sy - 2.0 * dot - dt * dt, 0.0)
-    d = (2.0 / np.sqrt(c)) * np.arcsinh(np.sqrt(c * L) / 2.0)
+    d = np_dist_from_norms(sx, sy, dot, c)
     return d[0] if single else d
 
 
@@ -89,7 +76,7 @@ def exterior_angle_from_inner(
     r"""Exterior angle ``phi(apex, x)`` from ``<apex, x>_L`` (mirrors ``geometry.exterior_angle``).
 
     ``cos(phi) = (x_0 + c<apex, x>_L apex_0) / (||apex_s|| sqrt((c<apex, x>_L)^2 - 1))`` (MERU's oxy angle,
-    App. B.2 / DESIGN.md): 0 when ``x`` lies straight on from ``apex`` away from the origin.
+    App. B.2 / docs/architecture.md): 0 when ``x`` lies straight on from ``apex`` away from the origin.
     """
     cip = c * np.asarray(ip, dtype=np.float64)
     numer = x0 + cip * apex0
@@ -130,7 +117,7 @@ def two_means_np(
     w = np.ones(n, np.float64) if weights is None else np.asarray(weights, dtype=np.float64)
     rng = np.random.default_rng(seed)
     first = int(rng.integers(n))
-    d2 = dist_from_inner(x @ flip_time(x[first]), c) ** 2
+    d2 = np_dist_from_inner(x @ flip_time(x[first]), c) ** 2
     total = float(d2.sum())
     second = int(rng.choice(n, p=d2 / total)) if total > 0 else int(rng.integers(n))
     cents = np.stack([x[first], x[second]]).astype(np.float64)
