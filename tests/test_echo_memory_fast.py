@@ -1,4 +1,4 @@
-"""EchoMemory's one-query numpy path (``_residual_np``) gives the torch pathway's numbers, runs exactly
+"""EchoMemory's one-query numpy backend (``backends.NumpyStep``) gives the torch pathway's numbers, runs exactly
 where it applies, and follows parameter changes."""
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ import torch
 
 from echo_vla import geometry
 from echo_vla.fusion import EchoConfig, EchoMemory
+from echo_vla.fusion.backends import NumpyStep
 from echo_vla.hae import HyperbolicAutoencoder
 from echo_vla.memory import ConeTree, EntryTable, MemoryEntry
 
@@ -83,17 +84,19 @@ def assert_same(fast, ref, world, n=12):
 def test_numpy_path_matches_torch_pathway(world, variant, kw, monkeypatch):
     fast, ref = pair(world, variant, **kw)
     calls = []
-    orig = EchoMemory._residual_np
-    monkeypatch.setattr(EchoMemory, "_residual_np", lambda self, *a: calls.append(self) or orig(self, *a))
+    orig = NumpyStep.encode
+    monkeypatch.setattr(NumpyStep, "encode", lambda self, *a: calls.append(self.w) or orig(self, *a))
     assert_same(fast, ref, world)
-    assert calls and all(c is fast for c in calls)  # the fast one took the numpy path, the reference never
+    # the fast one took the numpy path, the reference never
+    assert calls and all(c is fast._np_cache[1].w for c in calls) and ref._np_cache is None
 
 
 def test_torch_pathway_where_numpy_path_does_not_apply(world, monkeypatch):
     fast, _ = pair(world)
     hs, mask, suffix = queries(world, 2)
     calls = []
-    monkeypatch.setattr(EchoMemory, "_residual_np", lambda self, *a: calls.append(1))
+    orig = NumpyStep.encode
+    monkeypatch.setattr(NumpyStep, "encode", lambda self, *a: calls.append(1) or orig(self, *a))
     fast.reset("t")
     fast.residual(hs[0], mask, suffix)  # autograd on
     with torch.no_grad():

@@ -1,15 +1,20 @@
-"""The step's unchecked hot-path math (echo_vla.fusion._fast) agrees with echo_vla.geometry and
-nn.MultiheadAttention, and EchoMemory.fuse agrees with the pathway assembled from the checked public parts."""
+"""The step's unchecked kernels (echo_vla.geometry.kernels, the backends' attention) agree with the checked
+echo_vla.geometry and nn.MultiheadAttention, and EchoMemory.fuse agrees with the pathway assembled from the
+checked public parts."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from echo_vla import geometry
-from echo_vla.fusion import EchoConfig, EchoMemory, MemoryAlignment, ShortTermBuffer, _fast, synthesis_weight
+from echo_vla.fusion import EchoConfig, EchoMemory, MemoryAlignment, ShortTermBuffer, synthesis_weight
+from echo_vla.fusion.backends import attend
+from echo_vla.fusion.modules import synthesis_weight_np
+from echo_vla.geometry import kernels
 from echo_vla.hae import HyperbolicAutoencoder
-from echo_vla.memory import ConeTree, EntryTable, synthesize
+from echo_vla.memory import ConeTree, EntryTable
 
 
 def points(n: int, *shape: int, scale: float, c: float = 1.0) -> torch.Tensor:
@@ -28,21 +33,24 @@ def test_maps_and_distances_agree_with_geometry(c, scale):
     torch.manual_seed(0)
     x, y = points(512, 64, scale=scale, c=c), points(512, 64, scale=scale, c=c)
     v = torch.randn(64, 512) * scale
-    assert torch.allclose(_fast.logmap0(x, c), geometry.logmap0(x, c=c), rtol=1e-6, atol=1e-6)
-    assert torch.allclose(_fast.expmap0(v, c), geometry.expmap0(v, c=c), rtol=1e-6, atol=1e-6)
-    assert torch.allclose(_fast.dist(x, y, c), geometry.dist(x, y, c=c), rtol=1e-5, atol=1e-6)
-    assert torch.allclose(_fast.similarity(x, y, c), geometry.similarity(x, y, c=c), rtol=1e-5, atol=1e-6)
+    assert torch.allclose(kernels.logmap0(x, c), geometry.logmap0(x, c=c), rtol=1e-6, atol=1e-6)
+    assert torch.allclose(kernels.expmap0(v, c), geometry.expmap0(v, c=c), rtol=1e-6, atol=1e-6)
+    assert torch.allclose(kernels.dist(x, y, c), geometry.dist(x, y, c=c), rtol=1e-5, atol=1e-6)
+    assert np.allclose(kernels.np_dist(x.numpy(), y.numpy(), c), geometry.dist(x, y, c=c).numpy(), rtol=1e-5,
+                       atol=1e-5)
+    assert torch.allclose(torch.from_numpy(kernels.np_logmap0(x.numpy(), c)), geometry.logmap0(x, c=c), rtol=1e-5,
+                          atol=1e-6)
     # broadcasting one query against several memories, as the step does
-    d = _fast.dist(x[:8].unsqueeze(1), y[:24].view(8, 3, 513), c)
+    d = kernels.dist(x[:8].unsqueeze(1), y[:24].view(8, 3, 513), c)
     assert torch.allclose(d, geometry.dist(x[:8].unsqueeze(1).expand(8, 3, 513), y[:24].view(8, 3, 513), c=c),
                           rtol=1e-5, atol=1e-6)
-    assert float(_fast.dist(x, x, c).abs().max()) == 0.0
+    assert float(kernels.dist(x, x, c).abs().max()) == 0.0
 
 
 @pytest.mark.parametrize("c", [1.0, 0.5])
 @pytest.mark.parametrize("scale", [1e-6, 0.05, 0.5, 3.0])
 def test_geodesic_closed_form_agrees_with_exp_log(c, scale):
-    """The closed form is the point Exp_x(rho Log_x(y)) of Eq. (6): checked against geometry.geodesic in
+    """The closed form is the point Exp_x(rho Log_x(y)) of Eq. (6): checked against the exp/log composition in
     float64 out to the HAE's radius cap, and against its float32 result where that one is accurate.
 
     (Far from the origin the float32 Log/Exp route loses the point: at tangent radius 6 it lands several
@@ -55,33 +63,52 @@ def test_geodesic_closed_form_agrees_with_exp_log(c, scale):
     y = geometry.expmap0((vx + torch.randn(32, 512) * scale / 512**0.5) / c**0.5, c=c)
     rho = torch.rand(32)
     rho[:3] = torch.tensor([0.0, 1.0, 0.5])
-    got = _fast.geodesic(x, y, rho, c)
-    truth = geometry.geodesic(x.double(), y.double(), rho.double(), c=c)
+    got = kernels.geodesic(x, y, rho, c)
+    def exp_log(a, b, r):
+        return geometry.expmap(a, r.unsqueeze(-1) * geometry.logmap(a, b, c=c), c=c)
+
+    truth = exp_log(x.double(), y.double(), rho.double())
     err = geometry.dist(got.double(), truth, c=c)
     mid = radius <= 6.0
     assert float(err[mid].max()) < 1e-3 and float(err.max()) < 0.5  # float32 points at radius 9: ~1e-4 coords
-    assert torch.allclose(_fast.logmap0(got[mid].double(), c), geometry.logmap0(truth[mid], c=c), rtol=1e-4,
+    assert torch.allclose(kernels.logmap0(got[mid].double(), c), geometry.logmap0(truth[mid], c=c), rtol=1e-4,
                           atol=1e-4)
     near = radius <= 3.0  # where float32 Exp/Log is still accurate
-    ref32 = geometry.geodesic(x[near], y[near], rho[near], c=c)
-    assert torch.allclose(_fast.logmap0(got[near], c), geometry.logmap0(ref32, c=c), rtol=1e-4, atol=1e-4)
-    assert torch.allclose(_fast.geodesic(x, y, rho, c, d=geometry.dist(x, y, c=c)), got, rtol=1e-6, atol=1e-6)
+    ref32 = exp_log(x[near], y[near], rho[near])
+    assert torch.allclose(kernels.logmap0(got[near], c), geometry.logmap0(ref32, c=c), rtol=1e-4, atol=1e-4)
+    assert torch.allclose(kernels.geodesic(x, y, rho, c, d=geometry.dist(x, y, c=c)), got, rtol=1e-6, atol=1e-6)
     # on the manifold (time coordinate from the space part), and rho = 0 / 1 give the end points
     assert torch.equal(got, geometry.project(got, c=c))
     assert float(geometry.dist(got[0], x[0], c=c)) < 1e-3 and float(geometry.dist(got[1], y[1], c=c)) < 1e-3
-    if c == 1.0:  # memory.synthesize (at its default curvature 1) is the same Eq. (6)
-        s_i, s_j = torch.rand(32), torch.rand(32)
-        mem = synthesize(x[near], x[near], y[near], s_i[near], s_j[near])
-        syn = _fast.geodesic(x[near], y[near], synthesis_weight(s_i, s_j)[near], c)
-        assert float(geometry.dist(syn, mem).max()) < 1e-3
+    # the checked public function is the same closed form, the numpy one agrees with it
+    assert torch.allclose(geometry.geodesic(x, y, rho, c=c), got, rtol=1e-6, atol=1e-6)
+    for i in (2, 10, 20):
+        d = float(geometry.dist(x[i], y[i], c=c))
+        g_np = kernels.np_geodesic(x[i].numpy(), y[i].numpy(), float(rho[i]), c, d)
+        assert float(geometry.dist(torch.from_numpy(g_np), got[i], c=c)) < 1e-3
+
+
+@pytest.mark.parametrize("si,sj", [(0.7, 0.3), (0.2, 0.6), (0.5, 0.5), (1.0, 0.0), (0.0, 0.0)])
+def test_synthesised_memory_lies_on_the_geodesic_at_rho(si, sj):
+    """Eq. (6): z_syn at fraction rho = s_j / (s_i + s_j) of the way from z_i to z_j (both backends' rho)."""
+    g = torch.Generator().manual_seed(1)
+    zi, zj = (geometry.expmap0(torch.randn(64, generator=g) * 0.2) for _ in range(2))
+    rho = synthesis_weight(torch.tensor(si), torch.tensor(sj))
+    assert float(rho) == pytest.approx(synthesis_weight_np(si, sj), abs=1e-7)
+    assert float(rho) == (0.5 if si + sj == 0 else pytest.approx(sj / (si + sj)))
+    z = geometry.geodesic(zi, zj, rho)
+    d_ij = float(geometry.dist(zi, zj))
+    assert float(geometry.dist(zi, z)) == pytest.approx(float(rho) * d_ij, rel=1e-3, abs=1e-4)
+    assert float(geometry.dist(z, zj)) == pytest.approx((1 - float(rho)) * d_ij, rel=1e-3, abs=1e-4)
+    assert float(geometry.inner(z, z)) == pytest.approx(-1.0, abs=1e-4)  # on the manifold
 
 
 def test_geodesic_is_finite_for_far_apart_points():
     x = at_radius(512, 4, 10.0)
     y = geometry.project(-x)  # opposite directions: d_L = 20
-    g = _fast.geodesic(x, y, torch.full((4,), 0.25), 1.0, d=torch.full((4,), 100.0))  # sinh(100) overflows
+    g = kernels.geodesic(x, y, torch.full((4,), 0.25), 1.0, d=torch.full((4,), 100.0))  # sinh(100) overflows
     assert bool(torch.isfinite(g).all())
-    g = _fast.geodesic(x, y, torch.full((4,), 0.25), 1.0)
+    g = kernels.geodesic(x, y, torch.full((4,), 0.25), 1.0)
     assert torch.allclose(geometry.dist(x.double(), g.double()), geometry.dist(x.double(), y.double()) / 4, rtol=1e-2)
 
 
@@ -96,14 +123,14 @@ def test_attention_matches_multihead_attention(B, S):
     valid = torch.ones(B, S, dtype=torch.bool)
     valid[-1, 0] = False
     ref_out, ref_w = att(q, mem, valid)
-    out, w = _fast.attend(att.attn, q, mem, valid)
+    out, w = attend(att.attn, q, mem, valid)
     assert torch.allclose(out, ref_out, rtol=1e-4, atol=1e-5)
     assert torch.allclose(w, ref_w, rtol=1e-5, atol=1e-6)
     assert float(w[-1, 0]) == 0.0
-    out_all, w_all = _fast.attend(att.attn, q, mem, None)
+    out_all, w_all = attend(att.attn, q, mem, None)
     assert torch.allclose(out_all, att(q, mem)[0], rtol=1e-4, atol=1e-5)
     # differentiable: training through the pathway reaches the attention's parameters
-    _fast.attend(att.attn, q, mem, valid)[0].sum().backward()
+    attend(att.attn, q, mem, valid)[0].sum().backward()
     assert att.attn.in_proj_weight.grad is not None and float(att.attn.in_proj_weight.grad.abs().sum()) > 0
 
 
@@ -126,7 +153,7 @@ def test_buffer_ring_is_the_tangent_mean_and_restores_items():
 
 
 def reference_fuse(echo: EchoMemory, h_last, z, z_short, mem_z, valid):
-    """The pathway of Sec. 3.3-3.4 from the checked public parts (geometry, memory.synthesize, the modules)."""
+    """The pathway of Sec. 3.3-3.4 from the checked public parts (geometry, synthesis_weight, the modules)."""
     c = echo.c
     q = geometry.logmap0(z, c=c)
     slots = geometry.logmap0(mem_z, c=c)

@@ -20,7 +20,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -28,18 +28,18 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from echo_vla import geometry
-from echo_vla.fusion import _fast
+from echo_vla.fusion.backends import Hit, NumpyStep, StepBackend, TorchStep, numpy_step
 from echo_vla.fusion.config import EchoConfig
 from echo_vla.fusion.modules import (
     FusionGate,
     MemoryAlignment,
     ResidualInjector,
     ShortTermBuffer,
-    gate_mix,
-    synthesis_weight,
     tangent_mean,
 )
-from echo_vla.hae.model import mlp_np
+
+if TYPE_CHECKING:
+    from echo_vla.memory import ConeTree, MemoryBank, Retriever
 
 FORMAT = "echo-vla/echo-fusion"
 
@@ -59,23 +59,43 @@ def _autocast_on() -> bool:
 
 
 def pick_last(h: torch.Tensor, h_mask: torch.Tensor | None) -> torch.Tensor:
-    """``h_last [B, D]``: ``h [B, D]`` as is, or the last valid position of ``h [B, L, D]``."""
+    """``h_last [B, D]``: ``h [B, D]`` as is, or the hidden state at the last valid position of each row of
+    ``h [B, L, D]`` (``h_mask [B, L]``, True = valid; the last position when ``h_mask`` is None)."""
     if h.dim() == 2:
         return h
     if h_mask is None:
         return h[:, -1]
+    if h.dim() != 3 or h_mask.shape != h.shape[:2]:
+        raise ValueError(f"expected h [B, L, D] and mask [B, L], got {tuple(h.shape)} and {tuple(h_mask.shape)}")
     # a prefix whose last position is valid in every row (the usual, unpadded one) ends there: one check
     # instead of the general search for the last valid position
-    if h_mask.shape == h.shape[:2] and h.shape[1] > 0 and bool(h_mask[:, -1].bool().all()):
+    if h.shape[1] > 0 and bool(h_mask[:, -1].bool().all()):
         return h[:, -1]
-    from echo_vla.policies.base import BackboneAdapter
+    mask = h_mask.bool()
+    if not mask.any(dim=1).all():
+        raise ValueError("every row of the prefix mask needs at least one valid position")
+    positions = torch.arange(h.shape[1], device=h.device).expand_as(mask)
+    last = torch.where(mask, positions, torch.full_like(positions, -1)).max(dim=1).values
+    return h[torch.arange(h.shape[0], device=h.device), last]
 
-    return BackboneAdapter.pick_last(h, h_mask)
+
+def _trace_value(x: Any, B: int) -> Any:
+    """A trace entry: a float or numpy row (the one-query backend) as a float or list; a torch batch as a
+    list, its only row when ``B = 1``."""
+    if isinstance(x, float):
+        return x
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    x = x.detach()
+    if B == 1:
+        x = x[0]
+    return float(x) if x.dim() == 0 else x.tolist()
 
 
 @dataclass
 class FusionOutput:
-    """Everything one fusion pass computes (all batched, ``B`` rows)."""
+    """Everything one fusion pass computes (all batched, ``B`` rows; inside a one-query numpy step the same
+    fields hold numpy rows and floats)."""
 
     residual: torch.Tensor  # [B, 1, D_expert]
     alpha_t: torch.Tensor  # [B] in [0, alpha_0]
@@ -89,7 +109,7 @@ class FusionOutput:
 
 @dataclass
 class Retrieved:
-    """Memories found for a batch of queries, padded to ``K_ret`` slots."""
+    """Memories found for a batch of queries, padded to ``K_ret`` slots (numpy rows inside a one-query step)."""
 
     z: torch.Tensor  # [B, K, n+1]
     valid: torch.Tensor  # [B, K] bool
@@ -107,11 +127,11 @@ class EchoMemory(nn.Module):
         memory: a ``MemoryBank`` (durable; ``append``/``commit``/``discard``/``consolidate``) or a ``ConeTree``
             (read-only); ``None`` for the variants without long-term memory.
         config: :class:`EchoConfig`; ``variant`` selects the Table 3 ablation.
-        retriever: overrides the retriever built from ``memory`` (anything with ``search(query, k)``).
+        retriever: overrides the retriever built from ``memory`` (a :class:`~echo_vla.memory.Retriever`).
     """
 
-    def __init__(self, hae: nn.Module, expert_dim: int, memory: Any | None = None, config: EchoConfig | None = None,
-                 retriever: Any | None = None) -> None:
+    def __init__(self, hae: nn.Module, expert_dim: int, memory: MemoryBank | ConeTree | None = None,
+                 config: EchoConfig | None = None, retriever: Retriever | None = None) -> None:
         super().__init__()
         self.config = cfg = config or EchoConfig()
         if int(hae.latent_dim) != cfg.latent_dim:
@@ -126,7 +146,7 @@ class EchoMemory(nn.Module):
         self.null_slot = nn.Parameter(torch.zeros(cfg.latent_dim))
         self.memory = memory
         self._explicit_retriever = retriever
-        self._retriever: Any | None = None
+        self._retriever: Retriever | None = None
         self._retriever_key: Any = None
         self.buffer = ShortTermBuffer(cfg.short_term_len, c=self.c)
         self.instruction: str = ""
@@ -138,7 +158,7 @@ class EchoMemory(nn.Module):
         # run a single query without autograd on numpy (same numbers as the torch pathway, to float32
         # rounding); False forces the torch pathway everywhere
         self.fast_inference = True
-        self._np_cache: tuple[Any, dict[str, Any] | None] | None = None
+        self._np_cache: tuple[Any, NumpyStep | None] | None = None  # backends.numpy_step's
 
     # ------------------------------------------------------------------------------------ properties
     @property
@@ -176,7 +196,7 @@ class EchoMemory(nn.Module):
         return tree
 
     @property
-    def retriever(self) -> Any | None:
+    def retriever(self) -> Retriever | None:
         """The retriever of this variant, rebuilt when the memory's tree changes (flat kNN indexes it)."""
         if self._explicit_retriever is not None:
             return self._explicit_retriever
@@ -201,38 +221,25 @@ class EchoMemory(nn.Module):
             self._retriever_key = key
         return self._retriever
 
-    def _query(self, z: torch.Tensor) -> torch.Tensor:
-        # flat kNN searches tangent vectors; every other retriever searches Lorentz points
-        if self._explicit_retriever is None and self.config.retriever_kind == "euclidean":
-            return _fast.logmap0(z, self.c)
-        return z
-
     @torch.no_grad()
     def retrieve(self, z: torch.Tensor) -> Retrieved:
         """Search the memory for each row of ``z [B, n+1]``; pads to ``K_ret`` slots with a validity mask."""
+        return self._retrieve(TorchStep(self), z.detach().float(), None)
+
+    def _retrieve(self, ops: StepBackend, z: Any, q: Any | None) -> Retrieved:
+        """:meth:`retrieve` on ``ops``' arrays; ``q = log0 z`` when the caller has it (flat kNN searches tangent
+        vectors, every other retriever Lorentz points)."""
         cfg = self.config
         retr = self.retriever
         if retr is None:
             raise ValueError(f"variant {cfg.variant!r} has no retriever")
-        B, n1 = z.shape
-        K = cfg.k_ret
-        out_z = torch.zeros(B, K, n1)
-        out_z[..., 0] = 1.0 / self.c ** 0.5  # padding slots hold the origin (masked anyway)
-        valid = torch.zeros(B, K, dtype=torch.bool)
-        scores = torch.zeros(B, K)
-        ids: list[list[str]] = []
-        traces: list[dict] = []
-        q = self._query(z.detach().float())
-        for b in range(B):
-            vecs, sc, row_ids, trace = self._search_row(retr, q[b])
-            m = len(row_ids)
-            if m:
-                out_z[b, :m] = torch.from_numpy(vecs)
-                scores[b, :m] = torch.from_numpy(sc)
-                valid[b, :m] = True
-            ids.append(row_ids)
-            traces.append(trace)
-        return Retrieved(out_z, valid, scores, ids, traces)
+        if self._explicit_retriever is None and cfg.retriever_kind == "euclidean":
+            z_query = ops.logmap0(z) if q is None else q
+        else:
+            z_query = z
+        hits: list[Hit] = [self._search_row(retr, row) for row in ops.queries(z_query)]
+        mem, valid, scores = ops.pad(hits, cfg.k_ret, z.shape[-1], self.c)
+        return Retrieved(mem, valid, scores, [h[2] for h in hits], [h[3] for h in hits])
 
     def _search_row(self, retr: Any, q: torch.Tensor) -> tuple[np.ndarray, np.ndarray, list[str], dict]:
         """One query's hits, at most K_ret: ``(vectors [m, n+1], scores [m], ids, retriever trace)`` (float32
@@ -277,41 +284,13 @@ class EchoMemory(nn.Module):
 
     # ---------------------------------------------------------------------------------------- slots
     def memory_slots(self, z: torch.Tensor, mem_z: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The K_ret + 1 tangent slots ``[B, K+1, n]`` and their validity (App. C.2, DESIGN "Memory slots").
+        """The K_ret + 1 tangent slots ``[B, K+1, n]`` and their validity (App. C.2, docs/fusion.md).
 
         Slot K is the synthesised memory z_syn = Exp_{z_1}(rho Log_{z_1}(z_2)) between the two best hits
         (Eq. 6, rho from their normalised similarities to the query) when synthesis is on and two hits exist;
         otherwise the learned null slot, which lets attention put its mass on "nothing relevant".
         """
-        c = self.c
-        z, mem_z = z.float(), mem_z.float()
-        return self._slots(z, mem_z, valid, c, self._top_dists(z, mem_z, c))
-
-    @staticmethod
-    def _top_dists(z: torch.Tensor, mem_z: torch.Tensor, c: float) -> torch.Tensor:
-        """``[B, 3]``: d_L(z, m_1), d_L(z, m_2), d_L(m_1, m_2) for the two best hits, in one call (``[B, 1]``
-        when K_ret = 1). They give s_t (Eq. 9), rho and the geodesic (Eq. 6); nothing else measures them."""
-        if mem_z.shape[1] < 2:
-            return _fast.dist(z.unsqueeze(1), mem_z[:, :1], c)
-        x = torch.cat([z.unsqueeze(1).expand(-1, 2, -1), mem_z[:, :1]], dim=1)
-        y = torch.cat([mem_z[:, :2], mem_z[:, 1:2]], dim=1)
-        return _fast.dist(x, y, c)
-
-    def _slots(self, z: torch.Tensor, mem_z: torch.Tensor, valid: torch.Tensor, c: float,
-               d_top: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`memory_slots` given ``d_top`` from :meth:`_top_dists`."""
-        B, K, _ = mem_z.shape
-        slots = _fast.logmap0(mem_z, c)
-        extra = self.null_slot.expand(B, -1)
-        if self.config.synthesis and K >= 2:
-            two = valid[:, 0] & valid[:, 1]
-            s_top = torch.exp(-d_top[:, :2])
-            rho = synthesis_weight(s_top[:, 0], s_top[:, 1])
-            # a row with fewer than two hits keeps the null slot; its (padding) geodesic is computed and dropped
-            syn = _fast.geodesic(mem_z[:, 0], mem_z[:, 1], rho, c, d=d_top[:, 2])
-            extra = torch.where(two.unsqueeze(-1), _fast.logmap0(syn, c), extra)
-        slots = torch.cat([slots, extra.unsqueeze(1)], dim=1)
-        slot_valid = torch.cat([valid.bool(), torch.ones(B, 1, dtype=torch.bool)], dim=1)
+        slots, slot_valid, _ = TorchStep(self).memory_slots(z.float(), mem_z, valid, self.config.synthesis)
         return slots, slot_valid
 
     # ----------------------------------------------------------------------------------------- fuse
@@ -329,38 +308,35 @@ class EchoMemory(nn.Module):
         ``mem_valid [B, K]`` (``None`` for the variants without retrieval).
         """
         cfg = self.config
-        B = h_last.shape[0]
-        c = self.c
+        ops = TorchStep(self)
         z = z.float()
-        q = _fast.logmap0(z, c)
-        zero = torch.zeros(B)
+        q = ops.logmap0(z)
         if cfg.variant == "vanilla":
-            res = torch.zeros(B, 1, self.expert_dim)
-            return FusionOutput(res, zero, zero, zero, h_last.detach().float(), q, None, None)
-        if z_short is None:
-            z_short = q
+            B = h_last.shape[0]
+            zero = torch.zeros(B)
+            return FusionOutput(torch.zeros(B, 1, self.expert_dim), zero, zero, zero, h_last.detach().float(), q,
+                                None, None)
+        if (cfg.uses_retrieval or cfg.attends_buffer) and (mem_z is None or mem_valid is None):
+            what = "the buffer's states" if cfg.attends_buffer else "retrieved memories"
+            raise ValueError(f"variant {cfg.variant!r} needs {what} (mem_z, mem_valid)")
+        return self._fuse(ops, h_last, z, q, q if z_short is None else z_short,
+                          None if mem_z is None else mem_z.float(), mem_valid)
+
+    def _fuse(self, ops: StepBackend, h_last: torch.Tensor, z: Any, q: Any, z_short: Any, mem: Any | None,
+              valid: Any | None) -> FusionOutput:
+        """Slots, attention, gate, decode and injection (Sec. 3.3-3.4) on ``ops``; ``q = log0 z``, ``mem`` None
+        for the variants without long-term memory (and without the buffer's states as slots)."""
         z_mem = attn = None
-        if cfg.uses_retrieval or cfg.attends_buffer:
-            if mem_z is None or mem_valid is None:
-                what = "the buffer's states" if cfg.attends_buffer else "retrieved memories"
-                raise ValueError(f"variant {cfg.variant!r} needs {what} (mem_z, mem_valid)")
-            mem_z = mem_z.float()
-            # distances among the query and the two best memories, computed once: s_t (Eq. 9), rho (Eq. 6)
-            d_top = self._top_dists(z, mem_z, c)
-            slots, slot_valid = self._slots(z, mem_z, mem_valid, c, d_top)
-            # the extra slot is always valid, so no row is fully masked; same weights as self.alignment.attn
-            z_mem, attn = _fast.attend(self.alignment.attn, q, slots, slot_valid)
-            beta = self.gate(z_short, z_mem)
-            z_ctx = gate_mix(beta, z_short, z_mem)
-            # s_t: similarity of the current state to the best retrieved memory; 0 when nothing was found
-            s_t = torch.where(mem_valid[:, 0].bool(), torch.exp(-d_top[:, 0]), zero)
+        if mem is not None:
+            slots, slot_valid, s_t = ops.memory_slots(z, mem, valid, self.config.synthesis)
+            z_mem, attn = ops.attend(q, slots, slot_valid)
+            beta, z_ctx = ops.gate(z_short, z_mem)  # Eq. (8)
         else:  # short-term only: z_ctx = z_short, and alpha follows how well the buffer matches now
-            beta = torch.ones(B, 1)
+            beta, s_t = ops.short_term(z, z_short)
             z_ctx = z_short
-            s_t = _fast.similarity(z, _fast.expmap0(z_short, c), c)
-        v_prior = self.hae.decode_tangent(z_ctx)
-        residual, alpha_t = self.injector(v_prior, h_last, s_t)
-        return FusionOutput(residual, alpha_t, beta.reshape(-1), s_t, v_prior, z_ctx, z_mem, attn)
+        v_prior = ops.decode(z_ctx)
+        residual, alpha_t = ops.inject(v_prior, h_last, s_t)  # Eq. (9)
+        return FusionOutput(residual, alpha_t, beta, s_t, v_prior, z_ctx, z_mem, attn)
 
     # ------------------------------------------------------------------------------ control loop API
     def reset(self, instruction: str, episode_id: str | None = None, source: str = "") -> None:
@@ -373,157 +349,53 @@ class EchoMemory(nn.Module):
         self.pending = []
         self._lookups = 0
 
+    def _backend(self, h: torch.Tensor) -> StepBackend:
+        """The numpy backend for one query without autograd, where it applies; else the torch one (batches,
+        ``fast_inference`` off, autograd, training mode's dropout, autocast, a non-CPU input or weights, the
+        short-term control's buffer slots, a non-default module layout)."""
+        if (h.shape[0] == 1 and self.fast_inference and not self.training and not torch.is_grad_enabled()
+                and h.device.type == "cpu" and not _autocast_on() and not self.config.attends_buffer):
+            step = numpy_step(self)
+            if step is not None:
+                return step
+        return TorchStep(self)
+
     def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
         """``ResidualSource``: one memory lookup, ``[B, 1, D_expert]`` to add to ``suffix``."""
         t0 = time.perf_counter()
         B = h.shape[0]
+        cfg = self.config
         trace: dict[str, Any] = {"lookup": self._lookups, "variant": self.variant}
         self._lookups += 1
         if self.variant == "vanilla":
             self.traces.append(trace)
             return torch.zeros(B, 1, suffix.shape[-1], dtype=suffix.dtype)
-        arrays = self._inference_arrays(h) if B == 1 and not self.config.attends_buffer else None
-        if arrays is not None:
-            return self._residual_np(h, h_mask, suffix, trace, arrays, t0)
-        h_last, z = self.encode_state(h, h_mask)
+        ops = self._backend(h)
+        h_last = pick_last(h, h_mask).float()
+        z = ops.encode(h_last)
+        q = ops.logmap0(z)
         if len(self.buffer) and self.buffer._items[-1].shape[0] != B:
             self.buffer.reset()  # a different batch is a different rollout
-        self.buffer.push(z)
-        z_short = self.buffer.mean()
+        z_short = ops.push(self.buffer, z, q)
         t1 = time.perf_counter()
-        mem_z = mem_valid = None
-        if self.config.attends_buffer:
-            mem_z, mem_valid = self.buffer_slots(B, z.shape[-1])
-        elif self.config.uses_retrieval:
-            found = self.retrieve(z)
-            mem_z, mem_valid = found.z, found.valid
-            trace.update(ids=found.ids[0] if B == 1 else found.ids,
-                         scores=found.scores[0].tolist() if B == 1 else found.scores.tolist(),
+        mem = valid = None
+        if cfg.attends_buffer:
+            mem, valid = self.buffer_slots(B, z.shape[-1])
+        elif cfg.uses_retrieval:
+            found = self._retrieve(ops, z, q)
+            mem, valid = found.z, found.valid
+            trace.update(ids=found.ids[0] if B == 1 else found.ids, scores=_trace_value(found.scores, B),
                          retrieval=found.traces[0] if B == 1 else found.traces)
         t2 = time.perf_counter()
-        out = self.fuse(h_last, z, z_short, mem_z, mem_valid)
+        out = self._fuse(ops, h_last, z, q, z_short, mem, valid)
         t3 = time.perf_counter()
-        row = (lambda x: float(x.detach()[0])) if B == 1 else (lambda x: x.detach().tolist())
-        trace.update(s_t=row(out.s_t), alpha_t=row(out.alpha_t), beta=row(out.beta), buffer=len(self.buffer),
+        trace.update(s_t=_trace_value(out.s_t, B), alpha_t=_trace_value(out.alpha_t, B),
+                     beta=_trace_value(out.beta, B), buffer=len(self.buffer),
                      ms={"encode": 1e3 * (t1 - t0), "retrieve": 1e3 * (t2 - t1), "fuse": 1e3 * (t3 - t2)})
         if out.attention is not None:
-            trace["attention"] = out.attention.detach()[0].tolist() if B == 1 else out.attention.detach().tolist()
+            trace["attention"] = _trace_value(out.attention, B)
         self.traces.append(trace)
         return out.residual.to(dtype=suffix.dtype)
-
-    # ------------------------------------------------------------------- one query, no autograd (numpy)
-    def _inference_arrays(self, h: torch.Tensor) -> dict[str, Any] | None:
-        """The weights for :meth:`_residual_np` as float32 numpy views, or ``None`` where that path does
-        not apply and the torch pathway runs: ``fast_inference`` off, autograd on, training mode (dropout),
-        autocast, a non-CPU input, non-float32 or non-CPU weights, or a non-default module layout."""
-        if (not self.fast_inference or self.training or torch.is_grad_enabled() or h.device.type != "cpu"
-                or _autocast_on()):
-            return None
-        hae_arrays = getattr(self.hae, "inference_arrays", None)
-        hae_arrays = hae_arrays() if hae_arrays is not None else None
-        if hae_arrays is None:
-            return None
-        # the modules' own dicts, not attribute lookups (a microsecond a name, on every call)
-        mods = self._modules
-        try:
-            attn = mods["alignment"]._modules["attn"]
-            out_p = attn._modules["out_proj"]._parameters
-            net = mods["gate"]._modules["net"]
-            g0, g2 = net._modules["0"]._parameters, net._modules["2"]._parameters
-            a = attn._parameters
-            tensors = (a["in_proj_weight"], a["in_proj_bias"], out_p["weight"], out_p["bias"], g0["weight"],
-                       g0["bias"], g2["weight"], g2.get("bias"), mods["injector"]._modules["proj"]._parameters["weight"],
-                       self._parameters["null_slot"])
-        except KeyError:  # modules of another layout: the torch pathway handles them
-            return None
-        key = (id(hae_arrays), *(None if t is None else t.data_ptr() for t in tensors))
-        cached = self._np_cache
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        arrays = None
-        layout_ok = (len(net) == 3 and type(net[1]) is nn.GELU and net[1].approximate == "none"
-                     and self.injector.proj.bias is None)
-        if layout_ok and all(t is not None and t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors):
-            names = ("w_in", "b_in", "w_out", "b_out", "gate_w1", "gate_b1", "gate_w2", "gate_b2", "proj", "null")
-            # detached views, not copies: an in-place update of the parameters (an optimiser step) shows
-            # through; the matrices stay torch tensors for the products (see hae.model.mlp_np)
-            arrays = {k: t.detach() for k, t in zip(names, tensors, strict=True)}
-            arrays["null"] = arrays["null"].numpy()
-            arrays["hae"] = hae_arrays
-        self._np_cache = (key, arrays)
-        return arrays
-
-    def _residual_np(self, h: torch.Tensor, h_mask: torch.Tensor | None, suffix: torch.Tensor, trace: dict[str, Any],
-                     w: dict[str, Any], t0: float) -> torch.Tensor:
-        """:meth:`residual` for one query without autograd: the same pathway (encode, buffer, retrieve, slots,
-        attention, gate, decode, injection) on float32 numpy vectors, where each of the step's ~100 small
-        operations costs about a microsecond instead of a torch call's several. ``tests/test_echo_memory_fast.py``
-        checks it against the torch pathway."""
-        cfg = self.config
-        hw = w["hae"]
-        c = hw["c"]
-        f32 = np.float32
-        h_last_t = pick_last(h, h_mask).float()
-        h_last = h_last_t.detach().numpy()[0]
-        z = self.hae.encode_np(h_last, hw)  # [n+1]
-        if len(self.buffer) and self.buffer._items[-1].shape[0] != 1:
-            self.buffer.reset()  # a different batch is a different rollout
-        z_short = self.buffer.push_np(z, _fast.np_logmap0(z, c))
-        t1 = time.perf_counter()
-        q = _fast.np_logmap0(z, c)
-        attn_w = None
-        if cfg.uses_retrieval:
-            retr = self.retriever
-            if retr is None:
-                raise ValueError(f"variant {cfg.variant!r} has no retriever")
-            query = q if self._explicit_retriever is None and cfg.retriever_kind == "euclidean" else z
-            vecs, sc, ids, rtrace = self._search_row(retr, torch.from_numpy(query))
-            m = len(ids)
-            K = cfg.k_ret
-            scores = np.zeros(K, dtype=f32)
-            scores[:m] = sc
-            trace.update(ids=ids, scores=scores.tolist(), retrieval=rtrace)
-            t2 = time.perf_counter()
-            mem = np.zeros((K, z.shape[0]), dtype=f32)
-            mem[:, 0] = 1.0 / c**0.5  # padding slots hold the origin (masked anyway)
-            mem[:m] = vecs
-            # d_L(z, m_1), d_L(z, m_2), d_L(m_1, m_2) in one call: s_t (Eq. 9), rho and the geodesic (Eq. 6)
-            if K >= 2:
-                d_top = _fast.np_dist(np.stack([z, z, mem[0]]), mem[[0, 1, 1]], c)
-            else:
-                d_top = _fast.np_dist(z[None], mem[:1], c)
-            slots = np.empty((K + 1, q.shape[0]), dtype=f32)
-            slots[:K] = _fast.np_logmap0(mem, c)
-            if cfg.synthesis and K >= 2 and m >= 2:
-                s1, s2 = (max(float(x), 0.0) for x in np.exp(-d_top[:2]))
-                rho = s2 / (s1 + s2) if s1 + s2 > 0 else 0.5  # synthesis_weight
-                slots[K] = _fast.np_logmap0(_fast.np_geodesic(mem[0], mem[1], rho, c, float(d_top[2])), c)
-            else:
-                slots[K] = w["null"]
-            valid = np.zeros(K + 1, dtype=bool)
-            valid[:m] = True
-            valid[K] = True
-            z_mem, attn_w = _fast.np_attend(w["w_in"], w["b_in"], w["w_out"], w["b_out"], self.alignment.heads, q,
-                                            slots, valid)
-            logit = mlp_np(np.concatenate([z_short, z_mem]), w["gate_w1"], w["gate_b1"], w["gate_w2"], w["gate_b2"])
-            beta = float(1.0 / (1.0 + np.exp(-logit))[0])  # Eq. (8)
-            z_ctx = f32(beta) * z_short + f32(1.0 - beta) * z_mem
-            s_t = float(np.exp(-d_top[0])) if m else 0.0
-        else:  # short-term only
-            t2 = t1
-            beta = 1.0
-            z_ctx = z_short
-            s_t = float(np.exp(-_fast.np_dist(z, _fast.np_expmap0(z_short, c), c)))
-        v_prior = self.hae.decode_tangent_np(z_ctx, hw)
-        alpha_t = float(f32(self.injector.alpha_0) * f32(min(max(s_t, 0.0), 1.0)))  # App. D.2
-        res = torch.mv(w["proj"], torch.from_numpy(f32(alpha_t) * (v_prior - h_last)))  # Eq. (9)
-        t3 = time.perf_counter()
-        trace.update(s_t=s_t, alpha_t=alpha_t, beta=beta, buffer=len(self.buffer),
-                     ms={"encode": 1e3 * (t1 - t0), "retrieve": 1e3 * (t2 - t1), "fuse": 1e3 * (t3 - t2)})
-        if attn_w is not None:
-            trace["attention"] = attn_w.tolist()
-        self.traces.append(trace)
-        return res.reshape(1, 1, -1).to(dtype=suffix.dtype)
 
     def step(self, h: torch.Tensor, h_mask: torch.Tensor, suffix_embeddings: torch.Tensor) -> torch.Tensor:
         """``E'_suffix = E_suffix + proj(alpha_t (v_prior - h_last))`` (Eq. 9), one lookup."""

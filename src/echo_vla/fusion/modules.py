@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from echo_vla import geometry
-from echo_vla.fusion import _fast
+from echo_vla.geometry import kernels
 
 
 # ------------------------------------------------------------------------------------ pure functions
@@ -55,12 +55,18 @@ def synthesis_weight(s_i: torch.Tensor, s_j: torch.Tensor) -> torch.Tensor:
     """rho for Eq. (6) from the normalised similarities: ``s_j / (s_i + s_j)``, in [0, 1].
 
     The synthesised point moves from z_i toward z_j in proportion to how well z_j matches the query, so
-    two equally good memories give the geodesic midpoint and an irrelevant z_j leaves z_i. Two zero
-    similarities give the midpoint, as ``echo_vla.memory.synthesis_rho`` does.
+    two equally good memories give the geodesic midpoint and an irrelevant z_j leaves z_i. Negative
+    similarities count as 0; two zero similarities give the midpoint.
     """
     s_i, s_j = s_i.float().clamp_min(0.0), s_j.float().clamp_min(0.0)
     total = s_i + s_j
     return torch.where(total > 0, s_j / total.clamp_min(1e-30), torch.full_like(total, 0.5))
+
+
+def synthesis_weight_np(s_i: float, s_j: float) -> float:
+    """:func:`synthesis_weight` for one pair of similarities (the one-query step), ``s_j / (s_i + s_j)``."""
+    s_i, s_j = max(s_i, 0.0), max(s_j, 0.0)
+    return s_j / (s_i + s_j) if s_i + s_j > 0 else 0.5
 
 
 # -------------------------------------------------------------------------------------------- modules
@@ -149,7 +155,7 @@ class ShortTermBuffer:
         z = geometry.check_points(z.detach().float(), "z")
         self._points.append(z)
         with torch.no_grad():
-            v = _fast.logmap0(z, self.c)
+            v = kernels.logmap0(z, self.c)
             if self._ring is None or self._ring.shape[1:] != v.shape:
                 self._ring = torch.empty(self.max_len, *v.shape)
             self._ring[self._next] = v

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from echo_vla import geometry
+from echo_vla.geometry import kernels
 
 # Learnable curvature stays in this range (as MERU does): outside it float32 cones and distances degrade.
 CURVATURE_RANGE = (0.1, 10.0)
@@ -245,11 +246,7 @@ class HyperbolicAutoencoder(nn.Module):
         v = soft_cap_np(u * arrays["alpha"], arrays["radius"])
         s = arrays["sqrt_c"]
         # expmap0 at c = 1 of sqrt(c) v, scaled back (as encode does through to_unit/from_unit)
-        vs = v * s
-        r = np.sqrt(np.maximum(np.einsum("...i,...i->...", vs, vs)[..., None], np.float32(1e-12)))
-        xs = (np.sinh(np.minimum(r, np.float32(40.0))) / r) * vs
-        x0 = np.sqrt(np.float32(1.0) + np.einsum("...i,...i->...", xs, xs)[..., None])
-        z = np.concatenate([x0, xs], axis=-1) / s
+        z = kernels.np_expmap0(v * s, 1.0) / s
         if not np.isfinite(z).all():
             raise ValueError("v contains NaN or Inf (the hidden states are not finite)")
         return z

@@ -6,7 +6,6 @@ from .entry import EntryList, EntryTable, MemoryEntry, SearchResult, StringColum
 from .live import LiveConeTree
 from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, Retriever
 from .store import ConsolidationReport, MemoryBank
-from .synthesis import synthesis_rho, synthesize
 from .tree import ConeTree, ConeTreeConfig, NodeInfo, opens_new_branch, violation_ratio
 
 __all__ = [
@@ -28,7 +27,5 @@ __all__ = [
     "MemoryBank",
     "ConsolidationReport",
     "BackgroundConsolidator",
-    "synthesize",
-    "synthesis_rho",
     "EntryList",
 ]

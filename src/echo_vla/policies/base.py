@@ -13,6 +13,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
+from echo_vla.fusion.echo import pick_last
+
 
 @runtime_checkable
 class ResidualSource(Protocol):
@@ -98,15 +100,8 @@ class BackboneAdapter(ABC):
 
     @staticmethod
     def pick_last(h: torch.Tensor, h_mask: torch.Tensor) -> torch.Tensor:
-        """``h_last [B, D]``: the hidden state at the last valid prefix position of each row."""
-        if h.dim() != 3 or h_mask.shape != h.shape[:2]:
-            raise ValueError(f"expected h [B, L, D] and mask [B, L], got {tuple(h.shape)} and {tuple(h_mask.shape)}")
-        mask = h_mask.bool()
-        if not mask.any(dim=1).all():
-            raise ValueError("every row of the prefix mask needs at least one valid position")
-        positions = torch.arange(h.shape[1], device=h.device).expand_as(mask)
-        last = torch.where(mask, positions, torch.full_like(positions, -1)).max(dim=1).values
-        return h[torch.arange(h.shape[0], device=h.device), last]
+        """``h_last [B, D]``: the hidden state at the last valid prefix position of each row (``fusion.pick_last``)."""
+        return pick_last(h, h_mask)
 
     def __enter__(self) -> BackboneAdapter:
         return self
