@@ -32,6 +32,8 @@ Hit = tuple[np.ndarray, np.ndarray, list[str], dict]  # EchoMemory._search_row's
 class StepBackend(Protocol):
     """The operations of one control step on one kind of array (torch batches or numpy rows)."""
 
+    c: float  # the HAE's curvature magnitude
+
     def encode(self, h_last: Tensor) -> Any:
         """``z = E(h_last)`` on L^n (App. A.1)."""
 
@@ -44,7 +46,7 @@ class StepBackend(Protocol):
     def queries(self, x: Any) -> list[Tensor]:
         """One search query per row of ``x``."""
 
-    def pad(self, hits: list[Hit], k: int, n1: int, c: float) -> tuple[Any, Any, Any]:
+    def pad(self, hits: list[Hit], k: int, n1: int) -> tuple[Any, Any, Any]:
         """The hits as ``k`` memory slots of ``n1`` coordinates: ``(points, valid, scores)``, the origin in
         empty slots."""
 
@@ -117,10 +119,10 @@ class TorchStep:
     def queries(self, x: Tensor) -> list[Tensor]:
         return list(x.detach().float())
 
-    def pad(self, hits: list[Hit], k: int, n1: int, c: float) -> tuple[Tensor, Tensor, Tensor]:
+    def pad(self, hits: list[Hit], k: int, n1: int) -> tuple[Tensor, Tensor, Tensor]:
         B = len(hits)
         out = torch.zeros(B, k, n1)
-        out[..., 0] = 1.0 / c**0.5  # padding slots hold the origin (masked anyway)
+        out[..., 0] = 1.0 / self.c**0.5  # padding slots hold the origin (masked anyway)
         valid = torch.zeros(B, k, dtype=torch.bool)
         scores = torch.zeros(B, k)
         for b, (vecs, sc, ids, _) in enumerate(hits):
@@ -230,11 +232,11 @@ class NumpyStep:
     def queries(self, x: np.ndarray) -> list[Tensor]:
         return [torch.from_numpy(x)]
 
-    def pad(self, hits: list[Hit], k: int, n1: int, c: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pad(self, hits: list[Hit], k: int, n1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         ((vecs, sc, ids, _),) = hits
         m = len(ids)
         mem = np.zeros((k, n1), dtype=np.float32)
-        mem[:, 0] = 1.0 / c**0.5  # padding slots hold the origin (masked anyway)
+        mem[:, 0] = 1.0 / self.c**0.5  # padding slots hold the origin (masked anyway)
         mem[:m] = vecs
         scores = np.zeros(k, dtype=np.float32)
         scores[:m] = sc

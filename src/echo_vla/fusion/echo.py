@@ -238,7 +238,7 @@ class EchoMemory(nn.Module):
         else:
             z_query = z
         hits: list[Hit] = [self._search_row(retr, row) for row in ops.queries(z_query)]
-        mem, valid, scores = ops.pad(hits, cfg.k_ret, z.shape[-1], self.c)
+        mem, valid, scores = ops.pad(hits, cfg.k_ret, z.shape[-1])
         return Retrieved(mem, valid, scores, [h[2] for h in hits], [h[3] for h in hits])
 
     def _search_row(self, retr: Any, q: torch.Tensor) -> tuple[np.ndarray, np.ndarray, list[str], dict]:
