@@ -3,9 +3,9 @@ r"""The Lorentz formulas once, unchecked, in each backend that runs them (Sec. 3
 Every distance, map and geodesic of the package is computed here; the checked public functions of
 :mod:`echo_vla.geometry.lorentz` validate their arguments and call these, the fusion's per-step path and the
 memory's numpy and numba search call them directly on points the pipeline made itself. Variants of one
-formula sit side by side: torch (any float dtype, autograd-safe), numpy (``np_``, the batch-size-1 control
-loop, where a torch call's dispatch costs more than the arithmetic) and plain scalar Python (``scalar_``,
-which the memory package compiles with numba inside its beam search).
+formula sit side by side: torch (any float dtype, autograd-safe) and numpy (``np_``, the batch-size-1 control
+loop, where a torch call's dispatch costs more than the arithmetic); the memory package compiles
+:func:`np_dist_from_norms` with numba into its beam search.
 
 Float32 safety lives inside each function:
 
@@ -49,7 +49,6 @@ __all__ = [
     "np_dist_from_norms",
     "np_dist_from_inner",
     "np_geodesic",
-    "scalar_dist_from_norms",
 ]
 
 
@@ -214,7 +213,8 @@ def np_dist(x: np.ndarray, y: np.ndarray, c: float) -> np.ndarray:
 
 
 def np_dist_from_norms(sx: np.ndarray, sy: np.ndarray | float, dot: np.ndarray, c: float) -> np.ndarray:
-    r"""``d_L(x, y)`` in float64 from ``sx = |x_s|^2``, ``sy = |y_s|^2`` and ``dot = x_s . y_s`` (Sec. 3.1).
+    r"""``d_L(x, y)`` in float64 from ``sx = |x_s|^2``, ``sy = |y_s|^2`` and ``dot = x_s . y_s`` (Sec. 3.1), for
+    arrays or scalars (numba compiles it for scalars: keep it to numpy ufuncs and arithmetic).
 
     ``L = sx + sy - 2 dot - (x_0 - y_0)^2`` with ``x_0 - y_0 = (sx - sy) / (x_0 + y_0)``, then
     ``2/sqrt(c) asinh(sqrt(c L)/2)``: the squared chord from dot products, so that one matrix-vector product
@@ -250,17 +250,3 @@ def np_geodesic(x: np.ndarray, y: np.ndarray, rho: float, c: float, d: float) ->
         wy = np.exp((r - f(1.0)) * D) * np.expm1(f(-2.0) * r * D) / den
     xs = (wx * x + wy * y)[1:]
     return np.concatenate([_np_time(xs, c), xs])
-
-
-# --------------------------------------------------------------------------------------------------
-# scalar Python (compiled by numba in the memory package's beam search)
-# --------------------------------------------------------------------------------------------------
-def scalar_dist_from_norms(sx: float, sy: float, dot: float, c: float) -> float:
-    """:func:`np_dist_from_norms` for one pair (float64 scalars); plain ``math``, so numba compiles it."""
-    x0 = math.sqrt(1.0 / c + sx)
-    y0 = math.sqrt(1.0 / c + sy)
-    dt = (sx - sy) / (x0 + y0)
-    L = sx + sy - 2.0 * dot - dt * dt
-    if L < 0.0:
-        L = 0.0
-    return (2.0 / math.sqrt(c)) * math.asinh(math.sqrt(c * L) / 2.0)

@@ -14,10 +14,11 @@ import math
 import numpy as np
 from numba import njit
 
-from echo_vla.geometry.kernels import scalar_dist_from_norms
+from echo_vla.geometry.kernels import np_dist_from_norms
 
-# the one formula of the hit distances (geometry.kernels), compiled into the search
-_dist_from_norms = njit(cache=True, inline="always")(scalar_dist_from_norms)
+# the one formula of the hit distances (geometry.kernels), compiled into the search; numba's cache is keyed on
+# this file, so a change to that formula needs the cached kernel cleared (__pycache__/_beam_nb*.nbi/.nbc)
+_dist_from_norms = njit(inline="always")(np_dist_from_norms)
 
 
 # reassociation lets LLVM vectorise the dot products; no "nnan"/"ninf" (the code compares with sentinels)
