@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from cli_text import words
-from echo_vla.eval.lerobot import CpuBridge, check_variant_inputs, language_offset
+from echo_vla.eval.lerobot import CpuBridge, check_variant_inputs, language_tail
+from echo_vla.policies.base import BackboneAdapter
 from echo_vla.policies.lerobot import match_cameras
 
 
@@ -44,10 +45,14 @@ def test_variant_inputs_are_checked_before_anything_loads():
 
 
 def test_language_sits_at_the_end_of_the_prefix_except_smolvlas_state_token():
-    assert language_offset("pi0", 40, 12) == 28 and language_offset("pi05", 40, 12) == 28
-    assert language_offset("smolvla", 40, 12) == 27
+    assert language_tail("pi0") == language_tail("pi05") == 0 and language_tail("smolvla") == 1
+    h = torch.arange(40.0).reshape(1, 40, 1).expand(1, 40, 2)
+    mask, lang = torch.ones(1, 40, dtype=torch.bool), torch.ones(1, 12, dtype=torch.bool)
+    lang[0, -2:] = False  # padded language tokens do not count
+    assert BackboneAdapter.language_pool(h, mask, lang)[0, 0] == sum(range(28, 38)) / 10
+    assert BackboneAdapter.language_pool(h, mask, lang, tail=1)[0, 0] == sum(range(27, 37)) / 10
     with pytest.raises(ValueError):
-        language_offset("pi0", 5, 12)
+        BackboneAdapter.language_pool(h[:, :5], mask[:, :5], lang)
 
 
 def test_cpu_bridge_hands_the_source_cpu_tensors():

@@ -192,8 +192,6 @@ def test_controller_returns_actions_and_hidden_states():
 def test_state_last_layout_ends_the_prefix_with_the_state_token():
     """pi0.5's order (state_last): h_last is the state token (it moves with the state, the pi0 layout's last
     instruction token barely does), and the instruction pool still covers exactly the instruction tokens."""
-    from echo_vla.policies.tiny_pi0 import language_pool
-
     for state_last in (False, True):
         p = small(state_last=state_last)
         tokens, mask = p.encode_instructions(["pick", "pick up the red block"])
@@ -206,7 +204,7 @@ def test_state_last_layout_ends_the_prefix_with_the_state_token():
         # the state token sits where the layout says: first for pi0, last for pi0.5
         pos = -1 if state_last else 0
         assert float((h1[:, pos] - h2[:, pos]).abs().mean()) > 0.1
-        pooled = language_pool(h1, m1, mask, state_last)
+        pooled = BackboneAdapter.language_pool(h1, m1, mask, int(state_last))
         offset = 0 if state_last else 1
         n_valid = mask.sum(1, keepdim=True)
         manual = (h1[:, offset: offset + tokens.shape[1]] * mask[..., None]).sum(1) / n_valid

@@ -45,14 +45,10 @@ class NullResidual:
         return torch.zeros(suffix.shape[0], 1, suffix.shape[-1], dtype=suffix.dtype, device=suffix.device)
 
 
-def language_offset(policy_type: str, prefix_len: int, lang_len: int) -> int:
-    """Index of the first language token in a LeRobot prefix: pi0 / pi0.5 end with the language, SmolVLA
-    puts one state token after it (``lerobot.policies.*.embed_prefix``, LeRobot 0.6.1)."""
-    tail = 1 if policy_type == "smolvla" else 0
-    start = prefix_len - lang_len - tail
-    if start < 0:
-        raise ValueError(f"a prefix of {prefix_len} positions cannot hold {lang_len} language tokens")
-    return start
+def language_tail(policy_type: str) -> int:
+    """Prefix positions after the language tokens of a LeRobot policy: pi0 / pi0.5 end with the language,
+    SmolVLA puts one state token after it (``lerobot.policies.*.embed_prefix``, LeRobot 0.6.1)."""
+    return 1 if policy_type == "smolvla" else 0
 
 
 class LeRobotBatchPolicy:
@@ -187,14 +183,10 @@ class LeRobotBatchPolicy:
         return torch.zeros(batch, self.chunk_size, int(self.config.max_action_dim), device=self.device)
 
     def _language_pool(self, h: torch.Tensor, mask: torch.Tensor, batch: dict[str, Any]) -> np.ndarray:
-        """Mean prefix state over the first row's valid language tokens (the episode's parent node)."""
-        lang_mask = batch["observation.language.attention_mask"].bool()
-        start = language_offset(self.policy_type, h.shape[1], lang_mask.shape[1])
-        span = slice(start, start + lang_mask.shape[1])
-        valid = mask[0, span].bool() & lang_mask[0].to(mask.device)
-        if not bool(valid.any()):
-            raise RuntimeError("no valid language token in the prefix: cannot pool the instruction state")
-        return h[0, span][valid].float().mean(dim=0).cpu().numpy()
+        """The first row's instruction state (the episode's parent node; every row has the same instruction)."""
+        lang_mask = batch["observation.language.attention_mask"][:1]
+        pooled = BackboneAdapter.language_pool(h[:1], mask[:1], lang_mask, language_tail(self.policy_type))
+        return pooled[0].cpu().numpy()
 
     def instruction_hidden(self) -> np.ndarray:
         """The instruction's hidden state, pooled at the episode's first observation."""

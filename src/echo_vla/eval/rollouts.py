@@ -117,12 +117,13 @@ class TinyPi0BatchPolicy:
     @torch.no_grad()
     def instruction_hidden(self) -> np.ndarray:
         """Mean prefix state over the language tokens at episode start (docs/architecture.md)."""
-        from echo_vla.policies.tiny_pi0 import TinyPi0, language_pool
+        from echo_vla.policies.base import BackboneAdapter
+        from echo_vla.policies.tiny_pi0 import TinyPi0
 
         tokens, mask = self.tokens[:1], self.mask[:1]
         state = self.policy.state_mean.reshape(1, -1).float()
         h, hm = TinyPi0.embed_prefix(self.policy, state, tokens, mask)
-        return language_pool(h, hm, mask, self.policy.config.state_last)[0].numpy()
+        return BackboneAdapter.language_pool(h, hm, mask, int(self.policy.config.state_last))[0].numpy()
 
     def close(self) -> None:
         if self.adapter is not None:

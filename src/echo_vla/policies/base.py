@@ -108,6 +108,26 @@ class BackboneAdapter(ABC):
         last = torch.where(mask, positions, torch.full_like(positions, -1)).max(dim=1).values
         return h[torch.arange(h.shape[0], device=h.device), last]
 
+    @staticmethod
+    def language_pool(h: torch.Tensor, h_mask: torch.Tensor, lang_mask: torch.Tensor, tail: int = 0) -> torch.Tensor:
+        """The instruction's parent node ``[B, D]``: the mean prefix state over its valid language tokens.
+
+        The ``lang_mask.shape[1]`` language positions end the prefix, followed by ``tail`` more (one state token
+        in pi0.5's and SmolVLA's order, none in pi0's). A position counts when both masks mark it valid.
+        """
+        n = lang_mask.shape[1]
+        end = h.shape[1] - tail
+        if end - n < 0:
+            raise ValueError(f"a prefix of {h.shape[1]} positions cannot hold {n} language tokens and {tail} after")
+        lang = torch.zeros_like(h_mask, dtype=torch.bool)
+        lang[:, end - n: end] = lang_mask.to(h_mask.device).bool() & h_mask[:, end - n: end].bool()
+        count = lang.sum(1, keepdim=True)
+        if not bool(count.all()):
+            raise RuntimeError("no valid language token in the prefix: cannot pool the instruction state")
+        # masked sum over the whole prefix, not a mean of the selected rows: the built-in policy's memories were
+        # encoded from this exact arithmetic (the two round differently in the last bit)
+        return (h.float() * lang[..., None]).sum(1) / count
+
     def __enter__(self) -> BackboneAdapter:
         return self
 

@@ -23,7 +23,6 @@ from .modeling import (
     FORMAT_VERSION,
     TinyPi0,
     flow_matching_target,
-    language_pool,
     sample_flow_time,
     sinusoidal_time_embedding,
 )
@@ -48,7 +47,6 @@ __all__ = [
     "attach_echo",
     "evaluate_flow_loss",
     "flow_matching_target",
-    "language_pool",
     "sample_flow_time",
     "sinusoidal_time_embedding",
     "split_episodes",

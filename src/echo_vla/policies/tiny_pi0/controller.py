@@ -9,7 +9,7 @@ import torch
 
 from echo_vla.policies.base import BackboneAdapter
 
-from .modeling import TinyPi0, language_pool
+from .modeling import TinyPi0
 
 
 class TinyPi0Controller:
@@ -42,7 +42,7 @@ class TinyPi0Controller:
         dummy = torch.zeros(1, self.policy.config.state_dim) + self.policy.state_mean
         with torch.no_grad():
             h, hmask = TinyPi0.embed_prefix(self.policy, dummy, tokens, mask)  # class method: no ECHO capture
-        return language_pool(h, hmask, mask, self.policy.config.state_last)[0].numpy().astype(np.float32)
+        return BackboneAdapter.language_pool(h, hmask, mask, int(self.policy.config.state_last))[0].numpy().astype(np.float32)
 
     def __call__(self, obs: dict[str, Any]) -> Any:
         from echo_vla.envs.base import PolicyOutput

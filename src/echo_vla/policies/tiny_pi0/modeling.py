@@ -339,13 +339,3 @@ class TinyPi0(nn.Module):
         state, tokens, mask, image = self._obs_inputs(obs, instruction)
         return self.embed_prefix(state, tokens, mask, image)
 
-
-
-def language_pool(h: torch.Tensor, h_mask: torch.Tensor, lang_mask: torch.Tensor, state_last: bool) -> torch.Tensor:
-    """Mean prefix hidden state over the valid instruction tokens, ``[B, D]`` (the ECHO parent node of an
-    instruction). The instruction tokens end the prefix, or precede the one state token with ``state_last``."""
-    n = lang_mask.shape[1]
-    lang = torch.zeros_like(h_mask)
-    end = h_mask.shape[1] - (1 if state_last else 0)
-    lang[:, end - n: end] = lang_mask
-    return (h * lang[..., None]).sum(1) / lang.sum(1, keepdim=True)
