@@ -388,11 +388,6 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
     run_dir = Path(run_dir)
     runner = StageRunner(run_dir, force=force, log=log)
     t_start = time.perf_counter()
-    prof = cfg.profile
-    libero = cfg.env == "libero"
-    src, tgt = [prof.spec(t) for t in cfg.source_tasks], [prof.spec(t) for t in cfg.target_tasks]
-    # LIBERO stages record their observation options so a change re-runs them (Meta-World keys unchanged)
-    obs_key = {"env_kwargs": prof.env_kwargs} if libero else {}
 
     # 0. memory that matters: the partially observable benchmark, first; everything below is its negative
     #    control (fully observed: memory is not expected to help there)
@@ -415,7 +410,7 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
                                             progress=progress, log=log)
         log("== negative control: the fully observed benchmark (Table 3 variants, cross-task) ==")
     try:
-        summary = _run_control(cfg, runner, run_dir, prof, libero, src, tgt, obs_key, progress, log, t_start)
+        summary = _run_control(_Control(cfg, runner, progress, log), t_start)
     finally:
         if mm_future is not None:
             if mm_future.exception() is None:
@@ -446,236 +441,284 @@ def _memory_matters_worker(mm_cfg: Any, run_dir: str, force: bool) -> dict[str, 
                               log=lambda line: print(f"[memory matters] {line}", flush=True))
 
 
-def _run_control(cfg: DemoConfig, runner: StageRunner, run_dir: Path, prof: EnvProfile, libero: bool, src: list[str],
-                 tgt: list[str], obs_key: dict[str, Any], progress: bool, log: Callable[[str], None],
-                 t_start: float) -> dict[str, Any]:
-    """The fully observed pipeline (stages 1-9); returns its summary."""
-    from echo_vla.envs import EpisodeWriter, make_env, read_episodes
-    from echo_vla.envs.rollout import collect
+# ----------------------------------------------------------------------------- the fully observed pipeline
+@dataclass
+class _Control:
+    """What the stages of the fully observed pipeline share: the settings, the stage runner, the output."""
 
-    # 1. expert demonstrations ---------------------------------------------------------------------------
-    def demos(d: Path) -> dict[str, Any]:
-        if libero:
-            return _collect_demos(prof, src, cfg.demos_per_task, d / "episodes", max_steps=cfg.max_steps,
-                                  progress=progress, noise=cfg.demo_noise, seed=cfg.seed)
-        s = collect(src, cfg.demos_per_task, d / "episodes", seed=MW_DEMO_VARIANTS.start, progress=progress,
-                    max_steps=cfg.max_steps)
-        return {"tasks": {k: {"success_rate": v.get("success_rate")} for k, v in s["tasks"].items()}}
+    cfg: DemoConfig
+    runner: StageRunner
+    progress: bool
+    log: Callable[[str], None]
 
-    demo_key = {**obs_key, "noise": cfg.demo_noise, "seed": cfg.seed, "labels": "orientation-hold"} if libero else {}
-    runner.run("demos", {"tasks": src, "n": cfg.demos_per_task, "max_steps": cfg.max_steps, **demo_key}, demos)
+    @property
+    def prof(self) -> EnvProfile:
+        return self.cfg.profile
 
-    # 2. behaviour cloning ---------------------------------------------------------------------------------
-    def policy_stage(d: Path) -> dict[str, Any]:
-        from echo_vla.policies.tiny_pi0 import PolicyTrainConfig, TinyPi0, train_policy
+    @property
+    def libero(self) -> bool:
+        return self.cfg.env == "libero"
 
-        eps = [e for e in read_episodes(runner.dir("demos") / "episodes") if e.success]
-        if not eps:
-            raise RuntimeError("no successful expert demonstration to train the policy on")
-        policy = (TinyPi0.from_config(state_dim=prof.state_dim, action_dim=prof.action_dim) if libero
-                  else TinyPi0.from_config())
-        hist = train_policy(policy, eps, PolicyTrainConfig(steps=cfg.bc_steps, batch_size=cfg.bc_batch,
-                                                           seed=cfg.seed, progress=progress))
-        policy.save(d / "policy")
-        write_json(d / "history.json", hist)
-        return {"episodes": len(eps), "final_val_loss": hist["val_loss"][-1] if hist["val_loss"] else None}
+    @property
+    def src(self) -> list[str]:
+        return [self.prof.spec(t) for t in self.cfg.source_tasks]
 
-    runner.run("policy", {"steps": cfg.bc_steps, "batch": cfg.bc_batch, "seed": cfg.seed}, policy_stage,
-               after=("demos",))
+    @property
+    def tgt(self) -> list[str]:
+        return [self.prof.spec(t) for t in self.cfg.target_tasks]
+
+    @property
+    def obs_key(self) -> dict[str, Any]:
+        """LIBERO stages record their observation options so a change re-runs them (Meta-World keys unchanged)."""
+        return {"env_kwargs": self.prof.env_kwargs} if self.libero else {}
+
+    @property
+    def mem_key(self) -> dict[str, Any]:
+        return {"memory_source": self.cfg.memory_source} if self.cfg.memory_source != "rollouts" else {}
+
+    def episodes(self, stage: str) -> list[Any]:
+        from echo_vla.envs import read_episodes
+
+        return list(read_episodes(self.runner.dir(stage) / "episodes"))
+
+    def open_bank(self, variant: str) -> Any:
+        """The bank a variant reads: insertion only for the cone-tree ablation, else the consolidated one."""
+        from echo_vla.memory.store import MemoryBank
+
+        return MemoryBank.open(self.runner.dir("memory") / ("inserted" if variant == "cone_tree" else "consolidated"))
+
+
+def _run_control(c: _Control, t_start: float) -> dict[str, Any]:
+    """The fully observed pipeline (stages 1-9), each stage cached by the runner; returns its summary."""
+    cfg, runner = c.cfg, c.runner
+    demo_key = ({**c.obs_key, "noise": cfg.demo_noise, "seed": cfg.seed, "labels": "orientation-hold"}
+                if c.libero else {})
+    runner.run("demos", {"tasks": c.src, "n": cfg.demos_per_task, "max_steps": cfg.max_steps, **demo_key},
+               lambda d: _demos_stage(c, d))
+    runner.run("policy", {"steps": cfg.bc_steps, "batch": cfg.bc_batch, "seed": cfg.seed},
+               lambda d: _policy_stage(c, d), after=("demos",))
     policy = _load_policy(runner.dir("policy") / "policy")
 
-    # 3. policy rollouts with hidden states, sub-goal events and the consistency check -----------------------
-    def rollouts(d: Path) -> dict[str, Any]:
-        from .rollouts import TinyPi0BatchPolicy, run_batch
-
-        writer = EpisodeWriter(d / "episodes")
-        bp = TinyPi0BatchPolicy(policy, seed=cfg.seed)
-        per_task = {}
-        for spec in src:
-            seeds = list(range(prof.memory_states.start, prof.memory_states.start + cfg.rollouts_per_task))
-            if libero:  # a few environments at a time (memory), reset for every block
-                envs = [make_env(spec, **prof.env_kwargs) for _ in range(min(prof.batch, len(seeds)))]
-                try:
-                    episodes = []
-                    for i in range(0, len(seeds), prof.batch):
-                        block = seeds[i: i + prof.batch]
-                        episodes += run_batch(spec, block, bp, replan_every=cfg.replan_every,
-                                              max_steps=cfg.max_steps, record=True, policy_name="tiny_pi0",
-                                              envs=envs[: len(block)], init_states=block).episodes
-                finally:
-                    for env in envs:
-                        env.close()
-            else:
-                episodes = run_batch(spec, seeds, bp, replan_every=cfg.replan_every, max_steps=cfg.max_steps,
-                                     record=True, policy_name="tiny_pi0").episodes
-            for ep, s in zip(episodes, seeds, strict=True):
-                ep.episode_id = f"{spec.replace(':', '-')}-seed{s}"
-                writer.write(ep)
-            per_task[spec] = {"success_rate": sum(e.success for e in episodes) / len(episodes),
-                              "verified": sum(bool(e.verified) for e in episodes)}
-            log(f"  {spec:<38} success {per_task[spec]['success_rate']:.2f} verified {per_task[spec]['verified']}")
-        return {"tasks": per_task}
-
     # LIBERO's oracle verifies from per-step signals, which rollouts record since this key was added
-    roll_key = {"signals": True} if libero else {}
+    roll_key = {"signals": True} if c.libero else {}
     runner.run("rollouts", {"n": cfg.rollouts_per_task, "replan": cfg.replan_every, "max_steps": cfg.max_steps,
-                            **roll_key}, rollouts, after=("policy",))
-
-    # 4. hyperbolic autoencoder ------------------------------------------------------------------------------
-    from .pipeline import build_bank, hae_episodes, memory_entries, usable
-
-    def memory_episodes() -> list[Any]:
-        eps = usable(read_episodes(runner.dir("rollouts") / "episodes"))
-        if cfg.memory_source == "rollouts+demos":
-            eps += _demo_memory_episodes(policy, list(read_episodes(runner.dir("demos") / "episodes")))
-        return eps
-
-    mem_key = {"memory_source": cfg.memory_source} if cfg.memory_source != "rollouts" else {}
-
-    def hae_stage(d: Path) -> dict[str, Any]:
-        from echo_vla.hae import (
-            HAEConfig,
-            HyperbolicAutoencoder,
-            PairDataset,
-            hierarchy_metrics,
-            save_hae,
-            train_hae,
-        )
-
-        eps = memory_episodes()
-        if not eps:
-            raise RuntimeError("no verified successful rollouts: the policy solved nothing; raise bc_steps")
-        pairs = PairDataset.from_episodes(hae_episodes(eps))
-        model = HyperbolicAutoencoder(policy.config.width, latent_dim=cfg.latent_dim, hidden_dim=cfg.hae_hidden)
-        hist = train_hae(model, pairs.parents, pairs.children,
-                         HAEConfig(max_steps=cfg.hae_steps, seed=cfg.seed, progress=progress,
-                                   norm_min_radius=cfg.hae_min_radius, norm_weight=cfg.hae_norm_weight),
-                         recon=pairs.recon)
-        save_hae(model, d / "hae")
-        write_json(d / "history.json", hist.to_dict())
-        metrics = hierarchy_metrics(model, pairs.parents, pairs.children)
-        return {"pairs": len(pairs), "episodes": len(eps), "metrics": {k: float(v) for k, v in metrics.items()}}
-
+                            **roll_key}, lambda d: _rollouts_stage(c, policy, d), after=("policy",))
     runner.run("hae", {"steps": cfg.hae_steps, "latent": cfg.latent_dim, "hidden": cfg.hae_hidden,
-                       "min_radius": cfg.hae_min_radius, "norm_weight": cfg.hae_norm_weight, **mem_key}, hae_stage,
-               after=("rollouts",))
+                       "min_radius": cfg.hae_min_radius, "norm_weight": cfg.hae_norm_weight, **c.mem_key},
+               lambda d: _hae_stage(c, policy, d), after=("rollouts",))
     from echo_vla.hae import load_hae
 
     hae = load_hae(runner.dir("hae") / "hae")
-
-    # 5. memory banks ------------------------------------------------------------------------------------------
-    def memory_stage(d: Path) -> dict[str, Any]:
-        eps = memory_episodes()
-        from echo_vla.memory import ConeTreeConfig
-
-        entries = memory_entries(hae, eps, policy.config.chunk_size)
-        tree_cfg = ConeTreeConfig(leaf_capacity=cfg.tree_leaf_capacity, min_split_size=cfg.tree_min_split,
-                                  seed=cfg.seed)
-        out = {}
-        for name, consolidate in (("inserted", False), ("consolidated", True)):
-            bank = build_bank(d / name, entries, consolidate=consolidate, config=tree_cfg)
-            out[name] = {**bank.tree.stats(), "entries": len(bank.tree)}
-            bank.close()
-        return out
-
-    runner.run("memory", {"leaf_capacity": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split, **mem_key},
-               memory_stage,
-               after=("hae",))
-
-    def open_bank(variant: str):
-        from echo_vla.memory.store import MemoryBank
-
-        return MemoryBank.open(runner.dir("memory") / ("inserted" if variant == "cone_tree" else "consolidated"))
-
-    # 6. memory pathway per variant ----------------------------------------------------------------------------
+    runner.run("memory", {"leaf_capacity": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split, **c.mem_key},
+               lambda d: _memory_stage(c, policy, hae, d), after=("hae",))
     trained = [v for v in cfg.variants if v != "vanilla"]
-
-    def pathway_stage(d: Path) -> dict[str, Any]:
-        from echo_vla.fusion.training import PathwayTrainConfig, train_memory_pathway
-
-        demos_eps = [e for e in read_episodes(runner.dir("demos") / "episodes") if e.success]
-        out = {}
-        for v in trained:
-            bank = open_bank(v)
-            try:
-                echo = _make_echo(hae, policy, bank, v, cfg)
-                hist = train_memory_pathway(echo, policy, demos_eps, PathwayTrainConfig(
-                    steps=cfg.pathway_steps, seed=cfg.seed, progress=progress, stride=cfg.replan_every))
-                echo.save(d / v)
-                write_json(d / v / "history.json", hist)
-                out[v] = {"val_loss": hist["val_loss"][-1], "base_val_loss": hist["base_val_loss"]}
-                log(f"  {v:<15} pathway val loss {out[v]['val_loss']:.4f} (frozen base {out[v]['base_val_loss']:.4f})")
-            finally:
-                bank.close()
-        return out
-
     runner.run("pathway", {"steps": cfg.pathway_steps, "variants": trained, "k": cfg.k_ret, "alpha": cfg.alpha_0},
-               pathway_stage, after=("memory",))
+               lambda d: _pathway_stage(c, policy, hae, trained, d), after=("memory",))
 
-    # 7-8. evaluation ------------------------------------------------------------------------------------------
-    def variant_specs(names: tuple[str, ...]) -> tuple[list[VariantSpec], dict[str, Any]]:
-        from echo_vla.fusion import EchoMemory
-
-        from .rollouts import TinyPi0BatchPolicy
-
-        specs, banks = [], {}
-        for v in names:
-            if v == "vanilla":
-                specs.append(VariantSpec(v, lambda s: TinyPi0BatchPolicy(policy, None, seed=s)))
-                continue
-            name = "inserted" if v == "cone_tree" else "consolidated"
-            if name not in banks:  # a bank may be open once per process: the variants share it
-                banks[name] = open_bank(v)
-            bank = banks[name]
-            echo = EchoMemory.load(runner.dir("pathway") / v, hae, memory=bank)
-            echo.config.consolidate_on_end = False  # banks are read-only while evaluating
-            specs.append(VariantSpec(v, lambda s, e=echo, v=v: TinyPi0BatchPolicy(policy, e, seed=s,
-                                                                                 record_traces=v == "echo")))
-        return specs, banks
-
-    def eval_stage(d: Path, tasks: list[str], names: tuple[str, ...], episodes: int,
-                   max_steps: int) -> dict[str, Any]:
-        protocol = prof.protocol(tasks, cfg.eval_seeds, episodes, max_steps, cfg.replan_every)
-        from .traces import write_traces
-
-        specs, banks = variant_specs(names)
-        raw: dict[str, list[dict[str, Any]]] = {"echo": []}
-        try:
-            results = evaluate_all(specs, protocol, progress=progress, log=log, traces=raw)
-            if raw["echo"]:
-                write_traces(d / "traces.jsonl", raw["echo"], banks["consolidated"].tree)
-        finally:
-            for b in banks.values():
-                b.close()
-        write_json(d / "results.json", [r.to_json() for r in results])
-        (d / "results.md").write_text(markdown_table(results))
-        return {r.variant: {k: v for k, v in r.to_json(with_outcomes=False).items()} for r in results}
-
-    runner.run("ablation", {"tasks": src, "seeds": cfg.eval_seeds, "n": cfg.eval_episodes, "variants": cfg.variants,
-                            "max_steps": cfg.max_steps, "replan": cfg.replan_every, **obs_key},
-               lambda d: eval_stage(d, src, cfg.variants, cfg.eval_episodes, cfg.max_steps), after=("pathway",))
+    runner.run("ablation", {"tasks": c.src, "seeds": cfg.eval_seeds, "n": cfg.eval_episodes,
+                            "variants": cfg.variants, "max_steps": cfg.max_steps, "replan": cfg.replan_every,
+                            **c.obs_key},
+               lambda d: _eval_stage(c, policy, hae, d, c.src, cfg.variants, cfg.eval_episodes, cfg.max_steps),
+               after=("pathway",))
     cross_variants = tuple(v for v in ("vanilla", "echo") if v in cfg.variants)
     cross_steps = cfg.cross_max_steps or cfg.max_steps
-    runner.run("cross_task", {"tasks": tgt, "seeds": cfg.eval_seeds, "n": cfg.cross_episodes,
-                              "variants": cross_variants, "max_steps": cross_steps, **obs_key},
-               lambda d: eval_stage(d, tgt, cross_variants, cfg.cross_episodes, cross_steps), after=("pathway",))
-
-    # 9. figures ------------------------------------------------------------------------------------------------
+    runner.run("cross_task", {"tasks": c.tgt, "seeds": cfg.eval_seeds, "n": cfg.cross_episodes,
+                              "variants": cross_variants, "max_steps": cross_steps, **c.obs_key},
+               lambda d: _eval_stage(c, policy, hae, d, c.tgt, cross_variants, cfg.cross_episodes, cross_steps),
+               after=("pathway",))
     if cfg.figures:
-        def figures(d: Path) -> dict[str, Any]:
-            from echo_vla.viz.adapter import snapshot_from_tree
-            from echo_vla.viz.report import render_figures
-
-            bank = open_bank("echo")
-            try:
-                info = render_figures(snapshot_from_tree(bank.tree), d, run=runner.dir("ablation"))
-            finally:
-                bank.close()
-            return {"files": info.get("files", {}), "skipped": info.get("skipped", {})}
-
-        runner.run("figures", {"viz": 2}, figures, after=("ablation",))
-
+        runner.run("figures", {"viz": 2}, lambda d: _figures_stage(c, d), after=("ablation",))
     return _summary(cfg, runner, time.perf_counter() - t_start)
+
+
+def _demos_stage(c: _Control, d: Path) -> dict[str, Any]:
+    """1. Scripted-expert demonstrations on the source tasks."""
+    cfg = c.cfg
+    if c.libero:
+        return _collect_demos(c.prof, c.src, cfg.demos_per_task, d / "episodes", max_steps=cfg.max_steps,
+                              progress=c.progress, noise=cfg.demo_noise, seed=cfg.seed)
+    from echo_vla.envs.rollout import collect
+
+    s = collect(c.src, cfg.demos_per_task, d / "episodes", seed=MW_DEMO_VARIANTS.start, progress=c.progress,
+                max_steps=cfg.max_steps)
+    return {"tasks": {k: {"success_rate": v.get("success_rate")} for k, v in s["tasks"].items()}}
+
+
+def _policy_stage(c: _Control, d: Path) -> dict[str, Any]:
+    """2. TinyPi0 by behaviour cloning of the successful demonstrations."""
+    from echo_vla.policies.tiny_pi0 import PolicyTrainConfig, TinyPi0, train_policy
+
+    cfg = c.cfg
+    eps = [e for e in c.episodes("demos") if e.success]
+    if not eps:
+        raise RuntimeError("no successful expert demonstration to train the policy on")
+    policy = (TinyPi0.from_config(state_dim=c.prof.state_dim, action_dim=c.prof.action_dim) if c.libero
+              else TinyPi0.from_config())
+    hist = train_policy(policy, eps, PolicyTrainConfig(steps=cfg.bc_steps, batch_size=cfg.bc_batch,
+                                                       seed=cfg.seed, progress=c.progress))
+    policy.save(d / "policy")
+    write_json(d / "history.json", hist)
+    return {"episodes": len(eps), "final_val_loss": hist["val_loss"][-1] if hist["val_loss"] else None}
+
+
+def _rollouts_stage(c: _Control, policy: Any, d: Path) -> dict[str, Any]:
+    """3. Policy rollouts with hidden states, sub-goal events and the consistency check."""
+    from echo_vla.envs import EpisodeWriter, make_env
+
+    from .rollouts import TinyPi0BatchPolicy, run_batch
+
+    cfg, prof = c.cfg, c.prof
+    writer = EpisodeWriter(d / "episodes")
+    bp = TinyPi0BatchPolicy(policy, seed=cfg.seed)
+    per_task = {}
+    for spec in c.src:
+        seeds = list(range(prof.memory_states.start, prof.memory_states.start + cfg.rollouts_per_task))
+        if c.libero:  # a few environments at a time (memory), reset for every block
+            envs = [make_env(spec, **prof.env_kwargs) for _ in range(min(prof.batch, len(seeds)))]
+            try:
+                episodes = []
+                for i in range(0, len(seeds), prof.batch):
+                    block = seeds[i: i + prof.batch]
+                    episodes += run_batch(spec, block, bp, replan_every=cfg.replan_every,
+                                          max_steps=cfg.max_steps, record=True, policy_name="tiny_pi0",
+                                          envs=envs[: len(block)], init_states=block).episodes
+            finally:
+                for env in envs:
+                    env.close()
+        else:
+            episodes = run_batch(spec, seeds, bp, replan_every=cfg.replan_every, max_steps=cfg.max_steps,
+                                 record=True, policy_name="tiny_pi0").episodes
+        for ep, s in zip(episodes, seeds, strict=True):
+            ep.episode_id = f"{spec.replace(':', '-')}-seed{s}"
+            writer.write(ep)
+        per_task[spec] = {"success_rate": sum(e.success for e in episodes) / len(episodes),
+                          "verified": sum(bool(e.verified) for e in episodes)}
+        c.log(f"  {spec:<38} success {per_task[spec]['success_rate']:.2f} verified {per_task[spec]['verified']}")
+    return {"tasks": per_task}
+
+
+def _memory_episodes(c: _Control, policy: Any) -> list[Any]:
+    """The episodes memory is built from: the usable rollouts, plus the verified demos with
+    ``memory_source="rollouts+demos"``."""
+    from .pipeline import usable
+
+    eps = usable(c.episodes("rollouts"))
+    if c.cfg.memory_source == "rollouts+demos":
+        eps += _demo_memory_episodes(policy, c.episodes("demos"))
+    return eps
+
+
+def _hae_stage(c: _Control, policy: Any, d: Path) -> dict[str, Any]:
+    """4. The hyperbolic autoencoder on the (instruction, sub-goal transition) pairs of the memory episodes."""
+    from echo_vla.hae import HAEConfig, PairDataset
+
+    from .pipeline import fit_hae, hae_episodes
+
+    cfg = c.cfg
+    eps = _memory_episodes(c, policy)
+    if not eps:
+        raise RuntimeError("no verified successful rollouts: the policy solved nothing; raise bc_steps")
+    pairs = PairDataset.from_episodes(hae_episodes(eps))
+    hae_cfg = HAEConfig(max_steps=cfg.hae_steps, seed=cfg.seed, progress=c.progress,
+                        norm_min_radius=cfg.hae_min_radius, norm_weight=cfg.hae_norm_weight)
+    metrics = fit_hae(pairs, policy.config.width, hae_cfg, d / "hae", d / "history.json",
+                      latent_dim=cfg.latent_dim, hidden_dim=cfg.hae_hidden)
+    return {"pairs": len(pairs), "episodes": len(eps), "metrics": metrics}
+
+
+def _memory_stage(c: _Control, policy: Any, hae: Any, d: Path) -> dict[str, Any]:
+    """5. The banks: one through insertion only (cone-tree ablation), one consolidated (full ECHO)."""
+    from echo_vla.memory import ConeTreeConfig
+
+    from .pipeline import build_bank, memory_entries
+
+    cfg = c.cfg
+    entries = memory_entries(hae, _memory_episodes(c, policy), policy.config.chunk_size)
+    tree_cfg = ConeTreeConfig(leaf_capacity=cfg.tree_leaf_capacity, min_split_size=cfg.tree_min_split, seed=cfg.seed)
+    out = {}
+    for name, consolidate in (("inserted", False), ("consolidated", True)):
+        bank = build_bank(d / name, entries, consolidate=consolidate, config=tree_cfg)
+        out[name] = {**bank.tree.stats(), "entries": len(bank.tree)}
+        bank.close()
+    return out
+
+
+def _pathway_stage(c: _Control, policy: Any, hae: Any, trained: list[str], d: Path) -> dict[str, Any]:
+    """6. The memory pathway (alignment, gate, proj) per variant, with the policy frozen."""
+    from echo_vla.fusion.training import PathwayTrainConfig, train_memory_pathway
+
+    cfg = c.cfg
+    demos_eps = [e for e in c.episodes("demos") if e.success]
+    out = {}
+    for v in trained:
+        bank = c.open_bank(v)
+        try:
+            echo = _make_echo(hae, policy, bank, v, cfg)
+            hist = train_memory_pathway(echo, policy, demos_eps, PathwayTrainConfig(
+                steps=cfg.pathway_steps, seed=cfg.seed, progress=c.progress, stride=cfg.replan_every))
+            echo.save(d / v)
+            write_json(d / v / "history.json", hist)
+            out[v] = {"val_loss": hist["val_loss"][-1], "base_val_loss": hist["base_val_loss"]}
+            c.log(f"  {v:<15} pathway val loss {out[v]['val_loss']:.4f} (frozen base {out[v]['base_val_loss']:.4f})")
+        finally:
+            bank.close()
+    return out
+
+
+def _variant_specs(c: _Control, policy: Any, hae: Any,
+                   names: tuple[str, ...]) -> tuple[list[VariantSpec], dict[str, Any]]:
+    """The evaluated variants with their trained pathways, and the banks they opened (close them after)."""
+    from echo_vla.fusion import EchoMemory
+
+    from .rollouts import TinyPi0BatchPolicy
+
+    specs, banks = [], {}
+    for v in names:
+        if v == "vanilla":
+            specs.append(VariantSpec(v, lambda s: TinyPi0BatchPolicy(policy, None, seed=s)))
+            continue
+        name = "inserted" if v == "cone_tree" else "consolidated"
+        if name not in banks:  # a bank may be open once per process: the variants share it
+            banks[name] = c.open_bank(v)
+        echo = EchoMemory.load(c.runner.dir("pathway") / v, hae, memory=banks[name])
+        echo.config.consolidate_on_end = False  # banks are read-only while evaluating
+        specs.append(VariantSpec(v, lambda s, e=echo, v=v: TinyPi0BatchPolicy(policy, e, seed=s,
+                                                                             record_traces=v == "echo")))
+    return specs, banks
+
+
+def _eval_stage(c: _Control, policy: Any, hae: Any, d: Path, tasks: list[str], names: tuple[str, ...],
+                episodes: int, max_steps: int) -> dict[str, Any]:
+    """7-8. The variants on ``tasks``: the ablation on held-out source goals, or cross-task on the targets."""
+    from .traces import write_traces
+
+    cfg = c.cfg
+    protocol = c.prof.protocol(tasks, cfg.eval_seeds, episodes, max_steps, cfg.replan_every)
+    specs, banks = _variant_specs(c, policy, hae, names)
+    raw: dict[str, list[dict[str, Any]]] = {"echo": []}
+    try:
+        results = evaluate_all(specs, protocol, progress=c.progress, log=c.log, traces=raw)
+        if raw["echo"]:
+            write_traces(d / "traces.jsonl", raw["echo"], banks["consolidated"].tree)
+    finally:
+        for b in banks.values():
+            b.close()
+    write_json(d / "results.json", [r.to_json() for r in results])
+    (d / "results.md").write_text(markdown_table(results))
+    return {r.variant: {k: v for k, v in r.to_json(with_outcomes=False).items()} for r in results}
+
+
+def _figures_stage(c: _Control, d: Path) -> dict[str, Any]:
+    """9. The memory-tree figures of the consolidated bank."""
+    from echo_vla.viz.adapter import snapshot_from_tree
+    from echo_vla.viz.report import render_figures
+
+    bank = c.open_bank("echo")
+    try:
+        info = render_figures(snapshot_from_tree(bank.tree), d, run=c.runner.dir("ablation"))
+    finally:
+        bank.close()
+    return {"files": info.get("files", {}), "skipped": info.get("skipped", {})}
 
 
 def _load_policy(path: Path):
@@ -695,15 +738,10 @@ def _make_echo(hae: Any, policy: Any, bank: Any, variant: str, cfg: DemoConfig):
 def _summary(cfg: DemoConfig, runner: StageRunner, wall: float) -> dict[str, Any]:
     ab = runner.records["ablation"].summary
     cross = runner.records["cross_task"].summary
-    keep = ("success_rate", "std", "episodes", "per_task", "mean_steps")
-
-    def row(r: dict[str, Any]) -> dict[str, Any]:
-        return {**{k: r[k] for k in keep}, "ci95": list(_ci(r))}
-
     return {
         "config": asdict(cfg),
-        "variants": {v: row(ab[v]) for v in cfg.variants if v in ab},
-        "cross_task": {v: row(cross[v]) for v in cross},
+        "variants": {v: _summary_row(ab[v]) for v in cfg.variants if v in ab},
+        "cross_task": {v: _summary_row(cross[v]) for v in cross},
         "stages": runner.timings(),
         "rollouts": runner.records["rollouts"].summary,
         "memory": runner.records["memory"].summary,
@@ -714,6 +752,12 @@ def _summary(cfg: DemoConfig, runner: StageRunner, wall: float) -> dict[str, Any
                     "threads": torch.get_num_threads()},
         "date": time.strftime("%Y-%m-%d"),
     }
+
+
+def _summary_row(r: dict[str, Any]) -> dict[str, Any]:
+    """A variant's evaluation record as ``summary.json`` keeps it, with its 95% interval."""
+    keep = ("success_rate", "std", "episodes", "per_task", "mean_steps")
+    return {**{k: r[k] for k in keep}, "ci95": list(_ci(r))}
 
 
 def _cpu_name() -> str:
@@ -736,20 +780,22 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         lines += [mm_markdown(summary).rstrip(), "",
                   "Negative control: the fully observed benchmark (the policy sees the goal; memory is not "
                   "expected to help):", ""]
-    lines += ["| variant | success (%) | 95% CI | std (%) | episodes |", "|---|---|---|---|---|"]
-    for v, r in summary["variants"].items():
-        lo, hi = _ci(r)
-        lines.append(f"| {v} | {100 * r['success_rate']:.1f} | [{100 * lo:.1f}, {100 * hi:.1f}] | {100 * r['std']:.1f} "
-                     f"| {r['episodes']} |")
-    lines += ["", "Cross-task (memory from source tasks only, unseen target tasks):", "",
-              "| variant | success (%) | 95% CI | std (%) | episodes |", "|---|---|---|---|---|"]
-    for v, r in summary["cross_task"].items():
-        lo, hi = _ci(r)
-        lines.append(f"| {v} | {100 * r['success_rate']:.1f} | [{100 * lo:.1f}, {100 * hi:.1f}] | {100 * r['std']:.1f} "
-                     f"| {r['episodes']} |")
+    lines += _variant_table(summary["variants"])
+    lines += ["", "Cross-task (memory from source tasks only, unseen target tasks):", ""]
+    lines += _variant_table(summary["cross_task"])
     stages = ", ".join(f"{k} {v['seconds']:.0f}s{' (cached)' if v['cached'] else ''}" for k, v in summary["stages"].items())
     lines += ["", f"Stages: {stages}. Total {summary['wall_s']:.0f} s on {summary['machine']['processor']}."]
     return "\n".join(lines) + "\n"
+
+
+def _variant_table(rows: dict[str, dict[str, Any]]) -> list[str]:
+    """Markdown lines: per variant its success with the 95% CI, std and episode count."""
+    lines = ["| variant | success (%) | 95% CI | std (%) | episodes |", "|---|---|---|---|---|"]
+    for v, r in rows.items():
+        lo, hi = _ci(r)
+        lines.append(f"| {v} | {100 * r['success_rate']:.1f} | [{100 * lo:.1f}, {100 * hi:.1f}] | {100 * r['std']:.1f} "
+                     f"| {r['episodes']} |")
+    return lines
 
 
 def _ci(r: dict[str, Any]) -> tuple[float, float]:

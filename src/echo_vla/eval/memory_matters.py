@@ -387,34 +387,22 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     # 4. HAE: "first_frame" (after: scene parents, every lookup state a child, the contrastive term) and
     #    "instruction" (before: the paper's objective with instruction parents) for the precision comparison
     def hae_stage(d: Path) -> dict[str, Any]:
-        from echo_vla.hae import (
-            HAEConfig,
-            HyperbolicAutoencoder,
-            PairDataset,
-            hierarchy_metrics,
-            save_hae,
-            train_hae,
-        )
+        from echo_vla.hae import HAEConfig, PairDataset
 
-        from .pipeline import hae_episodes
+        from .pipeline import fit_hae, hae_episodes
 
         out = {}
         for parent in ("first_frame", "instruction"):
             after = parent == "first_frame"
             pairs = PairDataset.from_episodes(hae_episodes(hidden["pathway"] + hidden["val"], parent=parent,
                                                            recon_stride=cfg.replan_every, state_children=after))
-            torch.manual_seed(cfg.seed)
-            model = HyperbolicAutoencoder(policy.config.width, latent_dim=cfg.latent_dim, hidden_dim=cfg.hae_hidden)
             steps = cfg.hae_steps if after else cfg.hae_before_steps
-            hist = train_hae(model, pairs.parents, pairs.children,
-                             HAEConfig(max_steps=steps, seed=cfg.seed, progress=progress,
-                                       norm_min_radius=0.5, norm_weight=1.0, patience=steps,
-                                       contrast_weight=cfg.hae_contrast if after else 0.0),
-                             recon=pairs.recon)
-            save_hae(model, d / parent)
-            write_json(d / f"{parent}_history.json", hist.to_dict())
-            metrics = hierarchy_metrics(model, pairs.parents, pairs.children)
-            out[parent] = {"pairs": len(pairs), "metrics": {k: float(v) for k, v in metrics.items()}}
+            hae_cfg = HAEConfig(max_steps=steps, seed=cfg.seed, progress=progress, norm_min_radius=0.5,
+                                norm_weight=1.0, patience=steps, contrast_weight=cfg.hae_contrast if after else 0.0)
+            torch.manual_seed(cfg.seed)  # the model's initial weights
+            metrics = fit_hae(pairs, policy.config.width, hae_cfg, d / parent, d / f"{parent}_history.json",
+                              latent_dim=cfg.latent_dim, hidden_dim=cfg.hae_hidden)
+            out[parent] = {"pairs": len(pairs), "metrics": metrics}
         return out
 
     runner.run("hae", {"steps": cfg.hae_steps, "before_steps": cfg.hae_before_steps, "latent": cfg.latent_dim,

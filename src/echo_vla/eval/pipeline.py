@@ -9,12 +9,15 @@ Only episodes that passed the judge's consistency check (``episode.verified``) a
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
 from echo_vla.envs import Episode
+
+from .results import write_json
 
 
 def usable(episodes: Iterable[Episode]) -> list[Episode]:
@@ -61,6 +64,20 @@ def hae_episodes(episodes: Sequence[Episode], recon_stride: int = 5, parent: str
         root = hid[0] if parent == "first_frame" else torch.from_numpy(ep.instruction_hidden)
         out.append(HierarchyEpisode(root, subs, instruction=ep.instruction, extra_states=hid[::recon_stride]))
     return out
+
+
+def fit_hae(pairs: Any, input_dim: int, config: Any, model_dir: Path, history: Path, *, latent_dim: int,
+            hidden_dim: int) -> dict[str, float]:
+    """Train a new HAE on ``pairs`` (a ``hae.PairDataset``) with ``config`` (``hae.HAEConfig``), save it at
+    ``model_dir`` and its training history at ``history``; returns its hierarchy metrics on the pairs."""
+    from echo_vla.hae import HyperbolicAutoencoder, hierarchy_metrics, save_hae, train_hae
+
+    model = HyperbolicAutoencoder(input_dim, latent_dim=latent_dim, hidden_dim=hidden_dim)
+    hist = train_hae(model, pairs.parents, pairs.children, config, recon=pairs.recon)
+    save_hae(model, model_dir)
+    write_json(history, hist.to_dict())
+    metrics = hierarchy_metrics(model, pairs.parents, pairs.children)
+    return {k: float(v) for k, v in metrics.items()}
 
 
 def action_chunk(ep: Episode, t: int, horizon: int) -> np.ndarray:
