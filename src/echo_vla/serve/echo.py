@@ -28,6 +28,7 @@ import logging
 import queue
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
@@ -39,6 +40,7 @@ import torch
 
 from echo_vla.policies.base import BackboneAdapter
 from echo_vla.policies.tiny_pi0 import TinyPi0, TinyPi0Adapter
+from echo_vla.serve.protocol import SwapsEpisodes
 from echo_vla.serve.spec import STATE_MAX_ABS, ArraySpec, ObservationSpec
 
 __all__ = ["Batcher", "StepBatcher", "EchoPolicyService", "EchoSession", "STATE_KEY", "IMAGE_KEYS", "SUBGOAL_KEY"]
@@ -66,7 +68,39 @@ class _Row:
     h_last: torch.Tensor | None  # [D] prefix state of this observation (for memory entries)
 
 
-class Batcher:
+class _Worker(ABC):
+    """One daemon thread answering queued requests; ``submit`` blocks its caller until the request's row is
+    ready, ``close`` stops the thread and fails whatever is still queued."""
+
+    def _start(self, name: str) -> None:
+        self._queue: queue.Queue[_Request | None] = queue.Queue()
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    @abstractmethod
+    def _loop(self) -> None:
+        """Answer queued requests until the stop marker (``None``) arrives."""
+
+    def submit(self, request: _Request) -> Any:
+        if not self._thread.is_alive():
+            raise RuntimeError("the inference worker has stopped (server shutting down)")
+        request.queued_at = time.monotonic()
+        self._queue.put(request)
+        return request.future.result()
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(30)
+        while True:  # anything submitted after the stop marker gets an error, not a hang
+            try:
+                r = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if r is not None:
+                r.future.set_exception(RuntimeError("server shutting down"))
+
+
+class Batcher(_Worker):
     """One worker thread that runs ``run_batch(requests) -> list of per-row results`` on waiting requests.
 
     ``submit`` blocks its caller until that request's row is ready. If a batch raises, its requests are
@@ -77,17 +111,9 @@ class Batcher:
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         self.run_batch, self.max_batch = run_batch, max_batch
-        self._queue: queue.Queue[_Request | None] = queue.Queue()
-        self._thread = threading.Thread(target=self._loop, name="echo-serve-batcher", daemon=True)
-        self._thread.start()
         self.batches = 0
         self.rows = 0
-
-    def submit(self, request: _Request) -> Any:
-        if not self._thread.is_alive():
-            raise RuntimeError("the inference worker has stopped (server shutting down)")
-        self._queue.put(request)
-        return request.future.result()
+        self._start("echo-serve-batcher")
 
     def _loop(self) -> None:
         while True:
@@ -124,17 +150,6 @@ class Batcher:
         for i, r in enumerate(batch):
             r.future.set_result(out[i])
 
-    def close(self) -> None:
-        self._queue.put(None)
-        self._thread.join(30)
-        while True:  # anything submitted after the stop marker gets an error, not a hang
-            try:
-                r = self._queue.get_nowait()
-            except queue.Empty:
-                return
-            if r is not None:
-                r.future.set_exception(RuntimeError("server shutting down"))
-
 
 @dataclass
 class _Active:
@@ -150,7 +165,7 @@ class _Active:
     step: int = 0
 
 
-class StepBatcher:
+class StepBatcher(_Worker):
     """Continuous batching of flow-matching sampling, one denoising step at a time, on one worker thread.
 
     Each loop may admit waiting requests (one prefix pass and one memory lookup for all of them), then runs
@@ -170,19 +185,10 @@ class StepBatcher:
         if admit_after_s < 0:
             raise ValueError(f"admit_after_s must be >= 0, got {admit_after_s}")
         self.service, self.max_batch, self.admit_after_s = service, max_batch, float(admit_after_s)
-        self._queue: queue.Queue[_Request | None] = queue.Queue()
         self.batches = 0  # prefix passes (each admits the requests that were waiting)
         self.rows = 0  # requests answered
         self.steps = 0  # batched denoising steps
-        self._thread = threading.Thread(target=self._loop, name="echo-serve-sampler", daemon=True)
-        self._thread.start()
-
-    def submit(self, request: _Request) -> Any:
-        if not self._thread.is_alive():
-            raise RuntimeError("the inference worker has stopped (server shutting down)")
-        request.queued_at = time.monotonic()
-        self._queue.put(request)
-        return request.future.result()
+        self._start("echo-serve-sampler")
 
     def _loop(self) -> None:
         active: list[_Active] = []
@@ -249,17 +255,6 @@ class StepBatcher:
             self.rows += 1
             a.request.future.set_result(_Row(actions, a.h_last))
         return keep
-
-    def close(self) -> None:
-        self._queue.put(None)
-        self._thread.join(30)
-        while True:  # anything submitted after the stop marker gets an error, not a hang
-            try:
-                r = self._queue.get_nowait()
-            except queue.Empty:
-                return
-            if r is not None:
-                r.future.set_exception(RuntimeError("server shutting down"))
 
 
 class _RowRouter:
@@ -569,7 +564,7 @@ class _NoSession:
 _NO_SESSION = _NoSession()
 
 
-class EchoSession:
+class EchoSession(SwapsEpisodes):
     """One robot's episode state against a shared :class:`EchoPolicyService`."""
 
     def __init__(self, service: EchoPolicyService) -> None:
@@ -618,14 +613,6 @@ class EchoSession:
             e = self.echo
             e.instruction, e.episode_id, e.source_name, items, e.traces, e.pending, e._lookups = state["echo"]
             e.buffer._items = deque(items)
-
-    def end_suspended(self, state: dict[str, Any], success: bool) -> dict[str, Any]:
-        current = self.suspend_episode()
-        self.resume_episode(state)
-        try:
-            return self.end_episode(success)
-        finally:
-            self.resume_episode(current)
 
     # --- ServedPolicy ----------------------------------------------------------------------------------
     def start_episode(self, episode_key: str, prompt: str) -> None:

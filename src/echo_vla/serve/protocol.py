@@ -15,7 +15,7 @@ import numpy as np
 
 from echo_vla.serve.spec import ObservationSpec
 
-__all__ = ["ServedPolicy", "SuspendableSession", "PolicyService", "EpisodeSummary"]
+__all__ = ["ServedPolicy", "SuspendableSession", "SwapsEpisodes", "PolicyService", "EpisodeSummary"]
 
 EpisodeSummary = dict[str, Any]
 
@@ -57,6 +57,20 @@ class SuspendableSession(Protocol):
     def resume_episode(self, state: Any) -> None: ...
 
     def end_suspended(self, state: Any, success: bool) -> EpisodeSummary: ...
+
+
+class SwapsEpisodes:
+    """``end_suspended`` for a session whose ``suspend_episode`` / ``resume_episode`` swap its whole episode
+    state (a mixin: the session supplies those two and ``end_episode``)."""
+
+    def end_suspended(self, state: Any, success: bool) -> EpisodeSummary:
+        """Swap the suspended episode back in, end it, and swap the running one back."""
+        current = self.suspend_episode()
+        self.resume_episode(state)
+        try:
+            return self.end_episode(success)
+        finally:
+            self.resume_episode(current)
 
 
 @runtime_checkable

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from echo_vla.serve.protocol import SwapsEpisodes
 from echo_vla.serve.spec import ObservationSpec, libero_spec
 
 __all__ = ["LinearPolicyService", "LinearSession"]
@@ -70,7 +71,7 @@ class LinearPolicyService:
         self.closed = True
 
 
-class LinearSession:
+class LinearSession(SwapsEpisodes):
     def __init__(self, service: LinearPolicyService) -> None:
         self.service = service
         self.episode_key: str | None = None
@@ -95,14 +96,6 @@ class LinearSession:
 
     def resume_episode(self, state: tuple) -> None:
         self.episode_key, self.pending, self.step = state
-
-    def end_suspended(self, state: tuple, success: bool) -> dict[str, Any]:
-        current = self.suspend_episode()
-        self.resume_episode(state)
-        try:
-            return self.end_episode(success)
-        finally:
-            self.resume_episode(current)
 
     def end_episode(self, success: bool) -> dict[str, Any]:
         n = len(self.pending)
