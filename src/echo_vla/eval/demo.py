@@ -362,23 +362,6 @@ def _collect_demos(prof: EnvProfile, specs: list[str], n: int, out: Path, *, max
     return {"tasks": tasks}
 
 
-def _demo_memory_episodes(policy: Any, episodes: list[Any]) -> list[Any]:
-    """Verified successful expert demos with the policy's hidden states along their (teacher-forced) states,
-    so they can build memory like policy rollouts (``memory_source="rollouts+demos"``)."""
-    from .rollouts import TinyPi0BatchPolicy
-
-    bp = TinyPi0BatchPolicy(policy)
-    out = []
-    for ep in episodes:
-        if not (ep.success and ep.verified is True and ep.events):
-            continue
-        bp.reset(ep.instruction, int(ep.state.shape[0]))
-        ep.hidden = bp.hidden(ep.state).astype("float32")
-        ep.instruction_hidden = bp.instruction_hidden().astype("float32")
-        out.append(ep)
-    return out
-
-
 def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo", *, force: bool = False,
              progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run (or resume) the demo pipeline; returns the summary also written to ``run_dir/summary.json``."""
@@ -600,11 +583,12 @@ def _rollouts_stage(c: _Control, policy: Any, d: Path) -> dict[str, Any]:
 def _memory_episodes(c: _Control, policy: Any) -> list[Any]:
     """The episodes memory is built from: the usable rollouts, plus the verified demos with
     ``memory_source="rollouts+demos"``."""
+    from .memory_matters import with_policy_hidden
     from .pipeline import usable
 
     eps = usable(c.episodes("rollouts"))
     if c.cfg.memory_source == "rollouts+demos":
-        eps += _demo_memory_episodes(policy, c.episodes("demos"))
+        eps += with_policy_hidden(policy, c.episodes("demos"))
     return eps
 
 
