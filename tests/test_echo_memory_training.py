@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from echo_vla.fusion import EchoConfig, EchoMemory, PathwayTrainConfig, train_memory_pathway
+from echo_vla.fusion import EchoConfig, EchoMemory
 from echo_vla.hae import HyperbolicAutoencoder
 from echo_vla.memory import ConeTree, EntryTable, MemoryEntry
 from echo_vla.policies import PolicyTrainConfig, TinyPi0, TinyPi0Config, train_policy
 from echo_vla.policies.text import pad_token_rows
+from echo_vla.training import PathwayTrainConfig, train_memory_pathway
 
 
 class ConstantText:

@@ -21,13 +21,13 @@ from lerobot_helpers import (  # noqa: E402
 from cli_text import words
 from echo_vla.eval.lerobot import CollectConfig, LeRobotBatchPolicy, collect_memory  # noqa: E402
 from echo_vla.fusion import VARIANTS, EchoMemory  # noqa: E402
-from echo_vla.fusion.lerobot_training import (  # noqa: E402
+from echo_vla.memory.store import MemoryBank  # noqa: E402
+from echo_vla.policies.lerobot_tiny import build_tiny_policy  # noqa: E402
+from echo_vla.training import (  # noqa: E402
     LeRobotPathwayConfig,
     open_lerobot_dataset,
     train_lerobot_pathway,
 )
-from echo_vla.memory.store import MemoryBank  # noqa: E402
-from echo_vla.policies.lerobot_tiny import build_tiny_policy  # noqa: E402
 
 pytestmark = pytest.mark.lerobot
 

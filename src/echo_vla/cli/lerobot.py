@@ -135,14 +135,14 @@ def train_pathway_cmd(
     """Train ECHO's pathway (alignment, gate, proj, null slot) on a LeRobotDataset, policy and HAE frozen."""
     from echo_vla.eval.lerobot import check_variant_inputs
     from echo_vla.fusion import EchoConfig, EchoMemory
-    from echo_vla.fusion.lerobot_training import (
+    from echo_vla.hae import load_hae
+    from echo_vla.memory.store import MemoryBank
+    from echo_vla.policies.lerobot import policy_widths
+    from echo_vla.training import (
         LeRobotPathwayConfig,
         open_lerobot_dataset,
         train_lerobot_pathway,
     )
-    from echo_vla.hae import load_hae
-    from echo_vla.memory.store import MemoryBank
-    from echo_vla.policies.lerobot import policy_widths
 
     try:
         if variant == "vanilla":

@@ -591,7 +591,7 @@ def _run_control(cfg: DemoConfig, runner: StageRunner, run_dir: Path, prof: EnvP
     trained = [v for v in cfg.variants if v != "vanilla"]
 
     def pathway_stage(d: Path) -> dict[str, Any]:
-        from echo_vla.fusion.training import PathwayTrainConfig, train_memory_pathway
+        from echo_vla.training import PathwayTrainConfig, train_memory_pathway
 
         demos_eps = [e for e in read_episodes(runner.dir("demos") / "episodes") if e.success]
         out = {}

@@ -481,7 +481,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
 
     # 7. pathway: one ECHO per alpha_0 (retrained), the equal-capacity short-term control at the chosen one ---
     def pathway_stage(d: Path) -> dict[str, Any]:
-        from echo_vla.fusion.training import train_memory_pathway
+        from echo_vla.training import train_memory_pathway
 
         train_eps, val_eps = hidden["pathway"] + extra_pathway, hidden["val"]
         sweep = {}
@@ -622,7 +622,7 @@ def _rollout_successes(policy: Any, echo: Any, role: str, cfg: MemoryMattersConf
 
 
 def _ptc(cfg: MemoryMattersConfig) -> Any:
-    from echo_vla.fusion.training import PathwayTrainConfig
+    from echo_vla.training import PathwayTrainConfig
 
     return PathwayTrainConfig(steps=cfg.pathway_steps, seed=cfg.seed, stride=cfg.replan_every, eval_every=200,
                               module_lr=cfg.pathway_module_lr)

@@ -81,7 +81,7 @@ def run_alpha_sweep(alphas: Sequence[float], *, tasks: Sequence[str], policy: st
                          "(--train-episodes, e.g. runs/demo/demos/episodes)")
     from echo_vla.envs import read_episodes
     from echo_vla.fusion import EchoMemory
-    from echo_vla.fusion.training import PathwayTrainConfig, train_memory_pathway
+    from echo_vla.training import PathwayTrainConfig, train_memory_pathway
 
     train = [e for e in read_episodes(train_episodes) if e.success]
     if not train:

@@ -43,10 +43,3 @@ __all__ = [
     "tangent_mean",
 ]
 
-
-def __getattr__(name: str):  # training pulls in the policies package; import it on first use only
-    if name in ("PathwayTrainConfig", "train_memory_pathway"):
-        from echo_vla.fusion import training
-
-        return getattr(training, name)
-    raise AttributeError(name)

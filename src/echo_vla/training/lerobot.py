@@ -3,7 +3,7 @@
 The data is a ``LeRobotDataset`` (v3 format, read with LeRobot's own class, action chunks from the policy's
 ``action_delta_indices`` exactly as ``lerobot-train`` builds them); the loss is the policy's own
 ``forward`` (flow matching) with the residual injected through the adapter. As in
-:func:`echo_vla.fusion.training.train_memory_pathway`, each sample's context is what the online loop would
+:func:`echo_vla.training.pathway.train_memory_pathway`, each sample's context is what the online loop would
 have had: its latent state ``z = E(h_last)``, the short-term buffer ``z_short`` over the frames the policy
 looked up at before it in the same episode (every ``stride`` frames), and the memories retrieved from the
 bank for ``z``. Only the pathway's parameters (alignment, gate, proj, null slot) move; the policy and the
@@ -21,8 +21,9 @@ from typing import Any
 
 import torch
 
-from echo_vla.fusion.echo import EchoMemory, short_term_means, short_term_slots
+from echo_vla.fusion.echo import EchoMemory
 from echo_vla.policies.base import BackboneAdapter
+from echo_vla.training.common import SampleContext, ZeroResidual, optimise, sample_context
 
 
 @dataclass
@@ -68,30 +69,6 @@ def open_lerobot_dataset(root: str | Path, policy_config: Any, repo_id: str | No
     if missing:
         raise ValueError(f"{root} lacks the feature(s) {missing} the policy reads; it has {sorted(meta.features)}")
     return LeRobotDataset(repo, root=root, delta_timestamps=resolve_delta_timestamps(policy_config, meta))
-
-
-class _SampleContext:
-    """A ``ResidualSource`` that fuses the precomputed context of the current batch's samples."""
-
-    def __init__(self, echo: EchoMemory) -> None:
-        self.echo = echo
-        self.z = self.z_short = self.mem_z = self.mem_valid = None
-
-    def set(self, rows: torch.Tensor, z: torch.Tensor, z_short: torch.Tensor, mem_z: torch.Tensor | None,
-            mem_valid: torch.Tensor | None, device: torch.device) -> None:
-        self.z, self.z_short = z[rows].to(device), z_short[rows].to(device)
-        self.mem_z = None if mem_z is None else mem_z[rows].to(device)
-        self.mem_valid = None if mem_valid is None else mem_valid[rows].to(device)
-
-    def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
-        h_last = BackboneAdapter.pick_last(h, h_mask).detach().float()
-        out = self.echo.fuse(h_last, self.z, self.z_short, self.mem_z, self.mem_valid)
-        return out.residual.to(suffix.dtype)
-
-
-class _ZeroSource:
-    def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
-        return torch.zeros(suffix.shape[0], 1, suffix.shape[-1], dtype=suffix.dtype, device=suffix.device)
 
 
 def _collate(dataset: Any, rows: Sequence[int]) -> dict[str, Any]:
@@ -156,7 +133,7 @@ def train_lerobot_pathway(echo: EchoMemory, lerobot_policy: Any, dataset: Any,
         p.requires_grad_(False)
     policy.eval()
     echo.hae.eval()
-    source = _SampleContext(echo)
+    source = SampleContext(echo, device=device)
     adapter = adapter_for(policy, freeze_backbone=True).attach(policy, source)
     history: dict[str, Any] = {"step": [], "train_loss": [], "val_loss": [], "base_val_loss": None,
                                "train_episodes": len(train_eps), "val_episodes": len(val_eps),
@@ -170,23 +147,9 @@ def train_lerobot_pathway(echo: EchoMemory, lerobot_policy: Any, dataset: Any,
                 h, m = adapter.prefix_only(lambda b=batch: policy.predict_action_chunk(b))
                 zs.append(echo.hae.encode(BackboneAdapter.pick_last(h, m).float()).cpu())
         z = torch.cat(zs)
-        z_short = short_term_means(z, episode_of, frame_of, cfg.stride, echo.config.short_term_len, c=echo.c)
-        mem_z = mem_valid = None
-        if echo.config.attends_buffer:
-            mem_z, mem_valid = short_term_slots(z, episode_of, frame_of, cfg.stride, echo.config.short_term_len,
-                                                echo.config.k_ret, c=echo.c)
-        elif echo.config.uses_retrieval:
-            mem_z = torch.zeros(len(dataset), echo.config.k_ret, z.shape[1])
-            mem_valid = torch.zeros(len(dataset), echo.config.k_ret, dtype=torch.bool)
-            saved = echo.episode_id
-            try:
-                for e in episodes:
-                    rows = torch.nonzero(episode_of == e).flatten()
-                    echo.episode_id = f"dataset-episode-{e}"  # exclude_same_episode filters on this
-                    found = echo.retrieve(z[rows])
-                    mem_z[rows], mem_valid[rows] = found.z, found.valid
-            finally:
-                echo.episode_id = saved
+        source.context = sample_context(echo, z, episode_of, frame_of, cfg.stride,
+                                        {e: f"dataset-episode-{e}" for e in episodes})
+        mem_valid = source.context[3]
         history["retrieved_per_sample"] = None if mem_valid is None else float(mem_valid.float().sum(1).mean())
 
         params = echo.pathway_parameters()
@@ -194,7 +157,7 @@ def train_lerobot_pathway(echo: EchoMemory, lerobot_policy: Any, dataset: Any,
         g = torch.Generator().manual_seed(cfg.seed)
 
         def loss_on(rows: torch.Tensor) -> torch.Tensor:
-            source.set(rows, z, z_short, mem_z, mem_valid, device)
+            source.select(rows)
             loss, _ = policy.forward(preprocessor(_collate(dataset, rows.tolist())))
             return loss
 
@@ -202,7 +165,7 @@ def train_lerobot_pathway(echo: EchoMemory, lerobot_policy: Any, dataset: Any,
         def validate(with_echo: bool) -> float:
             if val_rows.numel() == 0:
                 return float("nan")
-            adapter.source = source if with_echo else _ZeroSource()
+            adapter.source = source if with_echo else ZeroResidual()
             total = 0.0
             try:
                 for i, s in enumerate(range(0, val_rows.numel(), 16)):
@@ -216,36 +179,15 @@ def train_lerobot_pathway(echo: EchoMemory, lerobot_policy: Any, dataset: Any,
             return total / val_rows.numel()
 
         history["base_val_loss"] = validate(with_echo=False)
-        steps = range(1, cfg.steps + 1)
-        bar = None
-        if cfg.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(steps, desc="train-pathway (lerobot)", unit="step")
-            steps = bar
-        running = 0.0
         echo.train()
         echo.hae.eval()
         torch.manual_seed(cfg.seed)
-        for step in steps:
-            rows = train_rows[torch.randint(train_rows.numel(), (cfg.batch_size,), generator=g)]
-            loss = loss_on(rows)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 1.0)
-            opt.step()
-            running += float(loss.detach())
-            if step % cfg.eval_every == 0 or step == cfg.steps:
-                n = cfg.eval_every if step % cfg.eval_every == 0 else step % cfg.eval_every
-                echo.eval()
-                history["step"].append(step)
-                history["train_loss"].append(running / n)
-                history["val_loss"].append(validate(with_echo=True))
-                echo.train()
-                running = 0.0
-                if bar is not None:
-                    bar.set_postfix(train=f"{history['train_loss'][-1]:.4f}", val=f"{history['val_loss'][-1]:.4f}",
-                                    base=f"{history['base_val_loss']:.4f}")
+
+        def batch_loss() -> torch.Tensor:
+            return loss_on(train_rows[torch.randint(train_rows.numel(), (cfg.batch_size,), generator=g)])
+
+        optimise(echo, batch_loss, opt, params, lambda: validate(with_echo=True), history, steps=cfg.steps,
+                 eval_every=cfg.eval_every, progress="train-pathway (lerobot)" if cfg.progress else None)
     finally:
         adapter.detach()
         echo.eval()

@@ -13,9 +13,9 @@ from typing import Any
 
 import torch
 
-from echo_vla.fusion.echo import EchoMemory, short_term_means, short_term_slots
-from echo_vla.policies.base import BackboneAdapter
+from echo_vla.fusion.echo import EchoMemory
 from echo_vla.policies.tiny_pi0 import ChunkDataset, InstructionTable, TinyPi0, TinyPi0Adapter, split_episodes
+from echo_vla.training.common import SampleContext, ZeroResidual, optimise, sample_context
 
 
 @dataclass
@@ -48,22 +48,6 @@ class PathwayTrainConfig:
             raise ValueError(f"module_lr must be >= 0 or None, got {self.module_lr}")
 
 
-class _BatchContext:
-    """A ``ResidualSource`` that fuses precomputed per-sample context (training and validation)."""
-
-    def __init__(self, echo: EchoMemory, train_hae: bool) -> None:
-        self.echo, self.train_hae = echo, train_hae
-        self.z = self.z_short = self.mem_z = self.mem_valid = None
-
-    def set(self, z: torch.Tensor, z_short: torch.Tensor, mem_z: torch.Tensor | None, mem_valid: torch.Tensor | None) -> None:
-        self.z, self.z_short, self.mem_z, self.mem_valid = z, z_short, mem_z, mem_valid
-
-    def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
-        h_last = BackboneAdapter.pick_last(h, h_mask).detach()
-        z = self.echo.hae.encode(h_last) if self.train_hae else self.z
-        return self.echo.fuse(h_last, z, self.z_short, self.mem_z, self.mem_valid).residual.to(suffix.dtype)
-
-
 @torch.no_grad()
 def _latents(policy: TinyPi0, echo: EchoMemory, data: ChunkDataset, table: InstructionTable, batch: int = 512):
     out = []
@@ -73,23 +57,6 @@ def _latents(policy: TinyPi0, echo: EchoMemory, data: ChunkDataset, table: Instr
         h, hm = TinyPi0.embed_prefix(policy, data.states[r], tokens, mask)  # class method: no adapter hooks
         out.append(echo.encode_state(h, hm)[1])
     return torch.cat(out)
-
-
-@torch.no_grad()
-def _retrieve_all(echo: EchoMemory, z: torch.Tensor, data: ChunkDataset, episode_ids: list[str]):
-    K = echo.config.k_ret
-    mem_z = torch.zeros(len(data), K, z.shape[1])
-    valid = torch.zeros(len(data), K, dtype=torch.bool)
-    saved = echo.episode_id
-    try:
-        for e in torch.unique(data.episode_index).tolist():
-            rows = torch.nonzero(data.episode_index == e).flatten()
-            echo.episode_id = episode_ids[e]  # exclude_same_episode filters on this
-            found = echo.retrieve(z[rows])
-            mem_z[rows], valid[rows] = found.z, found.valid
-    finally:
-        echo.episode_id = saved
-    return mem_z, valid
 
 
 def train_memory_pathway(
@@ -135,14 +102,7 @@ def train_memory_pathway(
 
     z = _latents(policy, echo, data, table)
     stride = int(cfg.stride or policy.config.chunk_size)
-    z_short = short_term_means(z, data.episode_index, data.step, stride, echo.config.short_term_len, c=echo.c)
-    mem_z = valid = None
-    if echo.config.attends_buffer:
-        mem_z, valid = short_term_slots(z, data.episode_index, data.step, stride, echo.config.short_term_len,
-                                        echo.config.k_ret, c=echo.c)
-    elif echo.config.uses_retrieval:
-        mem_z, valid = _retrieve_all(echo, z, data, episode_ids)
-
+    context = sample_context(echo, z, data.episode_index, data.step, stride, episode_ids)
     params = echo.pathway_parameters() + (list(echo.hae.parameters()) if cfg.train_hae else [])
     proj = list(echo.injector.parameters()) + (list(echo.hae.parameters()) if cfg.train_hae else [])
     proj_ids = {id(p) for p in proj}
@@ -154,12 +114,10 @@ def train_memory_pathway(
     else:
         params = proj  # frozen at their initialisation: no gradient clipping share, no update
     opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    source = _BatchContext(echo, cfg.train_hae)
+    source = SampleContext(echo, encode=cfg.train_hae)
+    source.context = context
     adapter = TinyPi0Adapter().attach(policy, source)
     g = torch.Generator().manual_seed(cfg.seed)
-
-    def context(r: torch.Tensor) -> None:
-        source.set(z[r], z_short[r], None if mem_z is None else mem_z[r], None if valid is None else valid[r])
 
     def loss_of(r: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         tokens, mask = table(data.instr_index[r])
@@ -173,7 +131,7 @@ def train_memory_pathway(
         total = 0.0
         for s in range(0, val_rows.numel(), 256):
             r = val_rows[s : s + 256]
-            context(r)
+            source.select(r)
             if with_echo:
                 total += float(loss_of(r, gen).sum())
             else:
@@ -186,38 +144,18 @@ def train_memory_pathway(
                                "variant": echo.variant}
     try:
         history["base_val_loss"] = validate(with_echo=False)
-        iterator = range(1, cfg.steps + 1)
-        bar = None
-        if cfg.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(iterator, desc="train-memory-pathway", unit="step")
-            iterator = bar
-        running = 0.0
         echo.train()
         echo.hae.train(cfg.train_hae)
-        for step in iterator:
+
+        def batch_loss() -> torch.Tensor:
             r = train_rows[torch.randint(train_rows.numel(), (cfg.batch_size,), generator=g)]
-            context(r)
-            loss = loss_of(r, g).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 1.0)
-            opt.step()
-            if cfg.train_hae and hasattr(echo.hae, "clamp_parameters_"):
-                echo.hae.clamp_parameters_()
-            running += float(loss.detach())
-            if step % cfg.eval_every == 0 or step == cfg.steps:
-                n = cfg.eval_every if step % cfg.eval_every == 0 else step % cfg.eval_every
-                echo.eval()
-                history["step"].append(step)
-                history["train_loss"].append(running / n)
-                history["val_loss"].append(validate(with_echo=True))
-                echo.train()
-                running = 0.0
-                if bar is not None:
-                    bar.set_postfix(train=f"{history['train_loss'][-1]:.4f}", val=f"{history['val_loss'][-1]:.4f}",
-                                    base=f"{history['base_val_loss']:.4f}")
+            source.select(r)
+            return loss_of(r, g).mean()
+
+        clamp = getattr(echo.hae, "clamp_parameters_", None) if cfg.train_hae else None
+        optimise(echo, batch_loss, opt, params, lambda: validate(with_echo=True), history, steps=cfg.steps,
+                 eval_every=cfg.eval_every, progress="train-memory-pathway" if cfg.progress else None,
+                 after_step=clamp)
     finally:
         adapter.detach()
         echo.eval()
@@ -232,13 +170,8 @@ def _base_loss(policy: TinyPi0, adapter: TinyPi0Adapter, r: torch.Tensor, tokens
                data: ChunkDataset, gen: torch.Generator) -> torch.Tensor:
     """The frozen policy's loss without ECHO: the adapter's source answers zeros for this call."""
     real = adapter.source
-    adapter.source = _Zero()
+    adapter.source = ZeroResidual()
     try:
         return policy.compute_loss(data.states[r], tokens, mask, data.actions[r], data.is_pad[r], generator=gen)
     finally:
         adapter.source = real
-
-
-class _Zero:
-    def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
-        return torch.zeros(suffix.shape[0], 1, suffix.shape[-1], dtype=suffix.dtype)
