@@ -72,7 +72,7 @@ def test_suites_list_official_task_sets():
 
 
 def test_importing_envs_and_subgoals_loads_no_simulator_and_no_torch():
-    code = ("import sys, echo_vla.envs, echo_vla.subgoals, echo_vla.envs.rollout;"
+    code = ("import sys, echo_vla.envs, echo_vla.subgoals, echo_vla.rollout;"
             "bad=[m for m in ('torch','metaworld','libero','robosuite','mujoco') if m in sys.modules];"
             "print(','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

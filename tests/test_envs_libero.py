@@ -17,7 +17,7 @@ pytest.importorskip("libero.libero")
 from echo_vla.envs import expert_for, make_env  # noqa: E402
 from echo_vla.envs.base import resize_with_pad, rotate_180  # noqa: E402
 from echo_vla.envs.libero import MAX_STEPS, SUITES, list_tasks  # noqa: E402
-from echo_vla.envs.rollout import rollout  # noqa: E402
+from echo_vla.rollout import rollout  # noqa: E402
 from echo_vla.subgoals import OracleJudge  # noqa: E402
 
 pytestmark = pytest.mark.sim

@@ -12,7 +12,7 @@ pytest.importorskip("metaworld")
 from cli_text import words
 from echo_vla.envs import expert_for, make_env, read_episodes  # noqa: E402
 from echo_vla.envs.metaworld import ML10_TEST, ML10_TRAIN, MT10  # noqa: E402
-from echo_vla.envs.rollout import rollout  # noqa: E402
+from echo_vla.rollout import rollout  # noqa: E402
 from echo_vla.subgoals import GripperEventJudge, OracleJudge  # noqa: E402
 
 pytestmark = pytest.mark.sim

@@ -9,7 +9,7 @@ import pytest
 
 import echo_vla.envs as envs
 from echo_vla.envs import PolicyOutput, read_episodes
-from echo_vla.envs.rollout import collect, load_policy_factory, rollout
+from echo_vla.rollout import collect, load_policy_factory, rollout
 from echo_vla.subgoals import OracleJudge
 
 
@@ -106,7 +106,7 @@ def test_collect_writes_episodes_and_summary_through_a_policy_factory(tmp_path, 
 
 
 def test_policy_factory_specs():
-    assert load_policy_factory("echo_vla.envs.rollout:make_judge").__name__ == "make_judge"
-    for bad in ["nomodule", "echo_vla.envs.rollout:", "echo_vla.envs.rollout:FORMAT_NOPE"]:
+    assert load_policy_factory("echo_vla.rollout:make_judge").__name__ == "make_judge"
+    for bad in ["nomodule", "echo_vla.rollout:", "echo_vla.rollout:FORMAT_NOPE"]:
         with pytest.raises(ValueError):
             load_policy_factory(bad)

@@ -95,7 +95,7 @@ class _Still:
 @pytest.mark.sim
 def test_recorded_libero_batch_rollouts_keep_init_states_and_per_step_signals():
     """LIBERO's oracle check reads the last frame of every goal predicate's signal: batched rollouts must
-    record them (as envs.rollout does), or no policy rollout could ever be verified."""
+    record them (as echo_vla.rollout does), or no policy rollout could ever be verified."""
     pytest.importorskip("libero.libero")
     from echo_vla.eval.rollouts import run_batch
 

@@ -27,8 +27,8 @@ def register(app: typer.Typer) -> None:
 
         os.environ.setdefault("MUJOCO_GL", "egl")
         from echo_vla.envs import expand_env_specs
-        from echo_vla.envs.rollout import EnvSpecError, load_policy_factory
-        from echo_vla.envs.rollout import collect as run_collect
+        from echo_vla.rollout import EnvSpecError, load_policy_factory
+        from echo_vla.rollout import collect as run_collect
 
         try:
             specs = expand_env_specs(env)

@@ -257,9 +257,9 @@ def _eval_external(policy: str, tasks: str, episodes: int, seeds: str, max_steps
     from tqdm import tqdm
 
     from echo_vla.envs import make_env
-    from echo_vla.envs.rollout import rollout
     from echo_vla.eval.protocols import ProtocolConfig
     from echo_vla.eval.results import EpisodeOutcome, aggregate
+    from echo_vla.rollout import rollout
 
     protocol = ProtocolConfig(tasks=[t.strip() for t in tasks.split(",") if t.strip()],
                               seeds=[int(s) for s in seeds.split(",") if s.strip()], episodes=episodes,

@@ -334,7 +334,7 @@ def _collect_demos(prof: EnvProfile, specs: list[str], n: int, out: Path, *, max
     from tqdm import tqdm
 
     from echo_vla.envs import EpisodeWriter, expert_for, make_env
-    from echo_vla.envs.rollout import rollout
+    from echo_vla.rollout import rollout
 
     writer = EpisodeWriter(out)
     tasks: dict[str, Any] = {}
@@ -451,7 +451,7 @@ def _run_control(cfg: DemoConfig, runner: StageRunner, run_dir: Path, prof: EnvP
                  t_start: float) -> dict[str, Any]:
     """The fully observed pipeline (stages 1-9); returns its summary."""
     from echo_vla.envs import EpisodeWriter, make_env, read_episodes
-    from echo_vla.envs.rollout import collect
+    from echo_vla.rollout import collect
 
     # 1. expert demonstrations ---------------------------------------------------------------------------
     def demos(d: Path) -> dict[str, Any]:

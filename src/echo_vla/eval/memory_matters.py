@@ -209,7 +209,7 @@ def collect_role_demos(role: str, tasks: Sequence[str], n_configs: int, per_conf
     """Noisy expert demos of ``n_configs`` configurations per task of one role, ``per_config`` each, written
     as episodes (``episode_id = <configuration>/d<k>``)."""
     from echo_vla.envs import EpisodeWriter, expert_for, make_env
-    from echo_vla.envs.rollout import rollout
+    from echo_vla.rollout import rollout
 
     writer = EpisodeWriter(out)
     stats: dict[str, Any] = {}

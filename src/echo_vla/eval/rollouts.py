@@ -7,7 +7,7 @@ buffer and retrieval work on the batch row by row, exactly as they would for B s
 
 A policy whose ``observes`` attribute is true (``echo_vla.eval.lerobot.LeRobotBatchPolicy``: a VLA that needs
 the cameras) receives the list of observation dicts instead of the stacked states. Policies without a
-batched interface (a remote server) go through ``echo_vla.envs.rollout.rollout`` one episode at a time
+batched interface (a remote server) go through ``echo_vla.rollout.rollout`` one episode at a time
 instead (``echo-vla eval --policy ws://...``).
 """
 
@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from echo_vla.envs import Env, Episode, make_env
-from echo_vla.envs.rollout import make_judge
+from echo_vla.rollout import make_judge
 
 
 class BatchPolicy(Protocol):
@@ -205,7 +205,7 @@ def run_batch(
                 trackers.append(tr)
         states = [[] for _ in range(B)]
         actions = [[] for _ in range(B)]
-        # per-step sub-goal signals, as envs.rollout records them: LIBERO's oracle check reads their last frame
+        # per-step sub-goal signals, as echo_vla.rollout records them: LIBERO's oracle check reads their last frame
         signals = [{n: [] for n in env.subgoal_names()} for env in envs] if record else None
         hiddens = [[] for _ in range(B)]
         done = np.zeros(B, dtype=bool)

@@ -177,12 +177,12 @@ def remote_rollout(env: Any, policy: RemotePolicy, *, seed: int, max_steps: int 
                    policy_name: str = "remote", **kwargs: Any) -> Any:
     """One episode of ``env`` driven by a served policy, then the outcome reported to the server.
 
-    ``envs.rollout.rollout`` runs the episode (unprivileged: the policy never sees the simulator's success or
+    ``echo_vla.rollout.rollout`` runs the episode (unprivileged: the policy never sees the simulator's success or
     sub-goal flags); the episode's success (and its judge's consistency check, when it ran one) is then sent
     as ``episode_end``, so the server commits the episode's memories only for a verified success. The
     server's summary lands in ``episode.meta["server"]``.
     """
-    from echo_vla.envs.rollout import rollout
+    from echo_vla.rollout import rollout
 
     episode = rollout(env, policy, seed=seed, max_steps=max_steps, policy_name=policy_name, privileged=False,
                       **kwargs)

@@ -1,4 +1,7 @@
-"""Roll a policy out in an environment, record an ``Episode`` with sub-goal events, and collect many."""
+"""Roll a policy out in an environment, record an ``Episode`` with sub-goal events, and collect many.
+
+Sits above ``envs`` and ``subgoals`` (it drives the one and judges with the other); like both, it needs only
+numpy at import time."""
 
 from __future__ import annotations
 
@@ -11,8 +14,15 @@ from typing import Any
 
 import numpy as np
 
-from .base import Env, Obs, Policy, PolicyOutput
-from .episodes import Episode, EpisodeWriter
+from echo_vla.envs import Env, Episode, EpisodeWriter, Obs, Policy, PolicyOutput, parse_env_spec
+from echo_vla.subgoals import (
+    GripperEventJudge,
+    OracleJudge,
+    SubgoalTracker,
+    VLMConfig,
+    VLMJudge,
+    gate_episode,
+)
 
 PolicyFactory = Callable[[Env], Policy]
 
@@ -25,8 +35,6 @@ def _split_output(out: Any) -> tuple[np.ndarray, np.ndarray | None]:
 
 def make_judge(kind: str, env: Env, **kwargs: Any) -> Any:
     """``"oracle"`` | ``"gripper"`` | ``"vlm"`` (kwargs go to ``VLMConfig``)."""
-    from echo_vla.subgoals import GripperEventJudge, OracleJudge, VLMConfig, VLMJudge
-
     if kind == "oracle":
         return OracleJudge.for_env(env)
     if kind == "gripper":
@@ -42,9 +50,6 @@ def rollout(env: Env, policy: Policy, *, seed: int, init_state: int | None = Non
     """Run one episode. ``judge`` (default: the simulator oracle) plans the sub-goals, marks their
     transitions online and runs the global consistency check (``episode.verified``). With
     ``privileged=False`` the policy does not see the simulator's ``subgoals``/``success`` signals."""
-    from echo_vla.subgoals import SubgoalTracker, gate_episode
-    from echo_vla.subgoals.oracle import OracleJudge
-
     judge = judge if judge is not None else OracleJudge.for_env(env)
     obs = env.reset(seed=seed, init_state=init_state)
     instruction = env.instruction
@@ -121,14 +126,12 @@ class EnvSpecError(ValueError):
 
 def _check_spec(spec: str) -> None:
     """Cheap checks of a spec's task or suite name (no simulator is built); make_env does the rest."""
-    from . import parse_env_spec
-
     try:
         kind, name, _ = parse_env_spec(spec)
     except ValueError:
         return  # not a simulator spec this checks (the CLI parsed its specs already); make_env decides
     if kind == "libero":
-        from .libero import SUITES
+        from echo_vla.envs.libero import SUITES
 
         if name not in SUITES:
             raise EnvSpecError(f"--env {spec}: unknown LIBERO suite {name!r}; one of {', '.join(SUITES)}")
@@ -138,7 +141,7 @@ def _check_spec(spec: str) -> None:
     except ImportError:
         return  # make_env says what to install
     if name not in metaworld.MT1.ENV_NAMES:
-        from .metaworld import MT10
+        from echo_vla.envs.metaworld import MT10
 
         raise EnvSpecError(f"--env {spec}: unknown Meta-World task {name!r}; e.g. {', '.join(MT10[:4])}, ...")
 
@@ -152,7 +155,7 @@ def collect(specs: Sequence[str], episodes: int, out: str | Path, *, seed: int =
 
     from tqdm import tqdm
 
-    from . import expert_for, make_env
+    from echo_vla.envs import expert_for, make_env  # looked up per call: a test substitutes its own make_env
 
     for spec in specs:  # refuse an unknown task before anything is written or shown
         _check_spec(spec)
