@@ -29,7 +29,8 @@ sysdeps:
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
 	  || echo "chromium could not be installed: the explorer browser test will skip"; }
 
-test: $(STAMP)
+# the lint runs first: a broken import contract (pyproject.toml, docs/architecture.md) fails the tests too
+test: lint
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 demo: $(STAMP)
@@ -37,6 +38,7 @@ demo: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/python -m ruff check src tests benchmarks
+	$(BIN)/lint-imports
 
 bench-setup: $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[$(EXTRAS),bench]'
@@ -56,4 +58,4 @@ test-lerobot:
 	bash scripts/test_lerobot.sh $(PYTEST_ARGS)
 
 clean:
-	rm -rf $(VENV) .venv-openpi .venv-lerobot build dist src/*.egg-info .pytest_cache
+	rm -rf $(VENV) .venv-openpi .venv-lerobot build dist src/*.egg-info .pytest_cache .import_linter_cache .grimp_cache
