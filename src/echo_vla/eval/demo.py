@@ -334,7 +334,7 @@ def _collect_demos(prof: EnvProfile, specs: list[str], n: int, out: Path, *, max
     from tqdm import tqdm
 
     from echo_vla.envs import EpisodeWriter, expert_for, make_env
-    from echo_vla.envs.rollout import rollout
+    from echo_vla.rollout import rollout
 
     writer = EpisodeWriter(out)
     tasks: dict[str, Any] = {}
@@ -520,7 +520,7 @@ def _demos_stage(c: _Control, d: Path) -> dict[str, Any]:
     if c.libero:
         return _collect_demos(c.prof, c.src, cfg.demos_per_task, d / "episodes", max_steps=cfg.max_steps,
                               progress=c.progress, noise=cfg.demo_noise, seed=cfg.seed)
-    from echo_vla.envs.rollout import collect
+    from echo_vla.rollout import collect
 
     s = collect(c.src, cfg.demos_per_task, d / "episodes", seed=MW_DEMO_VARIANTS.start, progress=c.progress,
                 max_steps=cfg.max_steps)
@@ -629,7 +629,7 @@ def _memory_stage(c: _Control, policy: Any, hae: Any, d: Path) -> dict[str, Any]
 
 def _pathway_stage(c: _Control, policy: Any, hae: Any, trained: list[str], d: Path) -> dict[str, Any]:
     """6. The memory pathway (alignment, gate, proj) per variant, with the policy frozen."""
-    from echo_vla.fusion.training import PathwayTrainConfig, train_memory_pathway
+    from echo_vla.training import PathwayTrainConfig, train_memory_pathway
 
     cfg = c.cfg
     demos_eps = [e for e in c.episodes("demos") if e.success]

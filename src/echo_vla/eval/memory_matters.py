@@ -209,7 +209,7 @@ def collect_role_demos(role: str, tasks: Sequence[str], n_configs: int, per_conf
     """Noisy expert demos of ``n_configs`` configurations per task of one role, ``per_config`` each, written
     as episodes (``episode_id = <configuration>/d<k>``)."""
     from echo_vla.envs import EpisodeWriter, expert_for, make_env
-    from echo_vla.envs.rollout import rollout
+    from echo_vla.rollout import rollout
 
     writer = EpisodeWriter(out)
     stats: dict[str, Any] = {}
@@ -469,7 +469,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
 
     # 7. pathway: one ECHO per alpha_0 (retrained), the equal-capacity short-term control at the chosen one ---
     def pathway_stage(d: Path) -> dict[str, Any]:
-        from echo_vla.fusion.training import train_memory_pathway
+        from echo_vla.training import train_memory_pathway
 
         train_eps, val_eps = hidden["pathway"] + extra_pathway, hidden["val"]
         sweep = {}
@@ -610,7 +610,7 @@ def _rollout_successes(policy: Any, echo: Any, role: str, cfg: MemoryMattersConf
 
 
 def _ptc(cfg: MemoryMattersConfig) -> Any:
-    from echo_vla.fusion.training import PathwayTrainConfig
+    from echo_vla.training import PathwayTrainConfig
 
     return PathwayTrainConfig(steps=cfg.pathway_steps, seed=cfg.seed, stride=cfg.replan_every, eval_every=200,
                               module_lr=cfg.pathway_module_lr)
