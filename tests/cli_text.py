@@ -1,5 +1,5 @@
-"""Reading a CLI's output in tests: rich draws errors in a box wrapped at the terminal width, so a message
-is compared by its words, not by where the box broke its lines."""
+"""Reading a CLI's output in tests: click wraps a message at the terminal width (and rich, where it draws,
+boxes it), so a message is compared by its words, not by where its lines broke."""
 
 from __future__ import annotations
 

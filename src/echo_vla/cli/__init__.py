@@ -12,6 +12,9 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # plain click help: rich's option table shows a "<bool>" type on every flag (typer 0.29) and squeezes
+    # the help column to ~20 characters at 80 columns, cutting defaults off with an ellipsis
+    rich_markup_mode=None,
 )
 
 # Each module defines `register(app: typer.Typer) -> None`.
@@ -20,14 +23,7 @@ _VERB_MODULES = ("hae", "memory", "envs", "policy", "serve", "viz", "eval", "ler
 
 def _register_all() -> None:
     for name in _VERB_MODULES:
-        qualified = f"{__name__}.{name}"
-        try:
-            module = importlib.import_module(qualified)
-        except ModuleNotFoundError as exc:  # an area that has not landed yet
-            if exc.name == qualified:
-                continue
-            raise
-        module.register(app)
+        importlib.import_module(f"{__name__}.{name}").register(app)
 
 
 @app.command()

@@ -22,7 +22,9 @@ def register(app: typer.Typer) -> None:
         render: bool = typer.Option(False, "--render/--no-render", help="Record camera images (needed by the vlm judge)."),
         max_steps: int = typer.Option(0, "--max-steps", help="Override the per-task step limit (0: official)."),
     ) -> None:
-        """Roll out N episodes per task and write them (with sub-goal events and the judge's verdict)."""
+        """Roll out episodes in a simulator and write them.
+
+        N episodes per task, each with its sub-goal events and the judge's verdict."""
         import os
 
         os.environ.setdefault("MUJOCO_GL", "egl")

@@ -18,14 +18,17 @@ def demo_cmd(
     out: Path | None = typer.Option(None, "--out", help="Run folder (stages are cached inside it); default "
                                     "runs/demo (Meta-World) or runs/demo_libero."),
     small: bool = typer.Option(False, "--small", help="A reduced size (a few episodes per stage) for smoke runs."),
-    set_: list[str] = typer.Option([], "--set", help="Override a DemoConfig field: --set bc_steps=500 (repeatable)."),
+    set_: list[str] = typer.Option([], "--set", metavar="FIELD=VALUE", help="Override a DemoConfig field: --set bc_steps=500 (repeatable)."),
     force: bool = typer.Option(False, "--force", help="Re-run every stage even if cached."),
     seed: int = typer.Option(0, "--seed", help="Seed of every stage."),
     env: str = typer.Option("metaworld", "--env", help="metaworld (the embedded default) or libero (LIBERO-Object "
                             "sources, LIBERO-10 targets, physics-only observations; docs/eval.md)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
 ) -> None:
-    """The main job: demos -> BC policy -> rollouts -> HAE -> memory -> pathway -> ablation + cross-task."""
+    """Run the whole ECHO pipeline end to end (the main job).
+
+    demos -> BC policy -> rollouts -> HAE -> memory -> pathway -> ablation + cross-task, each stage cached
+    in the run folder."""
     from echo_vla.eval.demo import DemoConfig, run_demo, summary_markdown
 
     try:
@@ -43,11 +46,11 @@ def demo_cmd(
 
 def eval_cmd(
     tasks: str = typer.Option(..., "--tasks", help="Comma-separated env specs and/or suite names, e.g. "
-                              "metaworld:reach-v3,metaworld:push-v3 or libero_spatial,libero_object,libero_goal,libero_10"),
+                              "metaworld:reach-v3,metaworld:push-v3 or libero_object,libero_10 (no spaces)."),
     policy: str = typer.Option(..., "--policy", help="TinyPi0 checkpoint folder (e.g. runs/demo/policy/policy), "
                                "lerobot:<repo-or-path> (pi0, pi0.5, SmolVLA; docs/lerobot.md) or ws://host:port."),
-    variant: str | None = typer.Option(None, "--variant", help="vanilla|short_term|flat_knn|hyperbolic_knn|cone_tree"
-                                       "|echo (default echo; not for ws://)."),
+    variant: str | None = typer.Option(None, "--variant", help="vanilla | short_term | flat_knn | "
+                                       "hyperbolic_knn | cone_tree | echo (default echo; not for ws://)."),
     hae: Path | None = typer.Option(None, "--hae", help="HAE checkpoint folder."),
     memory: Path | None = typer.Option(None, "--memory", help="Memory bank folder."),
     pathway: Path | None = typer.Option(None, "--pathway", help="Trained ECHO pathway folder."),
@@ -62,7 +65,7 @@ def eval_cmd(
                                      "policies expect (3); 0: the default 8-d state. TinyPi0 only."),
     init_offset: int = typer.Option(0, "--init-offset", min=0, help="LIBERO: trial i uses init state "
                                     "OFFSET + i (the demo's held-out states start at 35)."),
-    camera: list[str] = typer.Option([], "--camera", help="lerobot: map a checkpoint camera to an env camera "
+    camera: list[str] = typer.Option([], "--camera", metavar="CHECKPOINT_KEY=ENV_CAMERA", help="lerobot: map a checkpoint camera to an env camera "
                                      "(image | wrist_image) where the names do not match, e.g. "
                                      "--camera observation.images.cam0=image (repeatable)."),
     device: str | None = typer.Option(None, "--device", help="lerobot: torch device (default: the checkpoint's)."),
@@ -74,9 +77,12 @@ def eval_cmd(
     ray_address: str | None = typer.Option(None, "--ray-address", help="A Ray cluster to run the simulator workers "
                                            "on (default: ray.init() on this machine)."),
     out: Path = typer.Option(Path("runs/eval"), "--out", help="Folder for results.json / results.md."),
-    quiet: bool = typer.Option(False, "--quiet"),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
 ) -> None:
-    """Evaluate one policy + ECHO variant with the standard protocol; writes results.json and results.md."""
+    """Evaluate one policy and ECHO variant.
+
+    The standard protocol (trials per task and seed, paired initial states and noise); writes results.json
+    and results.md."""
     from echo_vla.envs import expand_env_specs
     from echo_vla.eval.protocols import ProtocolConfig, VariantSpec, evaluate
     from echo_vla.eval.results import markdown_table, write_json
@@ -182,10 +188,10 @@ def _lerobot_stack(policy, variant, hae, memory, pathway, alpha_0, camera, devic
 def ablate_cmd(
     run: Path = typer.Option(Path("runs/demo"), "--run", help="A demo run folder (policy, hae, memory, pathway)."),
     tasks: str | None = typer.Option(None, "--tasks", help="Env specs (default: the run's source tasks)."),
-    episodes: int = typer.Option(5, "--episodes", min=1),
-    seeds: str = typer.Option("0,1,2", "--seeds"),
+    episodes: int = typer.Option(5, "--episodes", min=1, help="Trials per task and seed for every variant."),
+    seeds: str = typer.Option("0,1,2", "--seeds", help="Evaluation seeds (the std is over seeds)."),
     out: Path | None = typer.Option(None, "--out", help="Folder for the table (default: RUN/ablate)."),
-    quiet: bool = typer.Option(False, "--quiet"),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
     policy: str | None = typer.Option(None, "--policy", help="lerobot:<repo-or-path>: ablate a LeRobot checkpoint "
                                       "instead of a demo run (needs --hae, --memory, --pathways)."),
     hae: Path | None = typer.Option(None, "--hae", help="lerobot: HAE checkpoint folder."),
@@ -200,10 +206,13 @@ def ablate_cmd(
     max_steps: int | None = typer.Option(None, "--max-steps", help="lerobot: step limit (default: the suite's)."),
     device: str | None = typer.Option(None, "--device", help="lerobot: torch device."),
     workers: int = typer.Option(1, "--workers", min=1, help="lerobot: simulator workers (see `eval --help`)."),
-    backend: str = typer.Option("auto", "--backend"),
-    ray_address: str | None = typer.Option(None, "--ray-address"),
+    backend: str = typer.Option("auto", "--backend", help="lerobot: auto | ray | process | local (see `eval --help`)."),
+    ray_address: str | None = typer.Option(None, "--ray-address", help="lerobot: a Ray cluster for the workers."),
 ) -> None:
-    """The six variants of Table 3 on the same memory bank, retrieval budget, fusion and injection."""
+    """Evaluate the six variants of Table 3 on the same episodes.
+
+    One memory bank, retrieval budget, fusion and injection for all of them, from a demo run (or a LeRobot
+    checkpoint with --policy)."""
     if policy is not None:
         if tasks is None or out is None:
             raise typer.BadParameter("ablate --policy needs --tasks and --out")
@@ -359,8 +368,10 @@ def compare_cmd(
                                         "(default: the first run's)."),
     out: Path | None = typer.Option(None, "--out", help="Folder for comparison.json / comparison.md."),
 ) -> None:
-    """Paired comparison of `eval` runs on the same episodes: success with 95% Wilson CIs, exact McNemar p
-    and the paired difference with its bootstrap 95% CI against the baseline."""
+    """Compare `eval` runs episode by episode.
+
+    Success with 95% Wilson CIs, exact McNemar p and the paired difference with its bootstrap 95% CI
+    against the baseline; the runs must share their episodes."""
     import json
 
     from echo_vla.eval.episode_log import paired_markdown, paired_tables

@@ -83,7 +83,9 @@ def train_hae_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a checkpoint already in --out."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
-    """Train the HAE (Sec. 3.1, App. A) and write a checkpoint plus its training history.
+    """Train the hyperbolic autoencoder and write a checkpoint.
+
+    The HAE of Sec. 3.1 and App. A; the checkpoint folder also holds its training history.
 
     Prints the held-out reconstruction R^2, the fraction of held-out children outside their parent's
     entailment cone, and the mean distances of parents and children from the origin.

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import typer
 
-lerobot_app = typer.Typer(help="ECHO on LeRobot pi0 / pi0.5 / SmolVLA checkpoints (docs/lerobot.md).",
-                          no_args_is_help=True)
+lerobot_app = typer.Typer(help="ECHO on LeRobot pi0 / pi0.5 / SmolVLA (docs/lerobot.md).",
+                          no_args_is_help=True, rich_markup_mode=None)
 
 
 def register(app: typer.Typer) -> None:
@@ -43,10 +43,13 @@ def rollouts_cmd(
     replan_every: int = typer.Option(5, "--replan-every", min=1, help="Actions executed per chunk."),
     judge: str = typer.Option("oracle", "--judge", help="oracle | gripper | vlm: marks the sub-goal transitions."),
     seed: int = typer.Option(0, "--seed", help="Seed of the policy noise."),
-    camera: list[str] = typer.Option([], "--camera", help="CHECKPOINT_KEY=ENV_CAMERA (see `eval --help`)."),
-    device: str | None = typer.Option(None, "--device"),
+    camera: list[str] = typer.Option([], "--camera", metavar="CHECKPOINT_KEY=ENV_CAMERA",
+                               help="Map a checkpoint camera to an env camera (see `eval --help`)."),
+    device: str | None = typer.Option(None, "--device", help="Torch device (default: the checkpoint's)."),
 ) -> None:
-    """Roll the policy out and record h at every step with the judge's sub-goal transitions and verdict."""
+    """Roll a LeRobot policy out and record its hidden states.
+
+    h at every step, with the judge's sub-goal transitions and its verdict on each episode."""
     from echo_vla.cli.eval import parse_camera_map
     from echo_vla.envs import EpisodeWriter
     from echo_vla.eval.lerobot import CollectConfig, LeRobotBatchPolicy, record_rollouts
@@ -74,9 +77,12 @@ def rollouts_cmd(
 def hae_pairs_cmd(
     episodes: Path = typer.Argument(..., help="Episode folder written by `echo-vla lerobot rollouts`."),
     out: Path = typer.Option(..., "--out", help="safetensors file for `echo-vla train-hae --data`."),
-    recon_stride: int = typer.Option(5, "--recon-stride", min=1),
+    recon_stride: int = typer.Option(5, "--recon-stride", min=1, help="Every N-th step's state also goes into the "
+                                     "reconstruction set ('recon')."),
 ) -> None:
-    """Parent-child pairs (instruction state -> sub-goal transition states) of the verified successes."""
+    """Write the HAE's parent-child training pairs from rollouts.
+
+    Instruction state -> sub-goal transition states, from the verified successful episodes only."""
     from safetensors.torch import save_file
 
     from echo_vla.envs import read_episodes
@@ -101,7 +107,9 @@ def build_memory_cmd(
     insertion_only: bool = typer.Option(False, "--insertion-only", help="The `cone_tree` ablation's bank "
                                         "(no consolidation)."),
 ) -> None:
-    """Commit the sub-goal transitions of the verified successful episodes to a new memory bank."""
+    """Build a memory bank from rollouts.
+
+    Commits the sub-goal transitions of the verified successful episodes to a new bank."""
     from echo_vla.envs import read_episodes
     from echo_vla.eval.lerobot import bank_from_episodes
     from echo_vla.hae import load_hae
@@ -119,20 +127,23 @@ def train_pathway_cmd(
     dataset: Path = typer.Option(..., "--dataset", help="Local LeRobotDataset (v3) folder."),
     hae: Path = typer.Option(..., "--hae", help="HAE checkpoint folder (frozen)."),
     out: Path = typer.Option(..., "--out", help="Pathway folder to write (echo.safetensors, echo.json, history.json)."),
-    variant: str = typer.Option("echo", "--variant", help="short_term|flat_knn|hyperbolic_knn|cone_tree|echo"),
+    variant: str = typer.Option("echo", "--variant", help="short_term | flat_knn | hyperbolic_knn | cone_tree | echo"),
     memory: Path | None = typer.Option(None, "--memory", help="Memory bank (retrieval variants)."),
-    steps: int = typer.Option(500, "--steps", min=1),
-    batch_size: int = typer.Option(8, "--batch-size", min=1),
-    lr: float = typer.Option(1e-3, "--lr"),
+    steps: int = typer.Option(500, "--steps", min=1, help="Optimiser steps."),
+    batch_size: int = typer.Option(8, "--batch-size", min=1, help="Training samples per step."),
+    lr: float = typer.Option(1e-3, "--lr", help="AdamW learning rate."),
     stride: int = typer.Option(5, "--stride", min=1, help="Frames between lookups (the eval's --replan-every)."),
     alpha_0: float = typer.Option(0.03, "--alpha-0", help="Injection strength (App. D.2)."),
-    k_ret: int = typer.Option(4, "--k-ret", min=1),
-    heads: int = typer.Option(8, "--heads", min=1),
-    val_fraction: float = typer.Option(0.2, "--val-fraction"),
-    seed: int = typer.Option(0, "--seed"),
-    device: str | None = typer.Option(None, "--device"),
+    k_ret: int = typer.Option(4, "--k-ret", min=1, help="Memories retrieved per lookup."),
+    heads: int = typer.Option(8, "--heads", min=1, help="Attention heads of the memory alignment (App. C.2)."),
+    val_fraction: float = typer.Option(0.2, "--val-fraction", help="Fraction of episodes held out for the "
+                                       "validation loss."),
+    seed: int = typer.Option(0, "--seed", help="Seed of initialisation, batches and split."),
+    device: str | None = typer.Option(None, "--device", help="Torch device (default: the checkpoint's)."),
 ) -> None:
-    """Train ECHO's pathway (alignment, gate, proj, null slot) on a LeRobotDataset, policy and HAE frozen."""
+    """Train ECHO's pathway on a LeRobotDataset.
+
+    Alignment, gate, proj and null slot; the policy and the HAE stay frozen."""
     from echo_vla.eval.lerobot import check_variant_inputs
     from echo_vla.fusion import EchoConfig, EchoMemory
     from echo_vla.fusion.lerobot_training import (

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-memory_app = typer.Typer(help="Build, consolidate, inspect and search an ECHO memory bank.", no_args_is_help=True)
+memory_app = typer.Typer(help="Build, consolidate, inspect and search an ECHO memory bank.", no_args_is_help=True, rich_markup_mode=None)
 
 
 def register(app: typer.Typer) -> None:
@@ -63,7 +63,9 @@ def build(
     min_split_size: int = typer.Option(256, help="Leaves smaller than this never split (new banks)."),
     seed: int = typer.Option(0, help="Seed of the synthetic memories and of the tree's 2-means splits."),
 ) -> None:
-    """Create or extend a bank and consolidate the memories straight into its tree."""
+    """Create or extend a bank.
+
+    The memories are consolidated straight into its tree."""
     import numpy as np
     from tqdm import tqdm
 
@@ -104,7 +106,9 @@ def build(
 
 @memory_app.command("consolidate")
 def consolidate(bank_dir: Path = typer.Argument(..., help="Bank directory.")) -> None:
-    """Drain committed pool entries into a new tree version (App. B.3)."""
+    """Consolidate the committed pool entries.
+
+    They are drained into a new tree version (App. B.3)."""
     bank = _open_bank("consolidate", bank_dir)
     with bank:
         before = bank.counts()
@@ -120,9 +124,9 @@ def consolidate(bank_dir: Path = typer.Argument(..., help="Bank directory.")) ->
 
 @memory_app.command("new-pool")
 def new_pool(bank_dir: Path = typer.Argument(..., help="Bank directory whose pool.sqlite is missing.")) -> None:
-    """Give a bank whose pool.sqlite was lost a new, empty pool (keeps the consolidated tree).
+    """Give a bank that lost its pool.sqlite a new, empty pool.
 
-    Only for a bank that `MemoryBank.open` refuses because its pool is missing, after a backup of the pool
+    The consolidated tree is kept. Only for a bank that `MemoryBank.open` refuses because its pool is missing, after a backup of the pool
     turned out not to exist: the lost pool's pending and committed entries cannot come back.
     """
     if (bank_dir / "pool.sqlite").exists():
@@ -139,7 +143,9 @@ def inspect(
     depth: int = typer.Option(1, help="Print the tree down to this depth."),
     as_json: bool = typer.Option(False, "--json", help="Print the whole tree as JSON (tree.to_dict())."),
 ) -> None:
-    """Print a bank's counts, tree statistics and its top levels with their sub-goal labels."""
+    """Print a bank's counts, tree statistics and top levels.
+
+    The top levels are shown with their sub-goal labels."""
     t0 = time.perf_counter()
     bank = _open_bank("inspect", bank_dir)
     opened = time.perf_counter() - t0
@@ -173,7 +179,9 @@ def search(
     method: str = typer.Option("cone_tree", help="cone_tree | hyperbolic_knn"),
     seed: int = typer.Option(0, help="Seed of the synthetic query."),
 ) -> None:
-    """Search a bank and print the hits with their similarity and the beam's path."""
+    """Search a bank and print the hits.
+
+    Each hit with its similarity, and the beam's path through the tree."""
     import torch
 
     from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories

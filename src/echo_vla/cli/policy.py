@@ -24,8 +24,9 @@ def register(app: typer.Typer) -> None:
         threads: int = typer.Option(1, help="torch CPU threads (1 is fastest on a shared machine)"),
         seed: int = typer.Option(0, help="random seed"),
     ) -> None:
-        """Train TinyPi0 by behaviour cloning (pi0's flow-matching loss); writes model.safetensors,
-        config.json and history.json under --out."""
+        """Train TinyPi0 by behaviour cloning.
+
+        pi0's flow-matching loss; writes model.safetensors, config.json and history.json under --out."""
         import torch
 
         from echo_vla.envs.episodes import read_episodes

@@ -92,9 +92,9 @@ def serve(
     seed: int = typer.Option(0, "--seed", help="Seed for the policy's sampling noise (and the linear policy's weights)."),
     log_level: str = typer.Option("info", "--log-level", help="debug | info | warning | error"),
 ) -> None:
-    """Serve a policy over openpi's websocket protocol until SIGTERM or Ctrl-C.
+    """Serve a policy to openpi clients over a websocket.
 
-    Each connection is one robot: a new episode starts on connect, on a changed prompt, or on
+    Runs until SIGTERM or Ctrl-C. Each connection is one robot: a new episode starts on connect, on a changed prompt, or on
     "reset": true / a new "episode_id"; "episode_end": {"success": bool} commits or discards its memories.
     """
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")

@@ -60,8 +60,10 @@ def viz_cmd(
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the disk view's sample of memories."),
 ) -> None:
-    """Write the memory figures (icicle, depth statistics, Poincaré disk) and, with --run / --latency, the
-    retrieval visits, trace table, alpha_0 sweep and latency scaling."""
+    """Draw a memory bank's figures (and a run's, with --run).
+
+    The icicle, depth statistics and Poincaré disk; with --run / --latency also the retrieval visits,
+    trace table, alpha_0 sweep and latency scaling."""
     from echo_vla.viz.adapter import load_bank
     from echo_vla.viz.report import render_figures
 
@@ -88,8 +90,10 @@ def report_cmd(
     run_dir: Path = typer.Argument(..., help="A demo run folder (summary.json, figures/)."),
     out: Path | None = typer.Option(None, "--out", help="HTML file to write [default: RUN_DIR/report.html]."),
 ) -> None:
-    """Draw the result figures of a demo run (success with 95% CIs, memory matters, lifelong, retrieval
-    precision, alpha_0 sweep, latency) into RUN_DIR/figures and write one self-contained report.html."""
+    """Write a demo run's figures and its report.html.
+
+    Success with 95% CIs, memory matters, lifelong, retrieval precision, alpha_0 sweep and latency, drawn
+    into RUN_DIR/figures and gathered in one self-contained page that needs no network."""
     from echo_vla.viz.html_report import write_report
     from echo_vla.viz.report import render_result_figures
 
@@ -121,7 +125,9 @@ def explore_cmd(
     ),
     title: str = typer.Option("ECHO memory tree", "--title", help="Page title."),
 ) -> None:
-    """Write a self-contained HTML explorer of the tree: zoomable icicle, node entries, instruction search."""
+    """Write a self-contained HTML explorer of a memory tree.
+
+    A zoomable icicle, each node's entries and an instruction search, in one page."""
     from echo_vla.viz.adapter import load_bank
     from echo_vla.viz.explorer import write_explorer
     from echo_vla.viz.runs import load_traces
@@ -160,8 +166,10 @@ def sweep_alpha_cmd(
     pathway_steps: int = typer.Option(400, "--pathway-steps", min=1, help="Pathway training steps per alpha_0."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
 ) -> None:
-    """Evaluate at several alpha_0 values (echo_vla.eval.run_alpha_sweep) and plot success vs alpha_0
-    (App. D.1a); or, with --from-json, plot a sweep that is already on disk."""
+    """Evaluate and plot success against alpha_0.
+
+    App. D.1a: runs echo_vla.eval.run_alpha_sweep at each --alphas value; with --from-json, plots a sweep that is
+    already on disk instead."""
     from echo_vla.viz.figures import plot_alpha_sweep
     from echo_vla.viz.runs import load_sweep, parse_sweep
 

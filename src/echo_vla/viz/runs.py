@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -209,7 +209,3 @@ def latency_curves(rows: Iterable[LatencyRow], min_recall: float = 0.95) -> dict
     for method in out:
         out[method].sort(key=lambda r: r.n)
     return dict(sorted(out.items()))
-
-
-def _rows_sorted(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    return sorted(rows, key=lambda t: (str(t["episode"]), int(t["step"])))
