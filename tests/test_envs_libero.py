@@ -63,9 +63,12 @@ def test_scripted_controller_completes_libero10_predicates_as_subgoal_events():
         for ev in ep.events:
             sig = ep.signals[ev.name]
             assert sig[ev.step] and not sig[: ev.step].any()
-        # the gripper was closed (holding a can) while carrying and open at the end
+        # the gripper was closed (holding a can) while carrying and opening at the end: the episode ends the
+        # step the second can lands, mid-release, where the width reached differs by a few mm between CPUs
+        # (0.071 here, above 0.075 on the CI machine), so the test asks for the release, not its end point
         width = ep.state[:, 6] - ep.state[:, 7]
-        assert width[first - 40 : first - 20].max() < 0.075 and width[-1] > 0.075
+        carrying = width[first - 40 : first - 20].max()
+        assert carrying < 0.075 and width[-1] > carrying + 0.005
     finally:
         env.close()
 
