@@ -171,7 +171,7 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
             continue
         for bw in args.beams:
             r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, rank=rank)
-            res = measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries.ids], q, gt)
+            res = measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries[0].ids], q, gt)
             fresh[(rank, bw)] = res["recall_at_10"]
             add(method, f"beam_width={bw}", res, build_s, beam_width=bw, backend=r.backend, rank=rank,
                 **({"tree": stats, "config": tree.config.to_dict()} if method == "cone_tree" else {}))
@@ -379,7 +379,7 @@ def grow(n: int, z: np.ndarray, q: np.ndarray, gt: np.ndarray, args, rows: list,
             if (rank, bw) not in fresh:
                 continue
             r = ConeTreeRetriever(live, beam_width=bw, count_hits=False, rank=rank)
-            res = measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries.ids], q, gt)
+            res = measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries[0].ids], q, gt)
             rows.append({"method": "cone_tree_insert", "n": n, "param": f"beam_width={bw},rank={rank}", **res,
                          "build_s": None, "dataset": dataset, "beam_width": bw, "rank": rank, "n_base": n0,
                          "n_inserted": n - n0, "inserts_per_s": round(rate, 1),

@@ -171,7 +171,7 @@ def test_empty_tree():
 
 
 def test_segment_sums_match_float64_sums():
-    from echo_vla.memory.tree import segment_sums
+    from echo_vla.memory.builder import segment_sums
 
     z, _ = synthetic_memories(500, SyntheticConfig(dim=DIM), seed=2)
     w = np.arange(1, 501) % 7 + 1

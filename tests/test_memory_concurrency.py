@@ -56,18 +56,19 @@ def test_append_consolidate_search_concurrently(tmp_path):
             k += 1
             try:
                 res = r.search(torch.from_numpy(q), 5)
-                if len(res.entries) != 5:
-                    torn.append(f"{len(res.entries)} hits")
+                hits, scores, vectors = res.entries[0], res.scores[0], res.vectors[0]
+                if len(hits) != 5:
+                    torn.append(f"{len(hits)} hits")
                     continue
-                v = res.vectors.numpy()
+                v = vectors.numpy()
                 expect = np.exp(-dist_rows(v, q))
-                if not np.allclose(res.scores.numpy(), expect, atol=1e-4):
+                if not np.allclose(scores.numpy(), expect, atol=1e-4):
                     torn.append("scores do not match the returned vectors")
-                if any(not torch.equal(e.z, res.vectors[j]) for j, e in enumerate(res.entries)):
+                if any(not torch.equal(e.z, vectors[j]) for j, e in enumerate(hits)):
                     torn.append("entries do not match vectors")
-                if len(set(res.entries.ids)) != 5:
+                if len(set(hits.ids)) != 5:
                     torn.append("duplicate hits")
-                if not bool((res.scores[:-1] >= res.scores[1:]).all()):
+                if not bool((scores[:-1] >= scores[1:]).all()):
                     torn.append("not sorted")
             except BaseException as exc:
                 errors.append(exc)

@@ -17,9 +17,9 @@ from echo_vla.memory import (
     LiveConeTree,
     MemoryEntry,
 )
+from echo_vla.memory.beam import cone_rank_key
 from echo_vla.memory.live import cos_exterior_angle, eq4_choose_child
 from echo_vla.memory.lorentz_np import exterior_angle_from_inner, flip_time
-from echo_vla.memory.retrieval import cone_rank_key
 from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
 
 SMALL = ConeTreeConfig(leaf_capacity=96, min_split_size=24, max_children=4, seed=0)
@@ -35,7 +35,7 @@ def data():
 
 def _recall(src, queries, gt, **kw):
     r = ConeTreeRetriever(src, count_hits=False, trace=False, **kw)
-    return float(np.mean([len(set(r.search(x, 10).entries.ids) & g) / 10 for x, g in zip(queries, gt, strict=True)]))
+    return float(np.mean([len(set(r.search(x, 10).entries[0].ids) & g) / 10 for x, g in zip(queries, gt, strict=True)]))
 
 
 def test_cos_exterior_angle_matches_the_geometry_module():
@@ -94,11 +94,11 @@ def test_every_inserted_entry_is_found_by_its_own_vector(data):
     live.insert_arrays(z[1000:1400], ids=[str(i) for i in range(1000, 1400)])
     live.check()
     r = ConeTreeRetriever(live, beam_width=1, count_hits=False, rank="distance")
-    found = [r.search(z[i], 1).entries.ids[0] == str(i) for i in range(1000, 1400)]
+    found = [r.search(z[i], 1).entries[0].ids[0] == str(i) for i in range(1000, 1400)]
     assert np.mean(found) >= 0.99  # beam 1: the entry sits where the search descends
     res = r.search(z[1234], 3)
-    np.testing.assert_allclose(res.vectors[0].numpy(), z[1234], atol=1e-6)
-    assert res.entries[0].id == "1234"
+    np.testing.assert_allclose(res.vectors[0, 0].numpy(), z[1234], atol=1e-6)
+    assert res.entries[0][0].id == "1234"
 
 
 @pytest.mark.parametrize("rank", ["distance", "cone"])
@@ -116,7 +116,7 @@ def test_recall_after_growing_the_last_tenth_matches_a_fresh_build(rank):
     for i in range(n0, n):
         live.insert(MemoryEntry(z=torch.from_numpy(z[i]), id=ids[i]))
     live.check()
-    gt = [set(HyperbolicKNN(fresh, count_hits=False).search(x, 10).entries.ids) for x in q]
+    gt = [set(HyperbolicKNN(fresh, count_hits=False).search(x, 10).entries[0].ids) for x in q]
     beams = (2, 3, 4, 6)
     a = np.mean([_recall(fresh, q, gt, beam_width=bw, rank=rank) for bw in beams])
     b = np.mean([_recall(live, q, gt, beam_width=bw, rank=rank) for bw in beams])
@@ -173,7 +173,7 @@ def test_numba_and_numpy_searches_agree_on_a_live_tree(data):
     for rank in ("phi", "distance", "cone"):
         a = ConeTreeRetriever(live, beam_width=2, count_hits=False, backend="numba", rank=rank)
         b = ConeTreeRetriever(live, beam_width=2, count_hits=False, backend="numpy", rank=rank)
-        same = sum(a.search(x, 10).entries.ids == b.search(x, 10).entries.ids for x in q)
+        same = sum(a.search(x, 10).entries[0].ids == b.search(x, 10).entries[0].ids for x in q)
         assert same >= len(q) - 1
 
 
@@ -182,7 +182,7 @@ def test_fewer_entries_than_k_falls_back_to_the_occupied_slots(data):
     live = LiveConeTree(z.shape[1], SMALL)
     live.insert_arrays(z[:5], ids=list("abcde"))
     res = ConeTreeRetriever(live, count_hits=True).search(q[0], 10)
-    assert sorted(res.entries.ids) == list("abcde") and res.trace["fallback"]
+    assert sorted(res.entries[0].ids) == list("abcde") and res.trace[0]["fallback"]
     assert int(live.table.hits.sum()) == 5
 
 
@@ -206,10 +206,10 @@ def test_searches_run_and_stay_valid_while_entries_are_inserted(data, backend):
         while not done.is_set():
             for x in q[:20]:
                 res = r.search(x, 10)
-                ids = res.entries.ids
+                ids = res.entries[0].ids
                 if len(set(ids)) != len(ids) or len(ids) != 10:
                     errors.append(f"bad hit list {ids}")
-                for e_id, vec in zip(ids, res.vectors.numpy(), strict=True):
+                for e_id, vec in zip(ids, res.vectors[0].numpy(), strict=True):
                     if not np.allclose(vec, z[int(e_id)], atol=1e-6):
                         errors.append(f"vector of {e_id} is not its entry's")
                 searches[0] += 1
@@ -238,7 +238,7 @@ def test_from_tree_of_small_and_empty_trees(data):
         assert len(live) == n
         live.insert_arrays(z[10:40], ids=[str(i) for i in range(10, 40)])
         live.check()
-        assert len(ConeTreeRetriever(live, count_hits=False).search(q[0], 10).entries) == 10
+        assert len(ConeTreeRetriever(live, count_hits=False).search(q[0], 10).entries[0]) == 10
         assert len(live.to_tree()) == n + 30
 
 
@@ -267,5 +267,5 @@ def test_batched_search_of_a_live_tree_matches_single_searches(data):
     assert batch.scores.shape == (4, 5) and batch.vectors.shape == (4, 5, z.shape[1])
     for i in range(4):
         one = r.search(q[i], 5)
-        assert batch.entries[i].ids == one.entries.ids
-        torch.testing.assert_close(batch.vectors[i], one.vectors)
+        assert batch.entries[i].ids == one.entries[0].ids
+        torch.testing.assert_close(batch.vectors[i], one.vectors[0])

@@ -37,8 +37,8 @@ def test_exact_knn_matches_brute_force_geometry(tree, queries):
         res = knn.search(q, 10)
         d = G.dist(z, q.expand_as(z))
         ref = torch.argsort(d)[:10]
-        assert res.entries.ids == [tree.table.ids[int(i)] for i in ref]
-        torch.testing.assert_close(res.scores, torch.exp(-d[ref]), atol=1e-5, rtol=1e-4)
+        assert res.entries[0].ids == [tree.table.ids[int(i)] for i in ref]
+        torch.testing.assert_close(res.scores[0], torch.exp(-d[ref]), atol=1e-5, rtol=1e-4)
 
 
 def _recall(tree, queries, **kw):
@@ -46,8 +46,8 @@ def _recall(tree, queries, **kw):
     beam = ConeTreeRetriever(tree, count_hits=False, **kw)
     recalls = []
     for q in queries:
-        truth = set(exact.search(q, 10).entries.ids)
-        recalls.append(len(truth & set(beam.search(q, 10).entries.ids)) / 10)
+        truth = set(exact.search(q, 10).entries[0].ids)
+        recalls.append(len(truth & set(beam.search(q, 10).entries[0].ids)) / 10)
     return float(np.mean(recalls))
 
 
@@ -63,21 +63,24 @@ def test_wide_beam_equals_exact(tree, queries):
     wide = ConeTreeRetriever(tree, beam_width=tree.num_nodes, count_hits=False)
     for q in queries[:5]:
         a, b = exact.search(q, 10), wide.search(q, 10)
-        assert a.entries.ids == b.entries.ids
+        assert a.entries[0].ids == b.entries[0].ids
         torch.testing.assert_close(a.scores, b.scores)
 
 
 def test_scores_vectors_and_trace_are_consistent(tree, queries):
     r = ConeTreeRetriever(tree, beam_width=3, count_hits=False)
     q = queries[0]
-    res = r.search(q, 5)
-    assert res.scores.shape == (5,) and res.vectors.shape == (5, tree.dim)
-    assert bool((res.scores > 0).all() and (res.scores <= 1).all())
-    assert bool((res.scores[:-1] >= res.scores[1:]).all())  # best first
-    torch.testing.assert_close(res.scores, G.similarity(q.expand(5, -1), res.vectors), atol=1e-5, rtol=1e-4)
-    for e, v in zip(res.entries, res.vectors, strict=True):
+    res = r.search(q, 5)  # one query is a batch of one
+    assert res.scores.shape == (1, 5) and res.vectors.shape == (1, 5, tree.dim)
+    assert len(res.entries) == len(res.trace) == 1
+    scores, vectors = res.scores[0], res.vectors[0]
+    assert bool((scores > 0).all() and (scores <= 1).all())
+    assert bool((scores[:-1] >= scores[1:]).all())  # best first
+    torch.testing.assert_close(scores, G.similarity(q.expand(5, -1), vectors), atol=1e-5, rtol=1e-4)
+    for e, v in zip(res.entries[0], vectors, strict=True):
         assert torch.equal(e.z, v)
-    entries, scores, trace = res[:3]
+    entries, _, traces = res[:3]
+    trace = traces[0]
     assert trace["depths"] and len(trace["depths"][0]["selected"]) == tree.child_count[0]
     first = trace["depths"][0]
     nodes = torch.from_numpy(tree.centroid[first["nodes"]].copy())
@@ -98,10 +101,10 @@ def test_batched_search_matches_single(tree, queries):
     assert batch.scores.shape == (4, 6) and batch.vectors.shape == (4, 6, tree.dim)
     for i in range(4):
         one = r.search(queries[i], 6)
-        assert batch.entries[i].ids == one.entries.ids
+        assert batch.entries[i].ids == one.entries[0].ids
     knn = HyperbolicKNN(tree, count_hits=False)
     kb = knn.search(queries[:3], 4)
-    assert [kb.entries[i].ids for i in range(3)] == [knn.search(queries[i], 4).entries.ids for i in range(3)]
+    assert [kb.entries[i].ids for i in range(3)] == [knn.search(queries[i], 4).entries[0].ids for i in range(3)]
 
 
 def test_hits_are_counted(tree, queries):
@@ -109,7 +112,7 @@ def test_hits_are_counted(tree, queries):
     ConeTreeRetriever(tree, beam_width=3).warmup()
     assert (tree.table.hits == before).all()  # warm-up counts nothing
     res = ConeTreeRetriever(tree, beam_width=3).search(queries[0], 3)
-    rows = [tree.table.index_of(i) for i in res.entries.ids]
+    rows = [tree.table.index_of(i) for i in res.entries[0].ids]
     assert (tree.table.hits[rows] == before[rows] + 1).all()
     tree.table.hits[:] = before
 
@@ -121,9 +124,9 @@ def test_euclidean_knn(tree, queries):
     res = knn.search(q, 7)
     d = torch.linalg.norm(v - q, dim=1)
     ref = torch.argsort(d)[:7]
-    assert res.entries.ids == [tree.table.ids[int(i)] for i in ref]
-    torch.testing.assert_close(res.scores, torch.exp(-d[ref]), atol=1e-5, rtol=1e-4)
-    assert res.vectors.shape == (7, tree.dim)
+    assert res.entries[0].ids == [tree.table.ids[int(i)] for i in ref]
+    torch.testing.assert_close(res.scores[0], torch.exp(-d[ref]), atol=1e-5, rtol=1e-4)
+    assert res.vectors.shape == (1, 7, tree.dim)
 
 
 def test_bad_queries_are_rejected(tree):
@@ -142,8 +145,8 @@ def test_small_tree_falls_back_to_exact_when_leaves_hold_too_few():
     z, _ = synthetic_memories(30, CFG, seed=2)
     t = ConeTree.build(z, ConeTreeConfig(leaf_capacity=4, min_split_size=2))
     res = ConeTreeRetriever(t, beam_width=1, count_hits=False).search(torch.from_numpy(z[0]), 20)
-    assert len(res.entries) == 20 and res.trace["fallback"]
-    assert res.entries.ids == HyperbolicKNN(t, count_hits=False).search(torch.from_numpy(z[0]), 20).entries.ids
+    assert len(res.entries[0]) == 20 and res.trace[0]["fallback"]
+    assert res.entries[0].ids == HyperbolicKNN(t, count_hits=False).search(torch.from_numpy(z[0]), 20).entries[0].ids
 
 
 def test_numba_and_numpy_backends_agree(tree, queries):
@@ -153,9 +156,9 @@ def test_numba_and_numpy_backends_agree(tree, queries):
     same = 0
     for q in queries:
         a, b = fast.search(q, 10), ref.search(q, 10)
-        same += a.entries.ids == b.entries.ids
-        assert a.trace["depths"][0]["nodes"] == b.trace["depths"][0]["nodes"]
-        np.testing.assert_allclose(a.trace["depths"][0]["phi"], b.trace["depths"][0]["phi"], atol=1e-4)
+        same += a.entries[0].ids == b.entries[0].ids
+        assert a.trace[0]["depths"][0]["nodes"] == b.trace[0]["depths"][0]["nodes"]
+        np.testing.assert_allclose(a.trace[0]["depths"][0]["phi"], b.trace[0]["depths"][0]["phi"], atol=1e-4)
     assert same >= len(queries) - 1  # float32 summation order may flip one near-tie
 
 
@@ -163,7 +166,7 @@ def test_distance_ranking_ablation_agrees_across_backends(tree, queries):
     pytest.importorskip("numba")
     a = ConeTreeRetriever(tree, beam_width=2, count_hits=False, backend="numba", rank="distance")
     b = ConeTreeRetriever(tree, beam_width=2, count_hits=False, backend="numpy", rank="distance")
-    same = sum(a.search(q, 10).entries.ids == b.search(q, 10).entries.ids for q in queries)
+    same = sum(a.search(q, 10).entries[0].ids == b.search(q, 10).entries[0].ids for q in queries)
     assert same >= len(queries) - 1
     with pytest.raises(ValueError, match="rank"):
         ConeTreeRetriever(tree, rank="nope")
@@ -185,7 +188,7 @@ with warnings.catch_warnings(record=True) as caught:
     auto = ConeTreeRetriever(tree)
     hits = auto.search(z[5], 4)
 ref = ConeTreeRetriever(tree, backend="numpy").search(z[5], 4)
-print(auto.backend, hits.entries.ids == ref.entries.ids, hits.entries.ids[0] == tree.table.ids[np.argmin(
+print(auto.backend, hits.entries[0].ids == ref.entries[0].ids, hits.entries[0].ids[0] == tree.table.ids[np.argmin(
     np.abs(tree.table.z - z[5]).sum(1))], [str(w.message) for w in caught if "numba" in str(w.message)][:1])
 '''
 
@@ -213,9 +216,9 @@ def test_default_cone_ranking_is_containment_then_distance(tree, queries):
     dist = ConeTreeRetriever(tree, beam_width=2, count_hits=False, rank="distance")
     for q in queries:
         a, b = default.search(q, 10), dist.search(q, 10)
-        if not any(any(d["inside"]) for d in a.trace["depths"]):
-            assert a.entries.ids == b.entries.ids
-        for d in a.trace["depths"]:  # a selected child is never outranked by a contained one left out
+        if not any(any(d["inside"]) for d in a.trace[0]["depths"]):
+            assert a.entries[0].ids == b.entries[0].ids
+        for d in a.trace[0]["depths"]:  # a selected child is never outranked by a contained one left out
             sel = [i for i, s in enumerate(d["selected"]) if s]
             left_inside = [i for i, (s, ins) in enumerate(zip(d["selected"], d["inside"], strict=True))
                            if ins and not s]
@@ -227,5 +230,5 @@ def test_cone_ranking_agrees_across_backends(tree, queries):
     pytest.importorskip("numba")
     a = ConeTreeRetriever(tree, beam_width=2, count_hits=False, backend="numba", rank="cone")
     b = ConeTreeRetriever(tree, beam_width=2, count_hits=False, backend="numpy", rank="cone")
-    same = sum(a.search(q, 10).entries.ids == b.search(q, 10).entries.ids for q in queries)
+    same = sum(a.search(q, 10).entries[0].ids == b.search(q, 10).entries[0].ids for q in queries)
     assert same >= len(queries) - 1

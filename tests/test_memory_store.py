@@ -54,7 +54,7 @@ def test_everything_survives_reopening(tmp_path):
         bank.consolidate()
         bank.commit("ep5")
         r = bank.retriever("cone_tree").search(torch.from_numpy(Z[0]), 3)
-        assert r.entries[0].id == "id0"
+        assert r.entries[0][0].id == "id0"
         bank.save()  # persists the hit counts
     with MemoryBank.open(tmp_path / "b") as bank:
         assert bank.counts() == {"pool": 40, "committed": 10, "tree": 50}
@@ -187,15 +187,15 @@ def test_retrievers_follow_the_current_version(tmp_path):
     with MemoryBank(tmp_path / "b", dim=DIM, config=CFG) as bank:
         r = bank.retriever("cone_tree", beam_width=2)
         knn = bank.retriever("hyperbolic_knn")
-        assert len(r.search(torch.from_numpy(Z[0]), 3).entries) == 0
+        assert len(r.search(torch.from_numpy(Z[0]), 3).entries[0]) == 0
         bank.append_many([entry(i, "a") for i in range(50)])
         bank.commit("a")
         bank.consolidate()
         q = torch.from_numpy(Z[7])
-        assert r.search(q, 3).entries[0].id == "id7"
-        assert knn.search(q, 3).entries[0].id == "id7"
+        assert r.search(q, 3).entries[0][0].id == "id7"
+        assert knn.search(q, 3).entries[0][0].id == "id7"
         flat = bank.retriever("flat_knn")
-        assert flat.search(G.logmap0(q), 1).entries[0].id == "id7"
+        assert flat.search(G.logmap0(q), 1).entries[0][0].id == "id7"
         with pytest.raises(ValueError, match="unknown retriever"):
             bank.retriever("nope")
 

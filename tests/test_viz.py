@@ -421,7 +421,7 @@ def test_load_bank_reads_a_real_memory_bank(tree, tmp_path):
     snap = load_bank(tmp_path / "bank")
     kept = {e.id for e in entries if e.episode_id != "ep2"}
     assert snap.n_memories == expected["entries"] and int(snap.entries.count.sum()) == len(kept)
-    assert set(snap.entries.ids) <= kept
+    assert set(snap.entries[0].ids) <= kept
     assert len(snap) == expected["nodes"] and snap.max_depth == expected["depth"]
     assert load_bank(tmp_path / "bank").n_memories == snap.n_memories  # the bank was closed again
     with pytest.raises(ValueError, match="no memory bank"):
@@ -466,7 +466,8 @@ def test_figures_from_the_eval_trace_writer(tree, snap, tmp_path):
     for i in range(6):
         res = ret.search(torch.from_numpy(z[i]), k=3)
         raw.append({"episode": f"e{i // 3}", "step": i % 3, "instruction": ins[i], "success": i >= 3,
-                    "ids": [e.id for e in res.entries], "scores": res.scores.tolist(), "retrieval": res.trace})
+                    "ids": [e.id for e in res.entries[0]], "scores": res.scores[0].tolist(),
+                    "retrieval": res.trace[0]})
     run = tmp_path / "run"
     run.mkdir()
     traces_mod.write_traces(run / "traces.jsonl", raw, tree)

@@ -201,10 +201,11 @@ def search(
         t0 = time.perf_counter()
         res = r.search(q, k)
         ms = (time.perf_counter() - t0) * 1e3
-        typer.echo(f"{method}: {len(res.entries)} hits in {ms:.2f} ms (first call {first:.0f} ms), "
-                   f"{res.trace.get('candidates')} candidates scanned")
-        for depth_rec in res.trace.get("depths", []):
+        hits, trace = res.entries[0], res.trace[0]
+        typer.echo(f"{method}: {len(hits)} hits in {ms:.2f} ms (first call {first:.0f} ms), "
+                   f"{trace.get('candidates')} candidates scanned")
+        for depth_rec in trace.get("depths", []):
             chosen = [n for n, s in zip(depth_rec["nodes"], depth_rec["selected"], strict=True) if s]
             typer.echo(f"  depth {depth_rec['depth']}: {len(depth_rec['nodes'])} children ranked, beam {chosen}")
-        for rank, (e, s) in enumerate(zip(res.entries, res.scores.tolist(), strict=True), 1):
+        for rank, (e, s) in enumerate(zip(hits, res.scores[0].tolist(), strict=True), 1):
             typer.echo(f"{rank:3d}  {s:.4f}  {e.id}  {e.subgoal!r}")

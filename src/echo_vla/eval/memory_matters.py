@@ -282,7 +282,7 @@ def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_conf
             z = hae.encode(torch.from_numpy(ep.hidden[steps])).float()
             for t, q in zip(steps, z, strict=True):
                 res = retr.search(q, 2 * k)
-                ids = [e.id for e in res.entries if e.episode_id != ep.episode_id][:k]
+                ids = [e.id for e in res.entries[0] if e.episode_id != ep.episode_id][:k]
                 configs = [entry_configs.get(i, "") for i in ids]
                 stage = next((str(e.name) for e in events if e.step >= t), "after")
                 s = by_stage.setdefault(stage, {"top1": 0, "topk": 0, "n": 0})

@@ -239,8 +239,9 @@ class EchoMemory(nn.Module):
         numpy), dropping this episode's own entries when ``exclude_same_episode`` is set."""
         K = self.config.k_ret
         extra = K if self.config.exclude_same_episode and self.episode_id else 0
-        res = retr.search(q, K + extra)
-        entries, vecs, sc = res.entries, res.vectors, res.scores
+        res = retr.search(q, K + extra)  # a batch of one
+        entries, sc = res.entries[0], res.scores[0]
+        vecs = None if res.vectors is None else res.vectors[0]
         n_hits = len(entries)
         # entries are built lazily by the memory package; touch them only to filter by episode
         if extra:
@@ -260,7 +261,7 @@ class EchoMemory(nn.Module):
             s_hits = _np32(sc)[sel]
         all_ids = getattr(entries, "ids", None)
         ids = [all_ids[i] for i in keep] if isinstance(all_ids, list) else [entries[i].id for i in keep]
-        return z_hits, s_hits, ids, dict(res.trace) if isinstance(res.trace, dict) else {}
+        return z_hits, s_hits, ids, dict(res.trace[0])
 
     def buffer_slots(self, batch: int, n1: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The equal-capacity short-term control's memory slots: the last ``k_ret`` buffered states, newest

@@ -1,13 +1,15 @@
 """Long-term memory: entries, the entailment-cone tree, retrievers, synthesis, consolidation, durable store
 (Sec. 3.2, 3.3, App. B, C.1). See docs/memory.md."""
 
+from .beam import TreeView
+from .builder import ConeTreeConfig, opens_new_branch, violation_ratio
 from .consolidation import BackgroundConsolidator
 from .entry import EntryList, EntryTable, MemoryEntry, SearchResult, StringColumn, new_entry_id
 from .live import LiveConeTree
 from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, Retriever
 from .store import ConsolidationReport, MemoryBank
 from .synthesis import synthesis_rho, synthesize
-from .tree import ConeTree, ConeTreeConfig, NodeInfo, opens_new_branch, violation_ratio
+from .tree import ConeTree, NodeInfo
 
 __all__ = [
     "MemoryEntry",
@@ -16,6 +18,7 @@ __all__ = [
     "StringColumn",
     "new_entry_id",
     "ConeTree",
+    "TreeView",
     "ConeTreeConfig",
     "LiveConeTree",
     "NodeInfo",

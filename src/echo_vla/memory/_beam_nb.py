@@ -1,6 +1,6 @@
 r"""Optional numba kernel of the cone-tree beam search (App. C.1), used when numba is installed.
 
-It runs exactly the algorithm of ``ConeTreeRetriever._search_numpy`` (children ranked contained-first, then
+It runs exactly the algorithm of ``beam.beam_search_numpy`` (children ranked contained-first, then
 by ``phi`` -- through ``cos(phi)`` of ``lorentz_np.exterior_angle_from_inner`` --, beam of ``beam_width``,
 leaves scanned by the time-flipped inner product) in one compiled call, so a batch-size-1 search costs tens of
 microseconds instead of a few hundred numpy dispatches. ``tests/test_memory_retrieval.py`` checks that both

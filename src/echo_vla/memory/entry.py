@@ -76,20 +76,33 @@ class MemoryEntry:
 
 
 class SearchResult(NamedTuple):
-    """What every retriever's ``search(query, k)`` returns.
+    """What every retriever's ``search(query, k)`` returns, always batched (as FAISS's ``search``): a single
+    query ``[n+1]`` is a batch of one.
 
-    For one query: ``entries`` (best first), ``scores`` ``[k]`` (similarity in (0, 1], higher is better),
-    ``trace`` (a dict; the cone tree lists its visited nodes per depth). For a batch ``[B, n+1]`` every field
-    gets a leading batch dimension (``entries`` a list of lists, ``trace["per_query"]`` a list of traces).
-    ``vectors`` (``[k, n+1]`` or ``[B, k, n+1]``) holds the stored ``z`` of the hits, so callers need not
-    stack ``entries``. It is a fourth field with a default, so ``entries, scores, trace = result[:3]``
-    and attribute access both work.
+    For ``B`` queries: ``entries`` a list of ``B`` :class:`EntryList` (best first), ``scores [B, k']``
+    (similarity in (0, 1], higher is better), ``trace`` a list of ``B`` dicts (the cone tree lists its
+    visited nodes per depth), ``vectors [B, k', n+1]`` the stored ``z`` of the hits (so callers need not
+    stack ``entries``), or None where a retriever cannot give them. ``k' = min(k, N)`` for every query.
+    ``entries, scores, trace = result[:3]`` and attribute access both work.
     """
 
-    entries: list
+    entries: list[EntryList]
     scores: Tensor
-    trace: dict
+    trace: list[dict]
     vectors: Tensor | None = None
+
+    @classmethod
+    def stack(cls, entries: list[EntryList], scores: list[np.ndarray], trace: list[dict],
+              vectors: list[np.ndarray], dim: int) -> SearchResult:
+        """Assemble a result from per-query hits: ``scores[b] [k']``, ``vectors[b] [k', n+1]`` (every query
+        has the same ``k'``); ``dim`` is ``n+1`` (the shape of an empty batch)."""
+        if len(scores) == 1:  # the control-loop case: no copies
+            sc, vec = scores[0][None], vectors[0][None]
+        elif scores:
+            sc, vec = np.stack(scores), np.stack(vectors)
+        else:
+            sc, vec = np.zeros((0, 0)), np.zeros((0, 0, dim), np.float32)
+        return cls(entries, torch.from_numpy(sc.astype(np.float32, copy=False)), trace, torch.from_numpy(vec))
 
 
 class EntryList(Sequence):

@@ -29,11 +29,11 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import torch
 
+from .builder import BuildNode, ConeTreeConfig, TreeBuilder, violation_ratio
 from .entry import EntryList, EntryTable, MemoryEntry, SearchResult
 from .lorentz_np import centroid_from_sum, dist_rows, half_aperture_np, two_means_np
-from .tree import ConeTree, ConeTreeConfig, _Builder, _Node
+from .tree import ConeTree
 
 __all__ = ["LiveConeTree", "LiveView", "eq4_choose_child", "cos_exterior_angle"]
 
@@ -199,8 +199,8 @@ _INT_KEYS = ("parent", "depth", "child_start", "child_count", "entry_start", "en
 
 
 class LiveView:
-    """One published state of a :class:`LiveConeTree`: what a search reads (the attribute names the beam
-    search kernel reads on a :class:`ConeTree`). Only ``entry_count`` (grows by one per append, after the
+    """One published state of a :class:`LiveConeTree`: what a search reads (the read view
+    :class:`~echo_vla.memory.beam.TreeView` of a :class:`ConeTree`, ``max_fanout`` the slot block ``W``). Only ``entry_count`` (grows by one per append, after the
     slot is written), ``n_entries`` and the per-node float rows change in place after publication."""
 
     def __init__(self) -> None:
@@ -215,8 +215,8 @@ class LiveView:
         self.centroid = np.zeros((0, 0), np.float32)
         self.sums = np.zeros((0, 0), np.float64)
         self.snorm = np.zeros(0)
-        self._c_c0 = np.zeros(0)
-        self._cos_omega = np.zeros(0)
+        self.c_c0 = np.zeros(0)
+        self.cos_omega = np.zeros(0)
         self.omega = np.zeros(0)
         # integer structure (copied on every structural change)
         self.is_leaf = np.zeros(0, bool)
@@ -236,7 +236,7 @@ class LiveView:
         return self.centroid.shape[1]
 
     @property
-    def _max_children(self) -> int:
+    def max_fanout(self) -> int:
         return self.W
 
     def copy_struct(self) -> LiveView:
@@ -328,7 +328,7 @@ class LiveConeTree:
         self = cls(tree.dim, tree.config, c=tree.c, split_check_every=split_check_every, backend=backend,
                    new_branches=new_branches)
         self.table = _LiveTable(tree.table)
-        W = max(int(tree.config.max_children), int(tree._max_children), 2)
+        W = max(int(tree.config.max_children), int(tree.max_fanout), 2)
         n = len(tree)
         # node layout: BFS over the built tree, every internal node's children in a W-slot block
         old_of: list[int] = [0]
@@ -411,8 +411,8 @@ class LiveConeTree:
         v.centroid[:, 0] = 1.0
         v.sums = np.zeros((nodes, dim), np.float64)
         v.snorm = np.zeros(nodes)
-        v._c_c0 = np.zeros(nodes)
-        v._cos_omega = np.zeros(nodes)
+        v.c_c0 = np.zeros(nodes)
+        v.cos_omega = np.zeros(nodes)
         v.omega = np.zeros(nodes)
         v.is_leaf = np.zeros(nodes, bool)
         for k in _INT_KEYS:
@@ -429,7 +429,7 @@ class LiveConeTree:
         if need <= cap:
             return
         new_cap = max(need, cap + cap // 2 + 8)
-        for k in ("centroid", "sums", "snorm", "_c_c0", "_cos_omega", "omega", "is_leaf", *_INT_KEYS):
+        for k in ("centroid", "sums", "snorm", "c_c0", "cos_omega", "omega", "is_leaf", *_INT_KEYS):
             old = getattr(v, k)
             new = np.zeros((new_cap,) + old.shape[1:], old.dtype)
             new[:cap] = old
@@ -463,10 +463,10 @@ class LiveConeTree:
         c32 = v.centroid[idx].astype(np.float64)
         sn = np.maximum(np.linalg.norm(c32[:, 1:], axis=1), 1e-12)  # the search divides by it
         v.snorm[idx] = sn
-        v._c_c0[idx] = self.c * c32[:, 0]
+        v.c_c0[idx] = self.c * c32[:, 0]
         om = half_aperture_np(sn, v.K, self.c)
         v.omega[idx] = om
-        v._cos_omega[idx] = np.cos(om)
+        v.cos_omega[idx] = np.cos(om)
 
     @staticmethod
     def _init_node(v: LiveView, i: int, *, parent: int, depth: int, leaf: bool) -> None:
@@ -507,20 +507,15 @@ class LiveConeTree:
                 "node_slots": int(v.num_nodes)}
 
     def finish_search(self, v: LiveView, slots_list: list[np.ndarray], scores_list: list[np.ndarray],
-                      traces: list[dict], single: bool, count_hits: bool) -> SearchResult:
-        """A :class:`SearchResult` from the slots a search of view ``v`` returned (rows, hits, vectors)."""
+                      traces: list[dict], count_hits: bool) -> SearchResult:
+        """The batched :class:`SearchResult` from the slots a search of view ``v`` returned (rows, hits,
+        vectors)."""
         rows_list = [v.slot_row[s] for s in slots_list]
-        entries = [EntryList(self.table, r) for r in rows_list]  # type: ignore[arg-type]
-        vecs = [torch.from_numpy(v.zbuf[s]) for s in slots_list]
-        scs = [torch.from_numpy(s.astype(np.float32)) for s in scores_list]
         if count_hits:
             for r in rows_list:
                 self.table._hits[r] += 1
-        if single:
-            return SearchResult(entries[0], scs[0], traces[0], vecs[0])
-        same = len({len(r) for r in rows_list}) <= 1
-        return SearchResult(entries, torch.stack(scs) if same and scs else scs, {"per_query": traces},
-                            torch.stack(vecs) if same and vecs else vecs)
+        return SearchResult.stack([EntryList(self.table, r) for r in rows_list],  # type: ignore[arg-type]
+                                  scores_list, traces, [v.zbuf[s] for s in slots_list], self.dim)
 
     # ------------------------------------------------------------------ insertion
     def insert(self, entry: MemoryEntry) -> int:
@@ -580,7 +575,7 @@ class LiveConeTree:
             if buf.size < v.max_depth + 2:
                 buf = self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
             ln, branch_at, dslot, dip = kern[0](
-                v.centroid, v._c_c0, v.snorm, v._cos_omega, v.child_start, v.child_count, v.is_leaf, v.depth,
+                v.centroid, v.c_c0, v.snorm, v.cos_omega, v.child_start, v.child_count, v.is_leaf, v.depth,
                 v.entry_start, v.entry_count, v.zbuf, zf.astype(np.float32), float(z[0]), c, int(v.W) if self.new_branches else 1, int(self.config.max_depth), buf,
                 self.config.dedup_dist > 0)
             path = buf[:ln].tolist()
@@ -596,9 +591,9 @@ class LiveConeTree:
                     ch = -1
                 else:
                     ip = (v.centroid[a: a + cnt] @ zf.astype(np.float32)).astype(np.float64)  # as the search
-                    cphi = cos_exterior_angle(ip, v._c_c0[a: a + cnt], v.snorm[a: a + cnt], z[0], c)
+                    cphi = cos_exterior_angle(ip, v.c_c0[a: a + cnt], v.snorm[a: a + cnt], z[0], c)
                     can = self.new_branches and cnt < v.W and int(v.depth[node]) + 1 <= self.config.max_depth
-                    ch = eq4_choose_child(ip, cphi, v._cos_omega[a: a + cnt], can)
+                    ch = eq4_choose_child(ip, cphi, v.cos_omega[a: a + cnt], can)
                 if ch < 0:
                     node = self._open_branch(node, z)
                     v = self._view
@@ -641,7 +636,7 @@ class LiveConeTree:
         kern = _live_kernels() if self.backend == "numba" else None
         idx = np.asarray(path, np.int64)
         if kern is not None:
-            kern[1](v.sums, v.centroid, v.snorm, v._c_c0, v.omega, v._cos_omega, idx, idx.size,
+            kern[1](v.sums, v.centroid, v.snorm, v.c_c0, v.omega, v.cos_omega, idx, idx.size,
                     np.ascontiguousarray(z, np.float64), float(count), self.c, float(v.K))
         else:
             v.sums[idx] += count * z
@@ -700,8 +695,6 @@ class LiveConeTree:
 
     # ------------------------------------------------------------------ Eq. 5 splits
     def _maybe_split(self, leaf: int) -> None:
-        from .tree import violation_ratio
-
         v = self._view
         cfg = self.config
         n, s = int(v.entry_count[leaf]), int(v.entry_start[leaf])
@@ -837,16 +830,16 @@ class LiveConeTree:
         with self._write:
             v = self._view
             table = self.table.frozen(self.z_of_rows())
-            b = _Builder(table, self.config)
+            b = TreeBuilder(table, self.config)
             b.count = self.table.count.astype(np.float64).copy()
 
-            def build(i: int, parent: _Node) -> None:
+            def build(i: int, parent: BuildNode) -> None:
                 if v.is_leaf[i]:
                     a, n = int(v.entry_start[i]), int(v.entry_count[i])
-                    leaf = _Node(parent, v.slot_row[a: a + n].copy(), b.dim)
+                    leaf = BuildNode(parent, v.slot_row[a: a + n].copy(), b.dim)
                     parent.children.append(leaf)
                     return
-                node = _Node(parent, None, b.dim)
+                node = BuildNode(parent, None, b.dim)
                 parent.children.append(node)
                 a = int(v.child_start[i])
                 for j in range(a, a + int(v.child_count[i])):
@@ -857,4 +850,4 @@ class LiveConeTree:
                 build(j, b.root)
             if compact:
                 b.compact(b.root)
-            return b.freeze()
+            return ConeTree(*b.freeze(), self.config)

@@ -5,8 +5,9 @@ r"""Retrievers over the long-term memory, all with ``search(query, k) -> SearchR
 * :class:`EuclideanKNN` -- exact Euclidean kNN on vectors the caller supplies (the "Flat Memory" ablation).
 
 Scores are similarities in (0, 1]: ``exp(-d_L)`` for the Lorentz retrievers (``geometry.similarity``),
-``exp(-||q - x||_2)`` for the Euclidean one. Batch size 1 runs on numpy (see :mod:`.lorentz_np`); a batch
-``[B, n+1]`` returns every field with a leading batch dimension.
+``exp(-||q - x||_2)`` for the Euclidean one. Every result is batched (:class:`~.entry.SearchResult`): a
+query ``[n+1]`` is a batch of one, ``[B, n+1]`` a batch of ``B``. The beam search itself is
+:func:`.beam.beam_search_numpy` (or its numba kernel).
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .beam import RANK_MODES, TreeView, beam_search_numpy, exact_rows, fallback_rows, rank_by_distance
 from .entry import EntryList, EntryTable, SearchResult
 from .live import LiveConeTree, LiveView
-from .lorentz_np import dist_rows
 from .tree import ConeTree
 
 __all__ = ["Retriever", "ConeTreeRetriever", "HyperbolicKNN", "EuclideanKNN", "warm_up_kernels"]
@@ -30,10 +31,14 @@ _PROBE_Z = np.array([[np.sqrt(1 + a * a + b * b), a, b] for a, b in ((0.1, 0.2),
 
 
 class Retriever(Protocol):
+    """Anything with ``search(query, k) -> SearchResult``: ``query`` one point ``[D]`` or a batch ``[B, D]``,
+    the result batched either way (``ConeTreeRetriever``, ``HyperbolicKNN``, ``EuclideanKNN``)."""
+
     def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult: ...
 
 
-def _as_query(query: Tensor | np.ndarray, dim: int) -> tuple[np.ndarray, bool]:
+def _as_query(query: Tensor | np.ndarray, dim: int) -> np.ndarray:
+    """The queries as a float32 batch ``[B, dim]``."""
     if isinstance(query, Tensor):
         q = query.detach().to("cpu", torch.float32).numpy()
     else:
@@ -42,7 +47,7 @@ def _as_query(query: Tensor | np.ndarray, dim: int) -> tuple[np.ndarray, bool]:
         raise ValueError(f"query must be [{dim}] or [B, {dim}], got shape {tuple(q.shape)}")
     if not np.isfinite(q).all():
         raise ValueError("query contains NaN or Inf")
-    return (q[None] if q.ndim == 1 else q), q.ndim == 1
+    return q[None] if q.ndim == 1 else q
 
 
 def _check_k(k: int) -> int:
@@ -64,59 +69,13 @@ def _resolve_tree(source: Any) -> ConeTree:
 
 
 def _finish(table: EntryTable, rows_list: list[np.ndarray], scores_list: list[np.ndarray],
-            traces: list[dict], single: bool, count_hits: bool) -> SearchResult:
-    """Assemble one SearchResult (single query or batch) from per-query rows and scores."""
-    entries = [EntryList(table, rows) for rows in rows_list]
-    vecs = [torch.from_numpy(table.z[rows]) for rows in rows_list]
-    scs = [torch.from_numpy(s.astype(np.float32)) for s in scores_list]
+            traces: list[dict], count_hits: bool) -> SearchResult:
+    """Assemble the batched SearchResult from per-query rows and scores."""
     if count_hits:
         for rows in rows_list:
             table.hits[rows] += 1
-    if single:
-        return SearchResult(entries[0], scs[0], traces[0], vecs[0])
-    same = len({len(r) for r in rows_list}) <= 1
-    scores = torch.stack(scs) if same and scs else scs
-    vectors = torch.stack(vecs) if same and vecs else vecs
-    return SearchResult(entries, scores, {"per_query": traces}, vectors)
-
-
-def _exact_rows(z: np.ndarray, qf: np.ndarray, k: int) -> np.ndarray:
-    """Rows of the ``k`` largest ``<z, q>_L`` (= smallest ``d_L``), unsorted."""
-    ip = z @ qf
-    if k >= ip.shape[0]:
-        return np.arange(ip.shape[0])
-    return np.argpartition(-ip, k - 1)[:k]
-
-
-def _fallback_rows(tree: Any, qf: np.ndarray, k: int) -> np.ndarray:
-    """Exact candidates for a search whose leaves held fewer than ``k`` entries: every entry of a
-    :class:`ConeTree`, or the occupied slots of a :class:`LiveView`."""
-    live = getattr(tree, "live_slots", None)
-    if live is None:
-        return _exact_rows(tree.table.z, qf, k)
-    slots = live()
-    return slots[_exact_rows(tree.table.z[slots], qf, k)] if slots.size else slots
-
-
-def _rank_by_distance(z: np.ndarray, rows: np.ndarray, q: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
-    d = dist_rows(z[rows], q, c)
-    order = np.argsort(d, kind="stable")
-    return rows[order], np.exp(-d[order])
-
-
-_RANK_MODES = {"phi": 0, "distance": 1, "cone": 2}
-
-
-def cone_rank_key(ip: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    r"""Sort key of ``rank="cone"`` (smaller first): children whose cone contains the query
-    (``phi(z_mu, q) <= omega(z_mu)``, App. B.2) first, each group by the distance to its centroid.
-
-    ``d_L = acosh(-c <z_mu, q>_L)/sqrt(c)`` decreases in ``<z_mu, q>_L <= -1/c``, so ``1/<z_mu, q>_L`` (in
-    ``[-c, 0)``) orders the contained children nearest first and ``-<z_mu, q>_L`` (``>= 1/c``) the others;
-    the signs keep the two groups apart. Computed in float64.
-    """
-    ipd = np.asarray(ip, dtype=np.float64)
-    return np.where(inside, 1.0 / np.minimum(ipd, -1e-300), -ipd)
+    return SearchResult.stack([EntryList(table, rows) for rows in rows_list], scores_list, traces,
+                              [table.z[rows] for rows in rows_list], table.dim)
 
 
 _KERNEL: list = []
@@ -172,7 +131,7 @@ class ConeTreeRetriever:
     ``rank`` orders a node's children:
 
     * ``"cone"`` (default): children whose cone contains the query (``phi(z_mu, q) <= omega(z_mu)``) first,
-      then the rest, each group by the Lorentz distance to the child's centroid (:func:`cone_rank_key`);
+      then the rest, each group by the Lorentz distance to the child's centroid (:func:`.beam.cone_rank_key`);
     * ``"phi"``: contained first, then by ``phi`` (App. C.1 as written);
     * ``"distance"``: by the distance to the centroid alone.
 
@@ -187,7 +146,7 @@ class ConeTreeRetriever:
                  trace: bool = True, backend: str = "auto", rank: str = "cone") -> None:
         if int(beam_width) < 1:
             raise ValueError(f"beam_width must be >= 1, got {beam_width}")
-        if rank not in _RANK_MODES:
+        if rank not in RANK_MODES:
             raise ValueError(f"rank must be 'phi', 'distance' or 'cone', got {rank!r}")
         self.rank = rank
         if backend not in ("auto", "numpy", "numba"):
@@ -217,7 +176,7 @@ class ConeTreeRetriever:
     def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult:
         tree = self.tree  # one read: the whole search sees one version
         k = _check_k(k)
-        qs, single = _as_query(query, tree.dim)
+        qs = _as_query(query, tree.dim)
         rows_list, scores_list, traces = [], [], []
         for q in qs:
             rows, scores, tr = self._search_one(tree, q, k)
@@ -225,23 +184,23 @@ class ConeTreeRetriever:
             scores_list.append(scores)
             traces.append(tr)
         if isinstance(tree, LiveView):  # rows are slots of the view: the live tree maps them to entries
-            return tree.owner.finish_search(tree, rows_list, scores_list, traces, single, self.count_hits)
-        return _finish(tree.table, rows_list, scores_list, traces, single, self.count_hits)
+            return tree.owner.finish_search(tree, rows_list, scores_list, traces, self.count_hits)
+        return _finish(tree.table, rows_list, scores_list, traces, self.count_hits)
 
-    def _search_one(self, tree: ConeTree, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict]:
+    def _search_one(self, tree: TreeView, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict]:
         if self._kernel is None or len(tree) == 0:
-            return self._search_numpy(tree, q, k)
+            return beam_search_numpy(tree, q, k, beam_width=self.beam_width, rank=self.rank, trace=self.trace)
         c = tree.c
         qf = q.copy()
         q0 = float(np.sqrt(1.0 / c + float(q[1:] @ q[1:])))
         qf[0] = -q0
         cc = tree.child_count
         rows, dist, leaves, t_nodes, t_cos, t_sel, depth_end, total, fallback = self._kernel(
-            tree.centroid, tree._c_c0, tree.snorm, tree._cos_omega, tree.child_start, cc, tree.is_leaf,
+            tree.centroid, tree.c_c0, tree.snorm, tree.cos_omega, tree.child_start, cc, tree.is_leaf,
             tree.entry_start, tree.entry_count, tree.table.z, qf, q0, c, self.beam_width, k,
-            tree._max_children, tree.max_depth, _RANK_MODES[self.rank])
+            tree.max_fanout, tree.max_depth, RANK_MODES[self.rank])
         if fallback:
-            rows, scores = _rank_by_distance(tree.table.z, _fallback_rows(tree, qf, k), q, c)
+            rows, scores = rank_by_distance(tree.table.z, fallback_rows(tree, qf, k), q, c)
         else:
             scores = np.exp(-dist)
         depths: list[dict] = []
@@ -250,7 +209,7 @@ class ConeTreeRetriever:
             nodes_l = t_nodes.tolist()
             phi_l = np.arccos(np.clip(t_cos, -1.0 + 1e-6, 1.0 - 1e-6)).tolist()
             omega_l = tree.omega[t_nodes].tolist()
-            inside_l = (t_cos >= tree._cos_omega[t_nodes]).tolist()
+            inside_l = (t_cos >= tree.cos_omega[t_nodes]).tolist()
             sel_l = t_sel.tolist()
             a = 0
             for d, b in enumerate(depth_end.tolist(), 1):
@@ -259,84 +218,6 @@ class ConeTreeRetriever:
                 a = b
         tr = {"depths": depths, "leaves": leaves.tolist(), "candidates": int(total), "beam_width": self.beam_width,
               "fallback": bool(fallback)}
-        return rows, scores, tr
-
-    def _search_numpy(self, tree: ConeTree, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict]:
-        c = tree.c
-        qf = q.copy()
-        q0 = float(np.sqrt(1.0 / c + float(q[1:] @ q[1:])))
-        qf[0] = -q0
-        want_trace = self.trace
-        bw = self.beam_width
-        depths: list[dict] = []
-        if len(tree) == 0:
-            return np.zeros(0, np.int64), np.zeros(0), {"depths": depths, "leaves": [], "candidates": 0,
-                                                        "beam_width": bw, "fallback": False}
-        leaves: list[int] = []
-        beam = [0]
-        cs, cc, is_leaf = tree.child_start, tree.child_count, tree.is_leaf
-        c_c0, snorm, cos_omega = tree._c_c0, tree.snorm, tree._cos_omega
-        depth = 0
-        while beam:
-            expand = []
-            for node in beam:
-                if is_leaf[node]:
-                    leaves.append(node)
-                else:
-                    expand.append(node)
-            if not expand:
-                break
-            if len(expand) == 1:
-                a = int(cs[expand[0]])
-                b = a + int(cc[expand[0]])
-                idx = np.arange(a, b)
-                ip = tree.centroid[a:b] @ qf
-                sl: slice | np.ndarray = slice(a, b)
-            else:
-                idx = np.concatenate([np.arange(int(cs[n]), int(cs[n] + cc[n])) for n in expand])
-                ip = tree.centroid[idx] @ qf
-                sl = idx
-            # cos(phi) of App. B.2 (see lorentz_np.exterior_angle_from_inner); phi <= omega <=> cos phi >= cos omega
-            cip = c * ip.astype(np.float64)
-            cos_phi = (q0 + cip * c_c0[sl]) / (snorm[sl] * np.sqrt(np.maximum(cip * cip - 1.0, 1e-12)))
-            inside = cos_phi >= cos_omega[sl]
-            if self.rank == "phi":
-                key = np.where(inside, -cos_phi, 10.0 - cos_phi)  # contained first, then by phi
-            elif self.rank == "cone":  # contained first, then nearest centroid (see cone_rank_key)
-                key = cone_rank_key(ip, inside)
-            else:  # nearest centroid first (larger <mu, q>_L = smaller d_L)
-                key = -ip.astype(np.float64)
-            if idx.size > bw:
-                sel = np.argpartition(key, bw - 1)[:bw]
-                sel = sel[np.argsort(key[sel], kind="stable")]
-            else:
-                sel = np.argsort(key, kind="stable")
-            beam = idx[sel].tolist()
-            depth += 1
-            if want_trace:
-                selected = np.zeros(idx.size, dtype=bool)
-                selected[sel] = True
-                phi = np.arccos(np.clip(cos_phi, -1.0 + 1e-6, 1.0 - 1e-6))
-                depths.append({"depth": depth, "nodes": idx.tolist(), "phi": phi.tolist(),
-                               "omega": tree.omega[sl].tolist(), "inside": inside.tolist(),
-                               "selected": selected.tolist()})
-        z = tree.table.z
-        starts = tree.entry_start[leaves]
-        counts = tree.entry_count[leaves]
-        total = int(counts.sum())
-        fallback = total < min(k, len(tree))
-        if fallback:
-            rows = _fallback_rows(tree, qf, k)
-        else:
-            # every leaf is a contiguous slice of z: one matrix-vector product per leaf, no gather
-            ips = [z[int(a): int(a + n)] @ qf for a, n in zip(starts, counts, strict=True)]
-            ip = ips[0] if len(ips) == 1 else np.concatenate(ips)
-            pos = np.argpartition(-ip, k - 1)[:k] if k < ip.size else np.arange(ip.size)
-            ends = np.cumsum(counts)
-            leaf = np.searchsorted(ends, pos, side="right")
-            rows = starts[leaf] + pos - (ends[leaf] - counts[leaf])
-        rows, scores = _rank_by_distance(z, rows, q, c)
-        tr = {"depths": depths, "leaves": leaves, "candidates": total, "beam_width": bw, "fallback": bool(fallback)}
         return rows, scores, tr
 
 
@@ -363,7 +244,7 @@ class HyperbolicKNN:
     def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult:
         table, c = self._table_c()
         k = _check_k(k)
-        qs, single = _as_query(query, table.dim)
+        qs = _as_query(query, table.dim)
         q0 = np.sqrt(1.0 / c + (qs[:, 1:] ** 2).sum(1))
         qf = qs.copy()
         qf[:, 0] = -q0
@@ -372,7 +253,7 @@ class HyperbolicKNN:
         if len(table) == 0:
             top = np.zeros((len(qs), 0), np.int64)
         elif len(qs) == 1:
-            top = _exact_rows(z, qf[0], kk)[None]
+            top = exact_rows(z, qf[0], kk)[None]
         else:  # one matrix product for the batch, in chunks that keep [B, N] small
             zt = torch.from_numpy(z)
             tops = []
@@ -382,11 +263,11 @@ class HyperbolicKNN:
             top = np.concatenate(tops)
         rows_list, scores_list = [], []
         for q, rows in zip(qs, top, strict=True):
-            r, s = _rank_by_distance(z, rows, q, c)
+            r, s = rank_by_distance(z, rows, q, c)
             rows_list.append(r)
             scores_list.append(s)
         traces = [{"candidates": len(table)} for _ in qs]
-        return _finish(table, rows_list, scores_list, traces, single, self.count_hits)
+        return _finish(table, rows_list, scores_list, traces, self.count_hits)
 
 
 class EuclideanKNN:
@@ -411,7 +292,7 @@ class EuclideanKNN:
 
     def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult:
         k = _check_k(k)
-        qs, single = _as_query(query, self.vectors.shape[1])
+        qs = _as_query(query, self.vectors.shape[1])
         kk = min(k, len(self.table))
         rows_list, scores_list = [], []
         for q in qs:
@@ -427,4 +308,4 @@ class EuclideanKNN:
             rows_list.append(rows[order])
             scores_list.append(np.exp(-exact[order]))
         traces = [{"candidates": len(self.table)} for _ in qs]
-        return _finish(self.table, rows_list, scores_list, traces, single, self.count_hits)
+        return _finish(self.table, rows_list, scores_list, traces, self.count_hits)

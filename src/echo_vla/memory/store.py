@@ -38,7 +38,7 @@ import numpy as np
 from safetensors.numpy import load_file, save_file
 
 from .entry import EntryTable, MemoryEntry, StringColumn
-from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN
+from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, Retriever
 from .tree import ConeTree, ConeTreeConfig
 
 __all__ = ["MemoryBank", "ConsolidationReport", "BANK_FORMAT", "TREE_FORMAT", "FORMAT_VERSION"]
@@ -702,7 +702,7 @@ class MemoryBank:
         return dest
 
     # ------------------------------------------------------------------ retrieval
-    def retriever(self, kind: str = "cone_tree", **kwargs: Any):
+    def retriever(self, kind: str = "cone_tree", **kwargs: Any) -> Retriever:
         """A retriever over the bank's current tree: ``"cone_tree"`` (``beam_width=3``), ``"hyperbolic_knn"``,
         or ``"flat_knn"`` (Euclidean kNN on ``vectors=`` if given, else on ``logmap0(z)``)."""
         if kind == "cone_tree":

@@ -104,12 +104,12 @@ def demo_traces(tree: Any, n_queries: int = 24, *, steps_per_episode: int = 8, k
             "subgoal": sg[j],
             "topk": [
                 {"id": e.id, "instruction": e.instruction, "subgoal": e.subgoal, "score": float(s)}
-                for e, s in zip(res.entries, res.scores, strict=True)
+                for e, s in zip(res.entries[0], res.scores[0], strict=True)
             ],
-            "visited": visited_from_search_trace(res.trace),
+            "visited": visited_from_search_trace(res.trace[0]),
         }
         if with_raw:
-            rec["_raw"] = res.trace
+            rec["_raw"] = res.trace[0]
         out.append(rec)
     return out
 

@@ -1,0 +1,585 @@
+r"""Building and consolidating the cone tree (Sec. 3.2, App. B): the mutable form of the tree.
+
+:class:`TreeBuilder` holds a tree of :class:`BuildNode` objects over an :class:`EntryTable` (rows referenced by
+index) and does the work of construction and consolidation: top-down insertion (Eq. 4), violation-ratio
+splits by Lorentzian 2-means (Eq. 5, App. B.1), merging of redundant siblings and single-child chains,
+near-duplicate removal, and centroid/label refresh; :meth:`TreeBuilder.freeze` lays it out as the flat arrays
+of a :class:`~echo_vla.memory.tree.ConeTree` (a :class:`TreeLayout`). :func:`build_layout` and
+:func:`consolidate_layout` are the two recipes ``ConeTree.build`` and ``ConeTree.consolidated`` run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from .beam import TreeView, beam_search_numpy
+from .entry import EntryTable, StringColumn
+from .lorentz_np import (
+    centroid_from_sum,
+    dist_rows,
+    exterior_angle_from_inner,
+    half_aperture_np,
+    two_means_np,
+)
+
+__all__ = ["ConeTreeConfig", "TreeBuilder", "BuildNode", "TreeLayout", "build_layout", "consolidate_layout",
+           "violation_ratio", "opens_new_branch", "segment_sums"]
+
+
+@dataclass
+class ConeTreeConfig:
+    """Tree construction and consolidation settings (paper defaults where the paper gives one).
+
+    ``K``: cone constant of ``omega`` (App. B.2). ``tau_split``: violation ratio above which a node splits
+    (Eq. 5, App. B.1: 0.3). ``leaf_capacity``: a leaf above this splits whatever its ratio; ``min_split_size``:
+    a leaf with fewer entries is never split (a ratio over a handful of entries is noise), and sibling leaves
+    merge when together they would stay below it. ``max_children``: internal fan-out bound (Eq. 4 opens new
+    branches only below it; consolidation groups children by 2-means above it and absorbs a child's
+    children while the bound allows). ``dedup_dist``: entries of one leaf closer than this geodesic distance
+    are merged into one with a summed ``count``.
+    """
+
+    K: float = 0.1
+    c: float = 1.0
+    tau_split: float = 0.3
+    leaf_capacity: int = 1024
+    min_split_size: int = 256
+    max_children: int = 4
+    max_depth: int = 32
+    kmeans_iters: int = 6
+    kmeans_sample: int = 2048
+    dedup_dist: float = 1e-4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.K > 0:
+            raise ValueError(f"K must be > 0, got {self.K}")
+        if not self.c > 0:
+            raise ValueError(f"c must be > 0, got {self.c}")
+        if not 0.0 <= self.tau_split <= 1.0:
+            raise ValueError(f"tau_split must be in [0, 1], got {self.tau_split}")
+        if self.leaf_capacity < 2 or self.min_split_size < 2:
+            raise ValueError("leaf_capacity and min_split_size must be >= 2")
+        if self.min_split_size > self.leaf_capacity:
+            raise ValueError("min_split_size must not exceed leaf_capacity")
+        if self.max_children < 2:
+            raise ValueError(f"max_children must be >= 2, got {self.max_children}")
+        if self.max_depth < 1:
+            raise ValueError(f"max_depth must be >= 1, got {self.max_depth}")
+        if self.dedup_dist < 0:
+            raise ValueError(f"dedup_dist must be >= 0, got {self.dedup_dist}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+
+# ---------------------------------------------------------------------------------------------- cone tests
+def _phi_omega(centroid: np.ndarray, z: np.ndarray, K: float, c: float) -> tuple[np.ndarray, float]:
+    """phi(centroid, z_i) for rows z (App. B.2) and omega(centroid)."""
+    centroid = np.asarray(centroid, dtype=np.float64)
+    flip = centroid.astype(np.float32)
+    flip[0] = -flip[0]
+    z = np.asarray(z, dtype=np.float32)
+    ip = z @ flip
+    snorm = float(np.linalg.norm(centroid[1:]))
+    phi = exterior_angle_from_inner(ip, centroid[0], snorm, z[:, 0].astype(np.float64), c)
+    return phi, float(half_aperture_np(snorm, K, c))
+
+
+def violation_ratio(centroid: np.ndarray, z: np.ndarray, weights: np.ndarray | None = None, *, K: float = 0.1,
+                    c: float = 1.0) -> float:
+    r"""``r_viol(mu) = (1/|Z_mu|) sum_z 1[phi(z_mu, z) > omega(z_mu)]`` (Eq. 5), count-weighted."""
+    if len(z) == 0:
+        return 0.0
+    phi, omega = _phi_omega(centroid, z, K, c)
+    w = np.ones(len(z)) if weights is None else np.asarray(weights, dtype=np.float64)
+    return float((w * (phi > omega)).sum() / w.sum())
+
+
+def opens_new_branch(centroids: np.ndarray, z: np.ndarray, *, K: float = 0.1, c: float = 1.0) -> bool:
+    r"""Eq. 4: ``z`` opens a new branch iff ``phi(z_mu, z) > omega(z_mu)`` for every candidate node ``mu``."""
+    if len(centroids) == 0:
+        return True
+    cents = np.asarray(centroids, dtype=np.float64)
+    flip = cents.copy()
+    flip[:, 0] = -flip[:, 0]
+    zz = np.asarray(z, dtype=np.float64)
+    ip = flip @ zz
+    snorm = np.linalg.norm(cents[:, 1:], axis=1)
+    x0 = math.sqrt(1.0 / c + float((zz[1:] ** 2).sum()))
+    phi = exterior_angle_from_inner(ip, cents[:, 0], snorm, x0, c)
+    return bool(np.all(phi > half_aperture_np(snorm, K, c)))
+
+
+# ---------------------------------------------------------------------------------------------- builder
+class TreeLayout(NamedTuple):
+    """A frozen tree's parts, the arguments of ``ConeTree(table, arrays, labels, config)``: the entries in
+    leaf order, the per-node arrays of ``ConeTree.ARRAY_KEYS`` and the node labels."""
+
+    table: EntryTable
+    arrays: dict[str, np.ndarray]
+    labels: StringColumn
+
+
+def build_layout(table: EntryTable, config: ConeTreeConfig) -> TreeLayout:
+    """A tree over ``table`` from scratch: every entry in one leaf, split top-down by Eq. 5 and the capacity
+    bound, then compacted."""
+    b = TreeBuilder(table, config)
+    if len(table):
+        leaf = b.new_leaf(b.root, np.arange(len(table), dtype=np.int64))
+        b.split_recursive(leaf, block=table.z)
+        b.compact(b.root)
+    return b.freeze()
+
+
+def consolidate_layout(tree: TreeView, new: EntryTable, config: ConeTreeConfig) -> TreeLayout:
+    """``tree``'s entries plus ``new`` (App. B.3): near-duplicates of stored entries merge into them, the
+    others descend top-down (Eq. 4), touched leaves are de-duplicated and split (Eq. 5), redundant
+    siblings merge, centroids and labels are refreshed. ``tree`` is left unchanged."""
+    n = len(tree)
+    b = TreeBuilder.thaw(tree, new, config)
+    survivors = b.dedup_against(tree, np.arange(n, n + len(new), dtype=np.int64))
+    touched = b.insert_rows(survivors)
+    for leaf in touched:
+        b.split_recursive(leaf, first_new=n)
+    b.compact(b.root)
+    return b.freeze()
+
+
+class BuildNode:
+    """A node of a :class:`TreeBuilder`: a leaf holds ``rows``, an internal node ``children``; ``sum`` is the
+    count-weighted sum of its subtree's entries (its centroid is ``centroid_from_sum(sum)``)."""
+
+    __slots__ = ("parent", "children", "rows", "sum")
+
+    def __init__(self, parent: BuildNode | None, rows: np.ndarray | None, dim: int) -> None:
+        self.parent = parent
+        self.children: list[BuildNode] = []
+        self.rows = rows  # leaf: int64 row indices into the builder's table; internal: None
+        self.sum = np.zeros(dim, dtype=np.float64)
+
+    @property
+    def is_leaf(self) -> bool:
+        return self.rows is not None
+
+
+class TreeBuilder:
+    """Mutable tree over an :class:`EntryTable` (rows referenced by index; :meth:`freeze` reorders)."""
+
+    def __init__(self, table: EntryTable, config: ConeTreeConfig) -> None:
+        self.table = table
+        self.cfg = config
+        self.dim = table.dim
+        self.root = BuildNode(None, None, self.dim)
+        self.count = table.count.astype(np.float64).copy()  # dedup adds into the kept row
+        self.alive = np.ones(len(table), dtype=bool)
+        self.rng = np.random.default_rng(config.seed)
+
+    # ------------------------------------------------------------------ helpers
+    def weighted_sum(self, rows: np.ndarray) -> np.ndarray:
+        """``sum_i count_i z_i`` over ``rows`` (float32 products in chunks, accumulated in float64)."""
+        acc = np.zeros(self.dim, np.float64)
+        for a in range(0, rows.size, 65536):
+            r = rows[a: a + 65536]
+            acc += (self.count[r].astype(np.float32) @ self.table.z[r]).astype(np.float64)
+        return acc
+
+    def new_leaf(self, parent: BuildNode, rows: np.ndarray) -> BuildNode:
+        leaf = BuildNode(parent, rows, self.dim)
+        leaf.sum = self.weighted_sum(rows) if rows.size else np.zeros(self.dim)
+        parent.children.append(leaf)
+        return leaf
+
+    def centroid(self, node: BuildNode) -> np.ndarray:
+        return centroid_from_sum(node.sum, self.cfg.c)
+
+    def _add_up(self, node: BuildNode | None, delta: np.ndarray) -> None:
+        while node is not None:
+            node.sum += delta
+            node = node.parent
+
+    def depth_of(self, node: BuildNode) -> int:
+        d = 0
+        while node.parent is not None:
+            node, d = node.parent, d + 1
+        return d
+
+    # ------------------------------------------------------------------ thaw
+    @classmethod
+    def thaw(cls, tree: TreeView, new: EntryTable, config: ConeTreeConfig) -> TreeBuilder:
+        """A builder over ``tree``'s entries then ``new``'s, with ``tree``'s structure (new rows unplaced)."""
+        b = cls(EntryTable.concat([tree.table, new]), config)
+        nodes: list[BuildNode] = [b.root]
+        for i in range(1, tree.num_nodes):
+            par = nodes[int(tree.parent[i])]
+            rows = np.arange(tree.entry_start[i], tree.entry_start[i] + tree.entry_count[i]) \
+                if tree.is_leaf[i] else None
+            node = BuildNode(par, rows, b.dim)
+            par.children.append(node)
+            nodes.append(node)
+        if tree.is_leaf[0]:  # a one-node tree: move its entries under a proper leaf
+            b.new_leaf(b.root, np.arange(len(tree.table), dtype=np.int64))
+        else:
+            for i in range(tree.num_nodes - 1, 0, -1):  # children come after parents in BFS order
+                node = nodes[i]
+                if node.is_leaf:
+                    node.sum = b.weighted_sum(node.rows)
+                node.parent.sum += node.sum
+        return b
+
+    # ------------------------------------------------------------------ Eq. 4 insertion
+    def insert_rows(self, rows: np.ndarray) -> list[BuildNode]:
+        """Insert rows one at a time, top-down (Eq. 4); returns the leaves that received entries."""
+        touched: dict[int, BuildNode] = {}
+        c, K = self.cfg.c, self.cfg.K
+        for r in rows.tolist():
+            z = self.table.z[r].astype(np.float64)
+            z[0] = math.sqrt(1.0 / c + float((z[1:] ** 2).sum()))
+            node = self.root
+            while not node.is_leaf:
+                if not node.children:
+                    node = self.new_leaf(node, np.zeros(0, np.int64))
+                    break
+                sums = np.stack([ch.sum for ch in node.children])
+                cents = centroid_from_sum(sums, c)
+                flip = cents.copy()
+                flip[:, 0] = -flip[:, 0]
+                ip = flip @ z
+                snorm = np.linalg.norm(cents[:, 1:], axis=1)
+                phi = exterior_angle_from_inner(ip, cents[:, 0], snorm, z[0], c)
+                inside = phi <= half_aperture_np(snorm, K, c)
+                if inside.any():
+                    node = node.children[int(np.where(inside, phi, np.inf).argmin())]
+                elif len(node.children) < self.cfg.max_children and self.depth_of(node) < self.cfg.max_depth:
+                    node = self.new_leaf(node, np.zeros(0, np.int64))  # Eq. 4: a new semantic branch
+                    break
+                else:  # fan-out bound reached: follow the best-aligned child
+                    node = node.children[int(phi.argmin())]
+            node.rows = np.append(node.rows, r)
+            self._add_up(node, self.count[r] * z)
+            touched[id(node)] = node
+        return list(touched.values())
+
+    # ------------------------------------------------------------------ Eq. 5 splits
+    def should_split(self, leaf: BuildNode, depth: int, block: np.ndarray | None = None) -> bool:
+        n = leaf.rows.size
+        if depth >= self.cfg.max_depth or n < 2:
+            return False
+        if n > self.cfg.leaf_capacity:
+            return True
+        if n < self.cfg.min_split_size:
+            return False
+        z = self.table.z[leaf.rows] if block is None else block
+        r = violation_ratio(self.centroid(leaf), z, self.count[leaf.rows], K=self.cfg.K, c=self.cfg.c)
+        return r > self.cfg.tau_split
+
+    def two_means(self, rows: np.ndarray, block: np.ndarray | None = None) -> np.ndarray | None:
+        """Lorentzian 2-means (App. B.1) of ``rows``: a boolean mask of the second cluster, or None when
+        the rows cannot be separated. Fitted on a sample for big nodes, then every row is assigned to the
+        nearer centroid (largest Minkowski inner product = smallest geodesic distance)."""
+        x = self.table.z[rows] if block is None else block
+        fit = np.arange(rows.size)
+        if rows.size > self.cfg.kmeans_sample:
+            fit = np.sort(self.rng.choice(rows.size, self.cfg.kmeans_sample, replace=False))
+        _, cents = two_means_np(x[fit], self.count[rows[fit]], iters=self.cfg.kmeans_iters,
+                                seed=int(self.rng.integers(1 << 31)), c=self.cfg.c)
+        flip = cents.copy()
+        flip[:, 0] = -flip[:, 0]
+        ip = x @ flip.T
+        mask = ip[:, 1] > ip[:, 0]
+        k = int(mask.sum())
+        if k == 0 or k == rows.size:
+            return None
+        return mask
+
+    def split_recursive(self, leaf: BuildNode, first_new: int = 0, block: np.ndarray | None = None) -> None:
+        """Split ``leaf`` and then its children while :meth:`should_split` says so (Eq. 5, App. B.1);
+        the leaves that stay are de-duplicated (rows ``>= first_new`` may be dropped). ``block`` may pass
+        ``z[leaf.rows]`` when the caller has it (avoids one copy of the whole matrix in a bulk build)."""
+        stack = [(leaf, self.depth_of(leaf), block)]
+        while stack:
+            node, depth, block = stack.pop()
+            if not self.should_split(node, depth, block):
+                self.dedup_leaf(node, first_new, block)
+                continue
+            if block is None:
+                block = self.table.z[node.rows]
+            mask = self.two_means(node.rows, block)
+            if mask is None:
+                continue
+            rows = node.rows
+            node.rows = None
+            # children sums from one product; the other is the parent's minus it
+            wb = self.count[rows[mask]]
+            sum_b = (wb.astype(np.float32) @ block[mask]).astype(np.float64)
+            a = BuildNode(node, rows[~mask], self.dim)
+            b = BuildNode(node, rows[mask], self.dim)
+            a.sum, b.sum = node.sum - sum_b, sum_b
+            node.children.extend([a, b])
+            stack.append((a, depth + 1, block[~mask]))
+            stack.append((b, depth + 1, block[mask]))
+
+    # ------------------------------------------------------------------ near-duplicates
+    def dedup_leaf(self, leaf: BuildNode, first_new: int = 0, block: np.ndarray | None = None) -> None:
+        """Merge entries of ``leaf`` closer than ``dedup_dist``; only rows ``>= first_new`` are dropped
+        (each into an earlier row, whose ``count`` grows), so stored entries keep their ids."""
+        tol = self.cfg.dedup_dist
+        rows = leaf.rows
+        if tol <= 0 or rows.size < 2 or not (rows >= first_new).any():
+            return
+        zs = (self.table.z[rows] if block is None else block)[:, 1:]
+        sq = (zs * zs).sum(1)
+        # screen in float32 with the space-coordinate distance (|dx_s| >= ... ~ d for near points), then
+        # confirm candidates in float64
+        gram = zs @ zs.T
+        d2 = sq[:, None] + sq[None, :] - 2.0 * gram
+        screen = (4.0 * tol) ** 2 + 1e-5 * (1.0 + sq[:, None] + sq[None, :])
+        cand_i, cand_j = np.nonzero(np.triu(d2 <= screen, 1))
+        if cand_i.size == 0:
+            return
+        drop = np.zeros(rows.size, dtype=bool)
+        for i, j in zip(cand_i.tolist(), cand_j.tolist(), strict=True):
+            if drop[i] or drop[j] or rows[j] < first_new:
+                continue
+            if dist_rows(self.table.z[rows[i]], self.table.z[rows[j]], self.cfg.c) < tol:
+                drop[j] = True
+                self.count[rows[i]] += self.count[rows[j]]
+                self.table.hits[rows[i]] += self.table.hits[rows[j]]
+                self.alive[rows[j]] = False
+        if drop.any():
+            leaf.rows = rows[~drop]
+            delta = self.weighted_sum(leaf.rows) - leaf.sum
+            self._add_up(leaf, delta)
+
+    def dedup_against(self, tree: TreeView, rows: np.ndarray) -> np.ndarray:
+        """Merge new rows that nearly duplicate an entry of ``tree`` (found by the tree's own beam search,
+        beam 3) into that entry; returns the rows still to insert. Centroid sums are refreshed by
+        :meth:`freeze`."""
+        tol = self.cfg.dedup_dist
+        if tol <= 0 or len(tree) == 0:
+            return rows
+        keep = []
+        for r in rows.tolist():
+            hit, _, _ = beam_search_numpy(tree, self.table.z[r], 1, beam_width=3, trace=False)
+            j = int(hit[0])
+            if dist_rows(tree.z[j], self.table.z[r], self.cfg.c) < tol:
+                self.count[j] += self.count[r]
+                self.table.hits[j] += self.table.hits[r]
+                self.alive[r] = False
+            else:
+                keep.append(r)
+        return np.asarray(keep, dtype=np.int64)
+
+    def leaves(self) -> list[BuildNode]:
+        out, stack = [], [self.root]
+        while stack:
+            n = stack.pop()
+            if n.is_leaf:
+                out.append(n)
+            else:
+                stack.extend(n.children)
+        return out
+
+    # ------------------------------------------------------------------ merges and compaction
+    def compact(self, node: BuildNode) -> None:
+        """Bottom-up: drop empty nodes, collapse single-child chains, merge redundant sibling leaves, group
+        an over-full node's children by 2-means, and absorb a child's children while the fan-out allows."""
+        for ch in list(node.children):
+            if not ch.is_leaf:
+                self.compact(ch)
+        node.children = [ch for ch in node.children if (ch.rows.size if ch.is_leaf else ch.children)]
+        for i, ch in enumerate(node.children):  # an internal child with one child is redundant
+            while not ch.is_leaf and len(ch.children) == 1:
+                only = ch.children[0]
+                only.parent = node
+                node.children[i] = ch = only
+        self.merge_sibling_leaves(node)
+        self.bound_fanout(node)
+        self.absorb_children(node)
+
+    def bound_fanout(self, node: BuildNode) -> None:
+        while len(node.children) > self.cfg.max_children:
+            self.group_children(node)
+            for g in node.children:
+                if not g.is_leaf and len(g.children) > self.cfg.max_children:
+                    self.bound_fanout(g)
+
+    def merge_sibling_leaves(self, node: BuildNode) -> None:
+        """Sibling leaves are redundant when together they are still below ``min_split_size`` (Eq. 5 would
+        never have split them): merge nearest pairs first."""
+        while True:
+            small = [ch for ch in node.children if ch.is_leaf and ch.rows.size < self.cfg.min_split_size]
+            if len(small) < 2:
+                return
+            cents = np.stack([self.centroid(ch) for ch in small])
+            flip = cents.copy()
+            flip[:, 0] = -flip[:, 0]
+            close = -(cents @ flip.T)  # -<a, b>_L: larger means farther
+            best, pair = np.inf, None
+            for i in range(len(small)):
+                for j in range(i + 1, len(small)):
+                    if small[i].rows.size + small[j].rows.size < self.cfg.min_split_size and close[i, j] < best:
+                        best, pair = close[i, j], (i, j)
+            if pair is None:
+                return
+            a, b = small[pair[0]], small[pair[1]]
+            a.rows = np.concatenate([a.rows, b.rows])
+            a.sum = a.sum + b.sum
+            node.children.remove(b)
+
+    def group_children(self, node: BuildNode) -> None:
+        """Split an over-full internal node: 2-means over its children's centroids (weighted by their
+        subtree weight) puts them under two new intermediate nodes."""
+        ch = node.children
+        cents = np.stack([self.centroid(x) for x in ch]).astype(np.float32)
+        weights = np.array([max(float(x.sum[0]), 1e-6) for x in ch], dtype=np.float32)
+        lab, _ = two_means_np(cents, weights, iters=self.cfg.kmeans_iters,
+                              seed=int(self.rng.integers(1 << 31)), c=self.cfg.c)
+        if lab.min() == lab.max():  # degenerate: fall back to halves by the first principal direction
+            order = np.argsort(cents[:, 1:] @ (cents[:, 1:].mean(0) + 1e-9))
+            lab = np.zeros(len(ch), dtype=np.int64)
+            lab[order[len(ch) // 2:]] = 1
+        groups = []
+        for g in (0, 1):
+            inter = BuildNode(node, None, self.dim)
+            inter.children = [x for x, lg in zip(ch, lab, strict=True) if lg == g]
+            for x in inter.children:
+                x.parent = inter
+                inter.sum = inter.sum + x.sum
+            groups.append(inter)
+        node.children = groups
+
+    def absorb_children(self, node: BuildNode) -> None:
+        """Replace an internal child by its own children while the fan-out bound allows (largest first):
+        the binary splits of Eq. 5 leave long chains that a beam search would otherwise walk one by one."""
+        while True:
+            internal = [ch for ch in node.children if not ch.is_leaf]
+            if not internal:
+                return
+            internal.sort(key=lambda x: -float(x.sum[0]))
+            done = True
+            for ch in internal:
+                if len(node.children) - 1 + len(ch.children) <= self.cfg.max_children:
+                    i = node.children.index(ch)
+                    for g in ch.children:
+                        g.parent = node
+                    node.children[i:i + 1] = ch.children
+                    done = False
+                    break
+            if done:
+                return
+
+    # ------------------------------------------------------------------ freeze
+    def freeze(self) -> TreeLayout:
+        """Lay the tree out as flat arrays (BFS node order, DFS entry order) with refreshed centroids."""
+        c = self.cfg.c
+        bfs: list[BuildNode] = [self.root]
+        parent_idx = [-1]
+        depth = [0]
+        i = 0
+        while i < len(bfs):
+            n = bfs[i]
+            for ch in n.children:
+                bfs.append(ch)
+                parent_idx.append(i)
+                depth.append(depth[i] + 1)
+            i += 1
+        index = {id(n): k for k, n in enumerate(bfs)}
+        m = len(bfs)
+        child_start = np.zeros(m, np.int64)
+        child_count = np.zeros(m, np.int64)
+        for k, n in enumerate(bfs):
+            child_count[k] = len(n.children)
+            child_start[k] = index[id(n.children[0])] if n.children else 0
+        # DFS over leaves gives the entry order
+        order_parts: list[np.ndarray] = []
+        entry_start = np.zeros(m, np.int64)
+        entry_count = np.zeros(m, np.int64)
+        sub_lo = np.zeros(m, np.int64)
+        sub_hi = np.zeros(m, np.int64)
+        pos = 0
+        stack: list[tuple[BuildNode, bool]] = [(self.root, False)]
+        while stack:
+            n, closing = stack.pop()
+            k = index[id(n)]
+            if closing:
+                sub_hi[k] = pos
+                continue
+            sub_lo[k] = pos
+            if n.is_leaf:
+                order_parts.append(n.rows)
+                entry_start[k] = pos
+                entry_count[k] = n.rows.size
+                pos += n.rows.size
+                sub_hi[k] = pos
+            else:
+                stack.append((n, True))
+                for ch in reversed(n.children):
+                    stack.append((ch, False))
+        order = np.concatenate(order_parts) if order_parts else np.zeros(0, np.int64)
+        table = self.table.take(order)
+        table.count = self.count[order].astype(np.int64)
+        # refresh: exact weighted centroid of every subtree -- leaf sums over their entry slices, then
+        # internal nodes bottom-up (children follow parents in BFS order)
+        dim = self.dim
+        sums = np.zeros((m, dim), np.float64)
+        weight = np.zeros(m, np.int64)
+        leaf_idx = np.nonzero(entry_count > 0)[0]
+        if leaf_idx.size:
+            leaf_idx = leaf_idx[np.argsort(entry_start[leaf_idx])]  # the leaves tile [0, N) in this order
+            starts = entry_start[leaf_idx]
+            sums[leaf_idx] = segment_sums(table.z, starts, entry_count[leaf_idx], table.count)
+            weight[leaf_idx] = np.add.reduceat(table.count, starts)
+        par = np.array(parent_idx, np.int64)
+        for k in range(m - 1, 0, -1):
+            sums[par[k]] += sums[k]
+            weight[par[k]] += weight[k]
+        empty = (sub_hi - sub_lo) == 0
+        sums[empty] = 0.0
+        sums[empty, 0] = 1.0  # an empty node sits at the origin
+        centroids = centroid_from_sum(sums, c).astype(np.float32)
+        labels = _mode_labels(table, sub_lo, sub_hi)
+        arrays = {
+            "centroid": centroids, "parent": np.array(parent_idx, np.int64), "depth": np.array(depth, np.int64),
+            "child_start": child_start, "child_count": child_count, "entry_start": entry_start,
+            "entry_count": entry_count, "sub_lo": sub_lo, "sub_hi": sub_hi, "weight": weight.astype(np.int64),
+        }
+        return TreeLayout(table, arrays, labels)
+
+
+def segment_sums(z: np.ndarray, starts: np.ndarray, counts: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    r"""``sum_{i in [a, a+n)} w_i z_i`` for every segment ``(a, n)`` of the rows of ``z``, ``[S, n+1]`` float64.
+
+    The weighted sums a node's Lorentzian centroid is made from (``centroid_from_sum``). One float32 BLAS
+    product per segment (``w[a:a+n] @ z[a:a+n]``; float32 weights are exact for counts below 2^24),
+    returned in float64: about 20x faster than ``np.add.reduceat(..., dtype=float64)`` and as accurate here
+    (relative difference ~4e-7 on 120-row segments of 513-d entries).
+    """
+    out = np.zeros((len(starts), z.shape[1]), np.float64)
+    w32 = np.asarray(weights, dtype=np.float32)
+    for k, (a, n) in enumerate(zip(np.asarray(starts).tolist(), np.asarray(counts).tolist(), strict=True)):
+        if n:
+            out[k] = w32[a: a + n] @ z[a: a + n]
+    return out
+
+
+def _mode_labels(table: EntryTable, lo: np.ndarray, hi: np.ndarray) -> StringColumn:
+    """The most frequent (count-weighted) sub-goal text of every node's entry range."""
+    texts = table.subgoal.to_list()
+    codes_of: dict[str, int] = {}
+    codes = np.fromiter((codes_of.setdefault(t, len(codes_of)) for t in texts), dtype=np.int64, count=len(texts))
+    vocab = list(codes_of)
+    labels = []
+    for a, b in zip(lo.tolist(), hi.tolist(), strict=True):
+        if b <= a:
+            labels.append("")
+            continue
+        bc = np.bincount(codes[a:b], weights=table.count[a:b], minlength=0)
+        labels.append(vocab[int(bc.argmax())])
+    return StringColumn.from_list(labels)
+
