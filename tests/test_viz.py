@@ -421,7 +421,7 @@ def test_load_bank_reads_a_real_memory_bank(tree, tmp_path):
     snap = load_bank(tmp_path / "bank")
     kept = {e.id for e in entries if e.episode_id != "ep2"}
     assert snap.n_memories == expected["entries"] and int(snap.entries.count.sum()) == len(kept)
-    assert set(snap.entries[0].ids) <= kept
+    assert set(snap.entries.ids) <= kept
     assert len(snap) == expected["nodes"] and snap.max_depth == expected["depth"]
     assert load_bank(tmp_path / "bank").n_memories == snap.n_memories  # the bank was closed again
     with pytest.raises(ValueError, match="no memory bank"):
