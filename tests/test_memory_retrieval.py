@@ -12,6 +12,7 @@ from echo_vla.memory import (
     EntryTable,
     EuclideanKNN,
     HyperbolicKNN,
+    Retriever,
 )
 from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
 
@@ -105,6 +106,16 @@ def test_batched_search_matches_single(tree, queries):
     knn = HyperbolicKNN(tree, count_hits=False)
     kb = knn.search(queries[:3], 4)
     assert [kb.entries[i].ids for i in range(3)] == [knn.search(queries[i], 4).entries[0].ids for i in range(3)]
+
+
+def test_every_retriever_is_a_retriever_and_answers_in_batches(tree, queries):
+    flat = EuclideanKNN(G.logmap0(torch.from_numpy(tree.z)), tree, count_hits=False)
+    for r in (ConeTreeRetriever(tree, count_hits=False), HyperbolicKNN(tree, count_hits=False), flat):
+        assert isinstance(r, Retriever)
+        q = queries[0] if r is not flat else G.logmap0(queries[0])
+        res = r.search(q, 3)
+        assert res.scores.shape == (1, 3) and res.vectors.shape == (1, 3, tree.dim)
+        assert len(res.entries) == len(res.trace) == 1 and len(res.entries[0]) == 3
 
 
 def test_hits_are_counted(tree, queries):

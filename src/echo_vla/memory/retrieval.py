@@ -12,7 +12,7 @@ query ``[n+1]`` is a batch of one, ``[B, n+1]`` a batch of ``B``. The beam searc
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -30,6 +30,7 @@ _PROBE_Z = np.array([[np.sqrt(1 + a * a + b * b), a, b] for a, b in ((0.1, 0.2),
                     dtype=np.float32)
 
 
+@runtime_checkable
 class Retriever(Protocol):
     """Anything with ``search(query, k) -> SearchResult``: ``query`` one point ``[D]`` or a batch ``[B, D]``,
     the result batched either way (``ConeTreeRetriever``, ``HyperbolicKNN``, ``EuclideanKNN``)."""
