@@ -466,7 +466,8 @@ def test_figures_from_the_eval_trace_writer(tree, snap, tmp_path):
     for i in range(6):
         res = ret.search(torch.from_numpy(z[i]), k=3)
         raw.append({"episode": f"e{i // 3}", "step": i % 3, "instruction": ins[i], "success": i >= 3,
-                    "ids": [e.id for e in res.entries], "scores": res.scores.tolist(), "retrieval": res.trace})
+                    "ids": [e.id for e in res.entries[0]], "scores": res.scores[0].tolist(),
+                    "retrieval": res.trace[0]})
     run = tmp_path / "run"
     run.mkdir()
     traces_mod.write_traces(run / "traces.jsonl", raw, tree)

@@ -1,12 +1,14 @@
-"""Long-term memory: entries, the entailment-cone tree, retrievers, synthesis, consolidation, durable store
+"""Long-term memory: entries, the entailment-cone tree, retrievers, consolidation, durable store
 (Sec. 3.2, 3.3, App. B, C.1). See docs/memory.md."""
 
+from .beam import TreeView
+from .builder import ConeTreeConfig, opens_new_branch, violation_ratio
 from .consolidation import BackgroundConsolidator
 from .entry import EntryList, EntryTable, MemoryEntry, SearchResult, StringColumn, new_entry_id
 from .live import LiveConeTree
 from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, Retriever
 from .store import ConsolidationReport, MemoryBank
-from .tree import ConeTree, ConeTreeConfig, NodeInfo, opens_new_branch, violation_ratio
+from .tree import ConeTree, NodeInfo
 
 __all__ = [
     "MemoryEntry",
@@ -15,6 +17,7 @@ __all__ = [
     "StringColumn",
     "new_entry_id",
     "ConeTree",
+    "TreeView",
     "ConeTreeConfig",
     "LiveConeTree",
     "NodeInfo",
