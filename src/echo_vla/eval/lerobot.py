@@ -26,6 +26,8 @@ import torch
 
 from echo_vla.policies.base import BackboneAdapter
 
+from .rollouts import row_traces
+
 
 class CpuBridge:
     """Runs a CPU ``ResidualSource`` (an ``EchoMemory``: its bank, retriever and numpy fast path live on the
@@ -148,18 +150,7 @@ class LeRobotBatchPolicy:
         """Keep the retrieval trace of the rows still running (as ``TinyPi0BatchPolicy`` does)."""
         if not self.record_traces or self.echo is None or self.echo.last_trace is None:
             return
-        tr = self.echo.last_trace
-        if "ids" not in tr:
-            return
-        rows = len(active)
-        for b in np.nonzero(active)[0].tolist():
-            def get(key: str, b: int = b) -> Any:
-                value = tr.get(key)
-                return value if rows == 1 else (value or [None] * rows)[b]
-
-            self.traces.append({"step": int(step), "row": int(b), "ids": get("ids"), "scores": get("scores"),
-                                "retrieval": get("retrieval"), "s_t": get("s_t"), "alpha_t": get("alpha_t"),
-                                "beta": get("beta")})
+        self.traces += row_traces(self.echo.last_trace, step, active)
 
     @torch.no_grad()
     def hidden(self, observations: Sequence[dict[str, Any]]) -> np.ndarray:

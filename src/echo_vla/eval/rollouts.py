@@ -93,16 +93,7 @@ class TinyPi0BatchPolicy:
         """Called by :func:`run_batch` after each lookup: keep the retrieval trace of the rows still running."""
         if not self.record_traces or self.echo is None or self.echo.last_trace is None:
             return
-        tr = self.echo.last_trace
-        if "ids" not in tr:
-            return
-        rows = len(active)
-        per_row = (lambda key: tr.get(key)) if rows == 1 else None
-        for b in np.nonzero(active)[0].tolist():
-            get = per_row or (lambda key, b=b: (tr.get(key) or [None] * rows)[b])
-            self.traces.append({"step": int(step), "row": int(b), "ids": get("ids"), "scores": get("scores"),
-                                "retrieval": get("retrieval"), "s_t": get("s_t"), "alpha_t": get("alpha_t"),
-                                "beta": get("beta")})
+        self.traces += row_traces(self.echo.last_trace, step, active)
 
     @torch.no_grad()
     def hidden(self, states: np.ndarray) -> np.ndarray:
@@ -129,6 +120,23 @@ class TinyPi0BatchPolicy:
         if self.adapter is not None:
             self.adapter.detach()
             self.adapter = None
+
+
+def row_traces(trace: dict[str, Any], step: int, active: np.ndarray) -> list[dict[str, Any]]:
+    """One lookup's trace split into one record per row still running (a batch-of-one trace holds scalars, a
+    batched one lists with a value per row); nothing for a lookup that retrieved nothing."""
+    if "ids" not in trace:
+        return []
+    rows = len(active)
+    out = []
+    for b in np.nonzero(active)[0].tolist():
+        def get(key: str, b: int = b) -> Any:
+            value = trace.get(key)
+            return value if rows == 1 else (value or [None] * rows)[b]
+
+        out.append({"step": int(step), "row": int(b), "ids": get("ids"), "scores": get("scores"),
+                    "retrieval": get("retrieval"), "s_t": get("s_t"), "alpha_t": get("alpha_t"), "beta": get("beta")})
+    return out
 
 
 @dataclass
