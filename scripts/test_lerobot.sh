@@ -110,4 +110,6 @@ if [[ ! -f "$STAMP" || "$(cat "$STAMP")" != "$(fingerprint)" ]]; then
 fi
 echo "== $(du -sh "$VENV" | cut -f1) in $VENV"
 # --confcutdir keeps conftest.py files above tests/lerobot_integration (written for the main 3.11 venv) out of this run.
+# tests/ holds helpers both suites import (cli_text); --confcutdir keeps the main suite's conftest out
+export PYTHONPATH="tests${PYTHONPATH:+:$PYTHONPATH}"
 exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider --confcutdir=tests/lerobot_integration tests/lerobot_integration "$@"

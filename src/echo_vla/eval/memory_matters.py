@@ -76,8 +76,9 @@ class MemoryMattersConfig:
     tasks: tuple[str, ...] = MM_TASKS
     policy_configs: int = 50  # per task
     pathway_configs: int = 40  # per task and draw
-    # Meta-World draws of pathway configurations (each its own variant seed): the pathway's validation loss
-    # with the goal-carrying memory given fell from 0.176 to 0.161 going from 1 to 4 draws (docs/eval.md)
+    # Meta-World draws of pathway configurations (each its own variant seed): with the goal-carrying memory
+    # given, the pathway's validation loss fell from 0.176 to 0.161 going from 40 to 190 configurations per
+    # task (docs/eval.md "Where the goal is lost")
     pathway_draws: int = 4
     val_configs: int = 15
     eval_configs: int = 50
