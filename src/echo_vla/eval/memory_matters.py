@@ -62,7 +62,7 @@ MM_TASKS = ("reach-v3", "push-v3", "pick-place-v3")
 # one Meta-World MT1 draw of 50 goal/object variations per role: disjoint configurations by construction
 ROLE_SEEDS = {"policy": 101, "pathway": 102, "val": 103, "eval": 104, "wrong": 105, "lifelong": 106,
               "pathway2": 107, "pathway3": 108, "pathway4": 109, "pathway5": 110, "pathway6": 111}
-MAX_PATHWAY_DRAWS = 6
+MAX_PATHWAY_DRAWS = sum(role.startswith("pathway") for role in ROLE_SEEDS)  # one seed per draw
 ENV_KWARGS = {"hide_goal": True, "initial_obs": True}
 STATE_DIM = 57  # 39-d observation (goal zeroed) + the 18-d first frame
 ARMS = ("vanilla", "short_term", "echo", "wrong_memory", "echo_paper_alpha")
