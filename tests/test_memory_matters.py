@@ -63,7 +63,14 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     assert prec["before"]["parent"] == "instruction" and prec["after"]["parent"] == "first_frame"
     for side in prec.values():
         assert 0.0 <= side["top1_same_config"] <= side["topk_same_config"] <= 1.0 and side["lookups"] > 0
+        assert 0.0 <= side["top1_goal_memory"] <= side["topk_goal_memory"] <= side["topk_same_config"]
         assert sum(s["n"] for s in side["by_stage"].values()) == side["lookups"]
+    # "after" reads the outcome of each match: a same-configuration hit is always that configuration's goal memory
+    after, plain = prec["after"], prec["first_frame_hae_distance"]
+    assert after["lookahead"] == "outcome" and plain["lookahead"] == "none"
+    assert after["topk_goal_memory"] == after["topk_same_config"]
+    echo_json = json.loads((tmp_path / "mm" / "pathway" / "echo_alpha1" / "echo.json").read_text())
+    assert echo_json["config"]["lookahead"] == "outcome"
     # alpha_0 chosen by the retrained sweep, the paper's value reported beside it
     sweep = out["alpha_sweep"]
     assert sweep["alphas"] == list(cfg.alphas) and sweep["chosen"] in cfg.alphas and sweep["paper"] == 0.03

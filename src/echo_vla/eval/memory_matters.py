@@ -103,6 +103,10 @@ class MemoryMattersConfig:
     pathway_module_lr: float | None = None  # PathwayTrainConfig.module_lr (alignment, gate, null slot)
     alphas: tuple[float, ...] = (0.03, 0.3, 1.0)
     k_ret: int = 4
+    # the memory a retrieval match reads (EchoConfig.lookahead): "outcome", the matched episode's last sub-goal
+    # memory, which holds the hidden goal; "none", the matched memory itself (the paper), whose stage the robot
+    # is in now (docs/eval.md "Where the goal is lost")
+    lookahead: str = "outcome"
     max_steps: int = 150
     replan_every: int = 5
     tree_leaf_capacity: int = 32
@@ -120,6 +124,8 @@ class MemoryMattersConfig:
             raise ValueError("eval_draws must be >= 1 and lifelong_trials >= 2 (a curve needs two points)")
         if not self.alphas or any(not 0 < a <= 1 for a in self.alphas):
             raise ValueError(f"alphas must be non-empty values in (0, 1], got {self.alphas}")
+        if self.lookahead not in ("none", "outcome"):
+            raise ValueError(f"lookahead must be 'none' or 'outcome', got {self.lookahead!r}")
         if self.demo_noise < 0:
             raise ValueError(f"demo_noise must be >= 0, got {self.demo_noise}")
         unknown = [t for t in self.tasks if not t.endswith("-v3")]
@@ -263,18 +269,30 @@ def build_bank_from(path: Path, entries: Sequence[Any], cfg: MemoryMattersConfig
 
 
 def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_configs: dict[str, str], *, k: int,
-                        every: int, beam_width: int = 3, rank: str = "distance") -> dict[str, Any]:
+                        every: int, beam_width: int = 3, rank: str = "distance",
+                        lookahead: str = "none") -> dict[str, Any]:
     """How often retrieval from a query state finds memories of the same configuration (from another
-    episode), top-1 and among the top ``k``, overall and per stage (the sub-goal the episode heads for).
+    episode), top-1 and among the top ``k``, overall and per stage (the sub-goal the episode heads for); and how
+    often it finds the configuration's *goal memory* (the last sub-goal memory of another episode of the same
+    configuration: the one memory that holds the hidden goal).
 
     Queries are the states an online lookup would see: every ``every`` steps of each episode. ``rank``: the
-    cone tree's ranking ("phi", "distance"), or "exact" for exact Lorentz kNN over the bank.
+    cone tree's ranking ("phi", "distance"), or "exact" for exact Lorentz kNN over the bank. ``lookahead``:
+    "outcome" wraps the retriever in :class:`~echo_vla.memory.OutcomeRetriever` (what ``EchoConfig.lookahead``
+    does online).
     """
-    from echo_vla.memory import ConeTreeRetriever, HyperbolicKNN
+    from echo_vla.memory import ConeTreeRetriever, HyperbolicKNN, OutcomeRetriever, outcome_rows
 
     retr = HyperbolicKNN(bank) if rank == "exact" else ConeTreeRetriever(bank, beam_width=beam_width, rank=rank)
+    if lookahead == "outcome":
+        retr = OutcomeRetriever(retr)
+    elif lookahead != "none":
+        raise ValueError(f"lookahead must be 'none' or 'outcome', got {lookahead!r}")
+    table = bank.tree.table
+    ids = table.ids.to_list()
+    goal_ids = {ids[r] for r in set(outcome_rows(table.episode_id.to_list(), table.step).tolist())}
     by_stage: dict[str, dict[str, float]] = {}
-    top1 = topk = total = 0
+    tot = {"top1": 0, "topk": 0, "goal1": 0, "goalk": 0, "n": 0}
     with torch.no_grad():
         for ep in episodes:
             own = config_of_episode(ep.episode_id)
@@ -283,22 +301,22 @@ def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_conf
             z = hae.encode(torch.from_numpy(ep.hidden[steps])).float()
             for t, q in zip(steps, z, strict=True):
                 res = retr.search(q, 2 * k)
-                ids = [e.id for e in res.entries[0] if e.episode_id != ep.episode_id][:k]
-                configs = [entry_configs.get(i, "") for i in ids]
+                hit_ids = [e.id for e in res.entries[0] if e.episode_id != ep.episode_id][:k]
+                same = [entry_configs.get(i, "") == own for i in hit_ids]
+                goal = [s and i in goal_ids for s, i in zip(same, hit_ids, strict=True)]
                 stage = next((str(e.name) for e in events if e.step >= t), "after")
-                s = by_stage.setdefault(stage, {"top1": 0, "topk": 0, "n": 0})
-                hit1 = bool(configs) and configs[0] == own
-                hitk = own in configs
-                s["top1"] += hit1
-                s["topk"] += hitk
-                s["n"] += 1
-                top1 += hit1
-                topk += hitk
-                total += 1
-    stages = {name: {"top1": v["top1"] / v["n"], "topk": v["topk"] / v["n"], "n": int(v["n"])}
-              for name, v in by_stage.items()}
-    return {"top1_same_config": top1 / max(total, 1), "topk_same_config": topk / max(total, 1), "k": k,
-            "lookups": total, "by_stage": stages}
+                row = {"top1": bool(same) and same[0], "topk": any(same), "goal1": bool(goal) and goal[0],
+                       "goalk": any(goal), "n": 1}
+                s = by_stage.setdefault(stage, dict.fromkeys(tot, 0))
+                for key, v in row.items():
+                    s[key] += v
+                    tot[key] += v
+    stages = {name: {"top1": v["top1"] / v["n"], "topk": v["topk"] / v["n"], "goal_topk": v["goalk"] / v["n"],
+                     "n": int(v["n"])} for name, v in by_stage.items()}
+    n = max(tot["n"], 1)
+    return {"top1_same_config": tot["top1"] / n, "topk_same_config": tot["topk"] / n,
+            "top1_goal_memory": tot["goal1"] / n, "topk_goal_memory": tot["goalk"] / n, "k": k,
+            "lookahead": lookahead, "lookups": tot["n"], "by_stage": stages}
 
 
 # ---------------------------------------------------------------------------------------------- rollouts
@@ -451,21 +469,25 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     #    attribute the change to the HAE and to the ranking ------------------------------------------------
     def precision_stage(d: Path) -> dict[str, Any]:
         out = {}
-        rows = (("before", "instruction", "phi"), ("instruction_hae_distance", "instruction", "distance"),
-                ("first_frame_hae_phi", "first_frame", "phi"), ("after", "first_frame", "distance"),
-                ("first_frame_hae_exact", "first_frame", "exact"))
-        for label, parent, rank in rows:
+        rows = (("before", "instruction", "phi", "none"),
+                ("instruction_hae_distance", "instruction", "distance", "none"),
+                ("first_frame_hae_phi", "first_frame", "phi", "none"),
+                ("first_frame_hae_distance", "first_frame", "distance", "none"),
+                ("first_frame_hae_exact", "first_frame", "exact", "none"),
+                ("after", "first_frame", "distance", cfg.lookahead))
+        for label, parent, rank, lookahead in rows:
             bank = open_bank("train", parent)
             try:
                 configs = _bank_configs(bank)
                 out[label] = {"parent": parent, "rank": rank,
                               **retrieval_precision(haes[parent], bank, hidden["val"], configs, k=cfg.k_ret,
-                                                    every=cfg.replan_every, rank=rank)}
+                                                    every=cfg.replan_every, rank=rank, lookahead=lookahead)}
             finally:
                 bank.close()
         return out
 
-    runner.run("precision", {"k": cfg.k_ret, "every": cfg.replan_every, "rows": 5}, precision_stage,
+    runner.run("precision", {"k": cfg.k_ret, "every": cfg.replan_every, "rows": 6, "lookahead": cfg.lookahead},
+               precision_stage,
                after=("memory",))
 
     # 7. pathway: one ECHO per alpha_0 (retrained), the equal-capacity short-term control at the chosen one ---
@@ -502,7 +524,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                 "short_term": {"alpha_0": chosen, "val_loss": hist["val_loss"][-1]}}
 
     runner.run("pathway", {"steps": cfg.pathway_steps, "draws": cfg.pathway_draws, "module_lr": cfg.pathway_module_lr, "alphas": cfg.alphas,
-                           "k": cfg.k_ret, "rank": "distance",
+                           "k": cfg.k_ret, "rank": "distance", "lookahead": cfg.lookahead,
                            "select": "val_success", "vanilla_val": True}, pathway_stage, after=("memory",))
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
     paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
@@ -620,7 +642,7 @@ def _ptc(cfg: MemoryMattersConfig) -> Any:
 def _echo(hae: Any, policy: Any, bank: Any, variant: str, alpha: float, cfg: MemoryMattersConfig) -> Any:
     from echo_vla.fusion import EchoConfig, EchoMemory
 
-    ec = EchoConfig(variant=variant, k_ret=cfg.k_ret, alpha_0=alpha, latent_dim=cfg.latent_dim,
+    ec = EchoConfig(variant=variant, k_ret=cfg.k_ret, alpha_0=alpha, latent_dim=cfg.latent_dim, lookahead=cfg.lookahead,
                     consolidate_on_end=False, exclude_same_episode=True,
                     short_term_attention=variant == "short_term")
     return EchoMemory(hae, policy.config.expert_width, memory=bank, config=ec)

@@ -9,6 +9,8 @@ from typing import Any
 VARIANTS = ("vanilla", "short_term", "flat_knn", "hyperbolic_knn", "cone_tree", "echo")
 
 # variant -> which retriever it searches the memory bank with
+LOOKAHEAD_MODES = ("none", "outcome")
+
 RETRIEVER_OF = {"flat_knn": "euclidean", "hyperbolic_knn": "hyperbolic", "cone_tree": "cone_tree", "echo": "cone_tree"}
 
 
@@ -36,6 +38,9 @@ class EchoConfig:
     # memory-matters benchmark phi found a memory of the query's own configuration in 35% of lookups (top-1)
     # and distance in 92%, exact kNN in 95% (docs/eval.md "Memory that matters")
     rank: str = "distance"
+    # which memory a match reads: "none" the matched sub-goal memory itself (the paper), "outcome" the last
+    # sub-goal memory of the matched episode (memory.OutcomeRetriever; a departure, docs/architecture.md)
+    lookahead: str = "none"
     alpha_0: float = 0.03  # App. D.2
     synthesis: bool = True  # one synthesised slot (Eq. 6); a learned null slot when off
     latent_dim: int = 512  # n (App. A.2); must match the HAE
@@ -57,6 +62,8 @@ class EchoConfig:
             raise ValueError(f"beam_width must be >= 1, got {self.beam_width}")
         if self.rank not in ("phi", "distance"):
             raise ValueError(f"rank must be 'phi' or 'distance', got {self.rank!r}")
+        if self.lookahead not in LOOKAHEAD_MODES:
+            raise ValueError(f"lookahead must be one of {', '.join(LOOKAHEAD_MODES)}, got {self.lookahead!r}")
         if not 0.0 <= self.alpha_0 <= 1.0:
             raise ValueError(f"alpha_0 must be in [0, 1], got {self.alpha_0}")
         if self.latent_dim % self.heads:

@@ -202,7 +202,7 @@ class EchoMemory(nn.Module):
             return self._explicit_retriever
         if not self.config.uses_retrieval:
             return None
-        from echo_vla.memory import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN
+        from echo_vla.memory import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, OutcomeRetriever
 
         kind = self.config.retriever_kind
         tree = self._tree()
@@ -218,6 +218,8 @@ class EchoMemory(nn.Module):
                 table = tree.table
                 tangent = geometry.logmap0(torch.from_numpy(np.asarray(table.z, dtype=np.float32)), c=tree.c)
                 self._retriever = EuclideanKNN(tangent, table)
+            if self.config.lookahead == "outcome":
+                self._retriever = OutcomeRetriever(self._retriever)
             self._retriever_key = key
         return self._retriever
 

@@ -6,7 +6,14 @@ from .builder import ConeTreeConfig, opens_new_branch, violation_ratio
 from .consolidation import BackgroundConsolidator
 from .entry import EntryList, EntryTable, MemoryEntry, SearchResult, StringColumn, new_entry_id
 from .live import LiveConeTree
-from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, Retriever
+from .retrieval import (
+    ConeTreeRetriever,
+    EuclideanKNN,
+    HyperbolicKNN,
+    OutcomeRetriever,
+    Retriever,
+    outcome_rows,
+)
 from .store import ConsolidationReport, MemoryBank
 from .tree import ConeTree, NodeInfo
 
@@ -26,6 +33,8 @@ __all__ = [
     "ConeTreeRetriever",
     "HyperbolicKNN",
     "EuclideanKNN",
+    "OutcomeRetriever",
+    "outcome_rows",
     "Retriever",
     "MemoryBank",
     "ConsolidationReport",

@@ -148,6 +148,18 @@ class EntryList(Sequence):
         return f"EntryList({len(self)} entries)"
 
     @property
+    def table(self) -> EntryTable:
+        """The table the hits are rows of."""
+        return self._table
+
+    @property
+    def rows(self) -> np.ndarray:
+        """The hits' rows in :attr:`table` (read-only), best first."""
+        view = self._rows.view()
+        view.flags.writeable = False
+        return view
+
+    @property
     def ids(self) -> list[str]:
         """The hits' ids without building the entries."""
         return [self._table.ids[int(r)] for r in self._rows]

@@ -3,6 +3,8 @@ r"""Retrievers over the long-term memory, all with ``search(query, k) -> SearchR
 * :class:`ConeTreeRetriever` -- hierarchical beam search over the cone tree (ECHO).
 * :class:`HyperbolicKNN` -- exact Lorentz kNN over the same entries (the "Hyperbolic Memory" ablation).
 * :class:`EuclideanKNN` -- exact Euclidean kNN on vectors the caller supplies (the "Flat Memory" ablation).
+* :class:`OutcomeRetriever` -- episodic look-ahead over any of them: each matched experience answered with the
+  memory of how it ended (a departure from the paper, docs/architecture.md).
 
 Scores are similarities in (0, 1]: ``exp(-d_L)`` for the Lorentz retrievers (``geometry.similarity``),
 ``exp(-||q - x||_2)`` for the Euclidean one. Every result is batched (:class:`~.entry.SearchResult`): a
@@ -12,6 +14,7 @@ query ``[n+1]`` is a batch of one, ``[B, n+1]`` a batch of ``B``. The beam searc
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -23,7 +26,8 @@ from .entry import EntryList, EntryTable, SearchResult
 from .live import LiveConeTree, LiveView
 from .tree import ConeTree
 
-__all__ = ["Retriever", "ConeTreeRetriever", "HyperbolicKNN", "EuclideanKNN", "warm_up_kernels"]
+__all__ = ["Retriever", "ConeTreeRetriever", "HyperbolicKNN", "EuclideanKNN", "OutcomeRetriever",
+           "outcome_rows", "warm_up_kernels"]
 
 # Four points of L^2 (x0 = sqrt(1 + |x|^2)): the tree the kernel is first compiled on.
 _PROBE_Z = np.array([[np.sqrt(1 + a * a + b * b), a, b] for a, b in ((0.1, 0.2), (0.3, -0.1), (-0.2, 0.4), (0.5, 0.5))],
@@ -310,3 +314,101 @@ class EuclideanKNN:
             scores_list.append(np.exp(-exact[order]))
         traces = [{"candidates": len(self.table)} for _ in qs]
         return _finish(self.table, rows_list, scores_list, traces, self.count_hits)
+
+
+def outcome_rows(episode_id: Sequence[str], step: np.ndarray) -> np.ndarray:
+    """Row ``i`` -> the row of the last memory (largest ``step``) of row ``i``'s episode, ``[N]`` int64.
+
+    A row without an episode (``""``) is its own outcome. Ties in ``step`` go to the later row.
+    """
+    eps = np.asarray(list(episode_id), dtype=object)
+    step = np.asarray(step, dtype=np.int64)
+    if eps.shape != step.shape:
+        raise ValueError(f"episode_id and step must have one value per row, got {eps.shape} and {step.shape}")
+    n = eps.size
+    if n == 0:
+        return np.zeros(0, np.int64)
+    _, code = np.unique(eps, return_inverse=True)
+    order = np.lexsort((np.arange(n), step, code))  # by episode, then step, then row
+    ends = np.r_[np.nonzero(np.diff(code[order]))[0], n - 1]
+    last = np.empty(code.max() + 1, np.int64)
+    last[code[order[ends]]] = order[ends]
+    out = last[code]
+    lone = eps == ""
+    out[lone] = np.nonzero(lone)[0]
+    return out
+
+
+class OutcomeRetriever:
+    r"""Episodic look-ahead: the memories of how the experiences nearest the query *ended*.
+
+    ``base`` (any :class:`Retriever`, e.g. the cone tree's beam search) ranks the stored sub-goal memories by
+    their match to the present; each hit is replaced by the last sub-goal memory its episode recorded (the
+    verified success frame), one per episode, in the order ``base`` ranked the episodes. The score stays the
+    matched hit's similarity (how well the present matches that experience); ``vectors`` are the outcome
+    memories' ``z``. ``base`` is asked for ``overfetch * k`` hits so that ``k`` distinct episodes are found
+    where an episode holds several memories; fewer come back when the bank has fewer episodes.
+
+    Why: nearest-state retrieval returns the memory of the stage the robot is in now, while what it cannot
+    see (a hidden goal) lives in the memory of the stage still ahead: on the memory-matters benchmark the
+    configuration's success memory was among the top 4 hits in 82 / 29 / 45 % of lookups (reach / push /
+    pick-place) although a memory of that configuration was in 73 % (docs/eval.md "Where the goal is lost").
+    The tree, its search and the fusion are the paper's; only the memory read from a matched experience
+    differs (docs/architecture.md, "Departures").
+    """
+
+    def __init__(self, base: Retriever, *, overfetch: int = 4) -> None:
+        if int(overfetch) < 1:
+            raise ValueError(f"overfetch must be >= 1, got {overfetch}")
+        self.base, self.overfetch = base, int(overfetch)
+        self._cache: tuple[int, int, np.ndarray] | None = None
+
+    def _outcomes(self, table: Any) -> np.ndarray:
+        """``outcome_rows`` of ``table``, recomputed when the table (or its length) changes."""
+        n = len(table)
+        if self._cache is not None and self._cache[0] == id(table) and self._cache[1] == n:
+            return self._cache[2]
+        if isinstance(table, EntryTable):
+            eps, steps = table.episode_id.to_list(), table.step
+        else:  # a live tree's table: read the rows' entries
+            entries = [table.entry(i) for i in range(n)]
+            eps, steps = [e.episode_id for e in entries], np.array([e.step for e in entries], np.int64)
+        last = outcome_rows(eps, steps)
+        self._cache = (id(table), n, last)
+        return last
+
+    def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult:
+        k = _check_k(k)
+        res = self.base.search(query, k * self.overfetch)
+        entries, scores_list, vectors, traces = [], [], [], []
+        for b, hits in enumerate(res.entries):
+            if not isinstance(hits, EntryList):
+                raise ValueError(f"OutcomeRetriever needs a base retriever returning EntryList hits, got "
+                                 f"{type(hits).__name__}")
+            table, last = hits.table, self._outcomes(hits.table)
+            picked, matched, scores = [], [], []
+            for r, sc in zip(hits.rows.tolist(), res.scores[b].tolist(), strict=True):
+                o = int(last[r])
+                if o not in picked:
+                    picked.append(o)
+                    matched.append(r)
+                    scores.append(sc)
+                    if len(picked) == k:
+                        break
+            rows = np.asarray(picked, np.int64)
+            entries.append(EntryList(table, rows))
+            scores_list.append(np.asarray(scores, np.float32))
+            if isinstance(table, EntryTable):
+                vectors.append(table.z[rows])
+            else:  # a live tree's table
+                vectors.append(np.stack([table.entry(o).z.detach().cpu().numpy() for o in picked]).astype(np.float32)
+                               if picked else np.zeros((0, table.dim), np.float32))
+            traces.append({**res.trace[b], "matched_rows": matched})
+        # a SearchResult has one k' for the batch: the fewest distinct episodes any query found
+        m = min((len(e) for e in entries), default=0)
+        if any(len(e) != m for e in entries):
+            entries = [EntryList(e.table, e.rows[:m]) for e in entries]
+            scores_list = [s[:m] for s in scores_list]
+            vectors = [v[:m] for v in vectors]
+        return SearchResult.stack(entries, scores_list, traces, vectors,
+                                  0 if res.vectors is None else int(res.vectors.shape[-1]))
