@@ -25,19 +25,9 @@ import numpy as np
 import torch
 
 from echo_vla.policies.base import BackboneAdapter
+from echo_vla.policies.lerobot import CpuBridge  # moved there (serve uses it too); still importable from here
 
 from .rollouts import row_traces
-
-
-class CpuBridge:
-    """Runs a CPU ``ResidualSource`` (an ``EchoMemory``: its bank, retriever and numpy fast path live on the
-    CPU) for a policy on another device: ``h`` comes to the CPU, the adapter moves the residual back."""
-
-    def __init__(self, source: Any) -> None:
-        self.source = source
-
-    def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
-        return self.source.residual(h.detach().cpu(), h_mask.cpu(), suffix.detach()[:, :1].cpu())
 
 
 class NullResidual:
@@ -112,13 +102,11 @@ class LeRobotBatchPolicy:
     # ------------------------------------------------------------------------------------------ inputs
     def model_batch(self, observations: Sequence[dict[str, Any]]) -> dict[str, Any]:
         """The env observations as one preprocessed LeRobot batch (stacked, then the checkpoint's processor)."""
-        from echo_vla.policies.lerobot import env_observation_to_lerobot
+        from echo_vla.policies.lerobot import env_observation_to_lerobot, stack_observations
 
         rows = [env_observation_to_lerobot(o, self.instruction, self.config, self.explicit_cameras)
                 for o in observations]
-        raw: dict[str, Any] = {k: torch.stack([r[k] for r in rows]) for k in rows[0] if k != "task"}
-        raw["task"] = [r["task"] for r in rows]
-        return self.lp.preprocessor(raw)
+        return self.lp.preprocessor(stack_observations(rows))
 
     def _noise(self, batch: int) -> torch.Tensor:
         shape = (self.chunk_size, int(self.config.max_action_dim))

@@ -232,6 +232,16 @@ def policy_widths(policy: Any) -> tuple[int, int]:
     )
 
 
+class CpuBridge:
+    """Runs a CPU ``ResidualSource`` (an ``EchoMemory``: its bank, retriever and numpy fast path live on the
+    CPU) for a policy on another device: ``h`` comes to the CPU, the adapter moves the residual back."""
+
+    def __init__(self, source: Any) -> None:
+        self.source = source
+
+    def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
+        return self.source.residual(h.detach().cpu(), h_mask.cpu(), suffix.detach()[:, :1].cpu())
+
 ADAPTERS: dict[str, type[LeRobotAdapter]] = {
     "pi0": PI0Adapter,
     "pi05": PI05Adapter,
@@ -383,6 +393,15 @@ def env_observation_to_lerobot(
         out[key] = img.permute(2, 0, 1).to(torch.float32) / scale
     return out
 
+
+def stack_observations(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Raw LeRobot observations (from :func:`env_observation_to_lerobot`, one per row) as one raw batch for
+    the checkpoint's preprocessor: tensors stacked on a new batch axis, the ``task`` strings as a list."""
+    if not rows:
+        raise ValueError("no observation to stack")
+    raw: dict[str, Any] = {k: torch.stack([r[k] for r in rows]) for k in rows[0] if k != "task"}
+    raw["task"] = [r["task"] for r in rows]
+    return raw
 
 def _resolve_weights(path: str) -> Path:
     """The local ``model.safetensors`` of a checkpoint folder or hub repo (cached when offline)."""
