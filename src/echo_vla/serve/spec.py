@@ -73,12 +73,27 @@ class ObservationSpec:
     text: tuple[str, ...] = ("prompt",)
     max_text_chars: int = 2000
     optional: frozenset[str] = field(default_factory=frozenset)
+    # What a key means to the policy (e.g. "the checkpoint's camera observation.images.image2"). With notes,
+    # a missing key's error also names its meaning and the message's keys under the same prefix that the
+    # policy does not read (a camera sent under another name).
+    notes: dict[str, str] = field(default_factory=dict)
 
     def validate(self, msg: dict) -> dict[str, Any]:
         """Return the policy's inputs (arrays cast, text stripped), or raise ProtocolError naming the problem."""
         missing = [k for k in (*self.arrays, *self.text) if k not in msg and k not in self.optional]
         if missing:
-            raise ProtocolError(f"observation is missing key(s) {missing}; expected {self.keys()}")
+            text = f"observation is missing key(s) {missing}"
+            meant = [f"{k} is {self.notes[k]}" for k in missing if k in self.notes]
+            if meant:
+                text += f" ({'; '.join(meant)})"
+            text += f"; expected {self.keys()}"
+            if self.notes:
+                prefixes = {k.rsplit("/", 1)[0] + "/" for k in missing if "/" in k}
+                unread = sorted(k for k in msg if isinstance(k, str) and k not in self.arrays and k not in self.text
+                                and any(k.startswith(p) for p in prefixes))
+                if unread:
+                    text += f"; the message has {unread}, which this policy does not read"
+            raise ProtocolError(text)
         out: dict[str, Any] = {}
         for key, spec in self.arrays.items():
             if key in msg:
@@ -104,6 +119,7 @@ class ObservationSpec:
             "arrays": {k: v.describe() for k, v in self.arrays.items()},
             "text": list(self.text),
             "optional": sorted(self.optional),
+            **({"notes": dict(self.notes)} if self.notes else {}),
         }
 
 
