@@ -43,7 +43,8 @@ from echo_vla.policies.tiny_pi0 import TinyPi0, TinyPi0Adapter
 from echo_vla.serve.protocol import SwapsEpisodes
 from echo_vla.serve.spec import STATE_MAX_ABS, ArraySpec, ObservationSpec
 
-__all__ = ["Batcher", "StepBatcher", "EchoPolicyService", "EchoSession", "STATE_KEY", "IMAGE_KEYS", "SUBGOAL_KEY"]
+__all__ = ["Batcher", "StepBatcher", "EchoServiceBase", "EchoPolicyService", "EchoSession", "check_serve_inputs",
+           "open_echo", "STATE_KEY", "IMAGE_KEYS", "SUBGOAL_KEY"]
 
 log = logging.getLogger("echo_vla.serve")
 
@@ -335,112 +336,137 @@ def _gripper_judge(state_dim: int) -> Any | None:
     return None
 
 
-class EchoPolicyService:
-    """TinyPi0 (+ ECHO) for the websocket server.
+def check_serve_inputs(variant: str, *, hae: Any = None, memory: Any = None, pathway: Any = None) -> None:
+    """Raise ValueError (one line, naming the flag) for an input ``variant`` needs but lacks, or one that would
+    change nothing. The rules of ``echo-vla serve`` for every backbone (TinyPi0 and LeRobot alike):
 
-    ``echo``: a loaded or fresh ``EchoMemory`` (the prototype; sessions share its modules and memory), or
-    ``None`` to serve the bare policy. ``bank``: the ``MemoryBank`` the prototype writes to (closed by
-    :meth:`close`). ``judge``: ``"gripper"`` detects grasp/release transitions from the state (LIBERO and
-    Meta-World layouts), ``"client"`` records only transitions the client marks with ``"subgoal"``.
+    * every variant but ``vanilla`` needs ``--hae``; the retrieval variants also ``--memory``; ``--pathway`` is
+      optional (omitted: a fresh pathway, zero proj: the actions stay the bare policy's, memories are recorded);
+    * ``short_term`` with ``--memory``: the bank its successful episodes are committed to (it retrieves nothing);
+    * ``vanilla`` steers nothing: ``--pathway`` does not apply; ``--hae`` and ``--memory`` apply only together
+      (the served policy's sub-goal states are encoded and committed, as memory collection).
+    """
+    from echo_vla.fusion import VARIANTS, EchoConfig
+
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+    if variant == "vanilla":
+        if pathway is not None:
+            raise ValueError("--pathway does not apply to the vanilla variant (it adds no residual): drop it or "
+                             "choose another --variant")
+        if memory is not None and hae is None:
+            raise ValueError("--memory needs --hae: the server encodes the memories it records with the HAE")
+        if hae is not None and memory is None:
+            raise ValueError("--hae with the vanilla variant only encodes the memories it records: add --memory BANK "
+                             "(memory collection) or drop --hae")
+        return
+    if hae is None:
+        raise ValueError(f"variant {variant!r} needs --hae (the HyperbolicAutoencoder checkpoint)")
+    if memory is None and EchoConfig(variant=variant).uses_retrieval:
+        raise ValueError(f"variant {variant!r} retrieves memories: pass --memory BANK")
+
+
+def open_echo(*, variant: str, hae: str | Path | None, memory: str | Path | None, pathway: str | Path | None,
+              width: int, expert_width: int) -> tuple[Any | None, Any | None]:
+    """``(EchoMemory or None, MemoryBank or None)`` for a served policy whose prefix width is ``width`` and whose
+    action expert is ``expert_width`` wide; :func:`check_serve_inputs` first.
+
+    The bank folder is created when missing. Without ``pathway`` the prototype is a fresh pathway whose
+    zero-initialised proj leaves the actions unchanged while it still records memories. Raises ValueError for
+    an HAE or a pathway of another width (naming both numbers); the bank is closed again on any error.
+    """
+    check_serve_inputs(variant, hae=hae, memory=memory, pathway=pathway)
+    if hae is None:
+        return None, None
+    from echo_vla.fusion import EchoConfig, EchoMemory
+    from echo_vla.hae import load_hae
+
+    autoencoder = load_hae(hae)
+    if int(autoencoder.in_dim) != int(width):
+        raise ValueError(f"the HAE at {hae} encodes {autoencoder.in_dim}-d states but the policy's prefix width "
+                         f"is {width}")
+    bank = None
+    if memory is not None:
+        from echo_vla.memory.store import MemoryBank
+
+        bank = MemoryBank(memory, dim=autoencoder.latent_dim + 1, c=float(autoencoder.c))
+    try:
+        if pathway is not None:
+            echo = EchoMemory.load(pathway, autoencoder, memory=bank, variant=variant)
+            if echo.expert_dim != int(expert_width):
+                raise ValueError(f"the pathway at {pathway} injects into {echo.expert_dim}-d suffixes but the "
+                                 f"policy's action expert is {expert_width}-d")
+        else:
+            heads = 8 if autoencoder.latent_dim % 8 == 0 else 1
+            config = EchoConfig(variant=variant, latent_dim=autoencoder.latent_dim, heads=heads)
+            echo = EchoMemory(autoencoder, int(expert_width), memory=bank, config=config)
+            if variant != "vanilla":
+                log.warning("no --pathway given: serving a fresh ECHO pathway (zero residual until trained; it "
+                            "records memories)")
+    except Exception:
+        if bank is not None:
+            bank.close()
+        raise
+    return echo.cpu(), bank
+
+
+class EchoServiceBase:
+    """What every served backbone with ECHO shares: the prototype ``EchoMemory`` and its bank, the background
+    consolidator, the per-robot :class:`EchoSession` and the ``PolicyService`` contract around them.
+
+    A subclass loads its policy, calls :meth:`_init_memory`, sets ``spec``, ``adapter`` (attached with
+    ``self.router`` as its residual source, or None for the bare policy) and ``batcher``, and implements
+    :meth:`infer_row` (one observation -> a :class:`_Row`), :meth:`metadata` and :meth:`_warm_observation`.
     """
 
-    def __init__(self, policy: TinyPi0, *, echo: Any | None = None, bank: Any | None = None, seed: int = 0,
-                 image_size: int = 224, name: str = "tiny-pi0", max_batch: int = 16, judge: str = "gripper",
-                 commit_judge: str | None = None, admit_after_ms: float = 10.0) -> None:
-        if policy.config.image_dim:
-            raise ValueError(
-                f"this TinyPi0 takes {policy.config.image_dim}-d image features, which the openpi wire format "
-                "does not carry; serve a policy built with image_dim=0"
-            )
+    spec: ObservationSpec
+    adapter: Any
+    batcher: _Worker
+
+    def _init_memory(self, echo: Any | None, bank: Any | None, *, seed: int, name: str, judge: str,
+                     commit_judge: str | None, state_dim: int, width: int, expert_width: int) -> None:
         if judge not in ("gripper", "client"):
             raise ValueError(f"judge must be 'gripper' or 'client', got {judge!r}")
         if commit_judge not in (None, "gripper"):
             raise ValueError(f"commit_judge must be None or 'gripper', got {commit_judge!r}")
-        if commit_judge == "gripper" and _gripper_judge(policy.config.state_dim) is None:
+        if commit_judge == "gripper" and _gripper_judge(state_dim) is None:
             raise ValueError(f"the gripper commit judge reads LIBERO (8-d) or Meta-World (39-d) state; this policy's "
-                             f"state is {policy.config.state_dim}-d")
+                             f"state is {state_dim}-d")
         if commit_judge is not None and echo is None:
             raise ValueError("a commit judge decides what reaches the memory: it needs an ECHO variant and a bank")
-        if echo is not None and int(echo.hae.in_dim) != policy.config.width:
-            raise ValueError(f"the HAE encodes {echo.hae.in_dim}-d states but the policy's prefix width is "
-                             f"{policy.config.width}")
-        if echo is not None and echo.expert_dim != policy.config.expert_width:
+        if echo is not None and int(echo.hae.in_dim) != width:
+            raise ValueError(f"the HAE encodes {echo.hae.in_dim}-d states but the policy's prefix width is {width}")
+        if echo is not None and echo.expert_dim != expert_width:
             raise ValueError(f"the ECHO pathway injects into {echo.expert_dim}-d suffixes but the policy's action "
-                             f"expert is {policy.config.expert_width}-d")
-        self.policy = policy.eval()
+                             f"expert is {expert_width}-d")
+        if echo is not None and judge == "gripper" and _gripper_judge(state_dim) is None:
+            log.warning("the gripper judge reads LIBERO (8-d) or Meta-World (39-d) state; this policy's state is "
+                        "%d-d: only observations the client marks with \"subgoal\" become memories", state_dim)
         self.echo, self.bank = (echo.eval() if echo is not None else None), bank
         self.variant = echo.variant if echo is not None else "vanilla"
-        self.seed, self.image_size, self.name, self.judge = int(seed), image_size, name, judge
-        self.commit_judge = commit_judge
+        self.seed, self.name, self.judge, self.commit_judge = int(seed), name, judge, commit_judge
+        self.state_dim = int(state_dim)
         self.closed = False
         self.warm_report: dict[str, Any] | None = None
-        cfg = policy.config
-        image = ArraySpec((image_size, image_size, 3), kinds="u", cast=None, itemsize=1)
-        # The wire carries the cameras (openpi's LIBERO client always sends them); this policy reads
-        # proprioception and language only, so the frames are checked when present but not required.
-        self.spec = ObservationSpec(
-            arrays={IMAGE_KEYS[0]: image, IMAGE_KEYS[1]: image,
-                    STATE_KEY: ArraySpec((cfg.state_dim,), kinds="fi", max_abs=STATE_MAX_ABS)},
-            text=("prompt",),
-            optional=frozenset(IMAGE_KEYS),
-        )
         self.router = _RowRouter(self.echo)
-        self.adapter = TinyPi0Adapter().attach(self.policy, self.router) if echo is not None else None
         self.consolidator = None
         if bank is not None and echo is not None and echo.config.consolidates:
             from echo_vla.memory.consolidation import BackgroundConsolidator
 
             self.consolidator = BackgroundConsolidator(bank).start()
-        self.batcher = StepBatcher(self, max_batch=max_batch, admit_after_s=admit_after_ms / 1e3)
 
-    @classmethod
-    def from_paths(cls, policy: str | Path, *, memory: str | Path | None = None, hae: str | Path | None = None,
-                   echo: str | Path | None = None, variant: str = "echo", seed: int = 0, judge: str = "gripper",
-                   commit_judge: str | None = None, text_encoder: Any = None, admit_after_ms: float = 10.0,
-                   warm_up: bool = True) -> EchoPolicyService:
-        """Load a TinyPi0 checkpoint; for ECHO also the HAE, the pathway (``echo``; a fresh, zero-initialised
-        one when omitted) and the memory bank folder (created when it does not exist yet)."""
-        path = Path(policy)
-        if not path.is_dir():
-            raise ValueError(f"--policy {policy}: not a folder (expected a TinyPi0 checkpoint or 'linear')")
-        model = TinyPi0.load(path, text_encoder=text_encoder)
-        echo_memory = bank = None
-        if variant != "vanilla" or hae is not None:
-            if hae is None:
-                raise ValueError(f"variant {variant!r} needs --hae (the HyperbolicAutoencoder checkpoint)")
-            from echo_vla.fusion import EchoConfig, EchoMemory
-            from echo_vla.hae import load_hae
+    # --- what a subclass supplies ----------------------------------------------------------------------
+    def infer_row(self, obs: dict[str, Any], prompt: str, generator: torch.Generator,
+                  session: EchoSession | None = None) -> _Row:
+        """One raw action chunk ``[H, action_dim]`` and the prefix state for a validated observation."""
+        raise NotImplementedError
 
-            autoencoder = load_hae(hae, in_dim=model.config.width)
-            needs_bank = EchoConfig(variant=variant, latent_dim=autoencoder.latent_dim).uses_retrieval
-            if memory is not None:
-                from echo_vla.memory.store import MemoryBank
+    def metadata(self) -> dict[str, Any]:
+        raise NotImplementedError
 
-                bank = MemoryBank(memory, dim=autoencoder.latent_dim + 1, c=float(autoencoder.c))
-            elif needs_bank:
-                raise ValueError(f"variant {variant!r} retrieves memories: pass --memory BANK")
-            try:
-                if echo is not None:
-                    echo_memory = EchoMemory.load(echo, autoencoder, memory=bank, variant=variant)
-                else:
-                    heads = 8 if autoencoder.latent_dim % 8 == 0 else 1
-                    config = EchoConfig(variant=variant, latent_dim=autoencoder.latent_dim, heads=heads)
-                    echo_memory = EchoMemory(autoencoder, model.config.expert_width, memory=bank, config=config)
-                    log.warning("no --pathway given: serving a fresh ECHO pathway (zero residual until trained; it records memories)")
-            except Exception:
-                if bank is not None:
-                    bank.close()
-                raise
-        try:
-            service = cls(model, echo=echo_memory, bank=bank, seed=seed, judge=judge, commit_judge=commit_judge,
-                          name=f"tiny-pi0:{path.name}", admit_after_ms=admit_after_ms)
-        except Exception:
-            if bank is not None:
-                bank.close()
-            raise
-        if warm_up:
-            service.warm_up()
-        return service
+    def _warm_observation(self) -> dict[str, Any]:
+        """A valid observation (wire keys) for :meth:`warm_up`."""
+        raise NotImplementedError
 
     # --- PolicyService ---------------------------------------------------------------------------------
     def memory_counts(self) -> dict[str, Any] | None:
@@ -450,18 +476,7 @@ class EchoPolicyService:
         return {"path": str(self.bank.path), "entries": counts["committed"] + counts["tree"], **counts,
                 "version": self.bank.version}
 
-    def metadata(self) -> dict[str, Any]:
-        cfg = self.policy.config
-        meta = {
-            "policy": self.name,
-            "action_horizon": cfg.chunk_size,
-            "action_dim": cfg.action_dim,
-            "state_dim": cfg.state_dim,
-            "variant": self.variant,
-            "judge": self.judge,
-            "commit_judge": self.commit_judge or "none",
-            "observation_spec": self.spec.describe(),
-        }
+    def _with_memory(self, meta: dict[str, Any]) -> dict[str, Any]:
         counts = self.memory_counts()
         if counts is not None:
             meta["memory"] = counts
@@ -496,10 +511,92 @@ class EchoPolicyService:
             from echo_vla.memory.retrieval import warm_up_kernels
 
             report["beam_kernel"] = warm_up_kernels()
-        self.act(np.asarray(self.policy.state_mean, dtype=np.float32), prompt, torch.Generator().manual_seed(0))
+        self.infer_row(self._warm_observation(), prompt, torch.Generator().manual_seed(0))
         report["seconds"] = round(time.perf_counter() - t0, 2)
         self.warm_report = report
         return report
+
+
+class EchoPolicyService(EchoServiceBase):
+    """TinyPi0 (+ ECHO) for the websocket server.
+
+    ``echo``: a loaded or fresh ``EchoMemory`` (the prototype; sessions share its modules and memory), or
+    ``None`` to serve the bare policy. ``bank``: the ``MemoryBank`` the prototype writes to (closed by
+    :meth:`close`). ``judge``: ``"gripper"`` detects grasp/release transitions from the state (LIBERO and
+    Meta-World layouts), ``"client"`` records only transitions the client marks with ``"subgoal"``.
+    """
+
+    def __init__(self, policy: TinyPi0, *, echo: Any | None = None, bank: Any | None = None, seed: int = 0,
+                 image_size: int = 224, name: str = "tiny-pi0", max_batch: int = 16, judge: str = "gripper",
+                 commit_judge: str | None = None, admit_after_ms: float = 10.0) -> None:
+        if policy.config.image_dim:
+            raise ValueError(
+                f"this TinyPi0 takes {policy.config.image_dim}-d image features, which the openpi wire format "
+                "does not carry; serve a policy built with image_dim=0"
+            )
+        cfg = policy.config
+        self._init_memory(echo, bank, seed=seed, name=name, judge=judge, commit_judge=commit_judge,
+                          state_dim=cfg.state_dim, width=cfg.width, expert_width=cfg.expert_width)
+        self.policy = policy.eval()
+        self.image_size = image_size
+        image = ArraySpec((image_size, image_size, 3), kinds="u", cast=None, itemsize=1)
+        # The wire carries the cameras (openpi's LIBERO client always sends them); this policy reads
+        # proprioception and language only, so the frames are checked when present but not required.
+        self.spec = ObservationSpec(
+            arrays={IMAGE_KEYS[0]: image, IMAGE_KEYS[1]: image,
+                    STATE_KEY: ArraySpec((cfg.state_dim,), kinds="fi", max_abs=STATE_MAX_ABS)},
+            text=("prompt",),
+            optional=frozenset(IMAGE_KEYS),
+        )
+        self.adapter = TinyPi0Adapter().attach(self.policy, self.router) if self.echo is not None else None
+        self.batcher = StepBatcher(self, max_batch=max_batch, admit_after_s=admit_after_ms / 1e3)
+
+    @classmethod
+    def from_paths(cls, policy: str | Path, *, memory: str | Path | None = None, hae: str | Path | None = None,
+                   echo: str | Path | None = None, variant: str = "echo", seed: int = 0, judge: str = "gripper",
+                   commit_judge: str | None = None, text_encoder: Any = None, admit_after_ms: float = 10.0,
+                   warm_up: bool = True) -> EchoPolicyService:
+        """Load a TinyPi0 checkpoint; for ECHO also the HAE, the pathway (``echo``; a fresh, zero-initialised
+        one when omitted) and the memory bank folder (created when it does not exist yet); the flags' rules are
+        :func:`check_serve_inputs`'."""
+        path = Path(policy)
+        check_serve_inputs(variant, hae=hae, memory=memory, pathway=echo)  # before the model loads
+        if not path.is_dir():
+            raise ValueError(f"--policy {policy}: not a folder (expected a TinyPi0 checkpoint, lerobot:<path> or "
+                             "'linear')")
+        model = TinyPi0.load(path, text_encoder=text_encoder)
+        echo_memory, bank = open_echo(variant=variant, hae=hae, memory=memory, pathway=echo,
+                                      width=model.config.width, expert_width=model.config.expert_width)
+        try:
+            service = cls(model, echo=echo_memory, bank=bank, seed=seed, judge=judge, commit_judge=commit_judge,
+                          name=f"tiny-pi0:{path.name}", admit_after_ms=admit_after_ms)
+        except Exception:
+            if bank is not None:
+                bank.close()
+            raise
+        if warm_up:
+            service.warm_up()
+        return service
+
+    def metadata(self) -> dict[str, Any]:
+        cfg = self.policy.config
+        return self._with_memory({
+            "policy": self.name,
+            "action_horizon": cfg.chunk_size,
+            "action_dim": cfg.action_dim,
+            "state_dim": cfg.state_dim,
+            "variant": self.variant,
+            "judge": self.judge,
+            "commit_judge": self.commit_judge or "none",
+            "observation_spec": self.spec.describe(),
+        })
+
+    def _warm_observation(self) -> dict[str, Any]:
+        return {STATE_KEY: np.asarray(self.policy.state_mean, dtype=np.float32)}
+
+    def infer_row(self, obs: dict[str, Any], prompt: str, generator: torch.Generator,
+                  session: EchoSession | None = None) -> _Row:
+        return self.act(obs[STATE_KEY], prompt, generator, session=session)
 
     # --- inference -------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -565,9 +662,9 @@ _NO_SESSION = _NoSession()
 
 
 class EchoSession(SwapsEpisodes):
-    """One robot's episode state against a shared :class:`EchoPolicyService`."""
+    """One robot's episode state against a shared :class:`EchoServiceBase` (TinyPi0 or LeRobot)."""
 
-    def __init__(self, service: EchoPolicyService) -> None:
+    def __init__(self, service: EchoServiceBase) -> None:
         self.service = service
         self.echo = _session_echo(service.echo) if service.echo is not None else None
         self.episode_key: str | None = None
@@ -622,7 +719,7 @@ class EchoSession(SwapsEpisodes):
         if self.echo is not None:
             self.echo.reset(prompt, episode_id=episode_key, source="serve")
             wants = self.service.judge == "gripper" or self.service.commit_judge == "gripper"
-            judge = _gripper_judge(self.service.policy.config.state_dim) if wants else None
+            judge = _gripper_judge(self.service.state_dim) if wants else None
             if judge is not None:
                 from echo_vla.subgoals.base import SubgoalTracker
 
@@ -634,7 +731,7 @@ class EchoSession(SwapsEpisodes):
         state = np.asarray(obs[STATE_KEY], dtype=np.float32)
         generator_state, snap = self.generator.get_state(), self.snapshot()
         try:
-            row = self.service.act(state, self.prompt, self.generator, session=self)
+            row = self.service.infer_row(obs, self.prompt, self.generator, session=self)
             tracker = self.tracker
             if self.echo is not None:
                 tracker, names = self._transitions(state, obs.get(SUBGOAL_KEY))
