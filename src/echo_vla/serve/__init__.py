@@ -1,7 +1,8 @@
 """Serve echo-vla policies over openpi's websocket protocol, with ECHO memory per connection.
 
 ``PolicyServer`` + a ``PolicyService`` (``LinearPolicyService`` for wiring checks, ``EchoPolicyService``
-in ``echo_vla.serve.echo`` for TinyPi0 with ECHO); ``PolicyClient`` / ``RemotePolicy`` on the client side.
+in ``echo_vla.serve.echo`` for TinyPi0 with ECHO, ``LeRobotPolicyService`` in ``echo_vla.serve.lerobot`` for
+a LeRobot pi0 / pi0.5 / SmolVLA checkpoint with ECHO); ``PolicyClient`` / ``RemotePolicy`` on the client side.
 See docs/serve.md.
 """
 
