@@ -13,51 +13,109 @@ def register(app: typer.Typer) -> None:
     app.command(name="serve")(serve)
 
 
-def _fail(message: str) -> None:
-    """A user error: one line on stderr, exit code 1, no traceback."""
+def _fail(message: str, code: int = 1) -> None:
+    """A user error: one line on stderr, no traceback; exit code 1 (2 for a flag or value that does not fit)."""
     typer.echo(f"echo-vla serve: error: {message}", err=True)
-    raise typer.Exit(code=1)
+    raise typer.Exit(code=code)
+
+
+def _usage(message: str) -> None:
+    """A flag that is missing, wrong or does not apply: one line, exit code 2 (as a usage error)."""
+    _fail(message, code=2)
+
+
+def _not_for(kind: str, given: dict[str, object], why: str) -> None:
+    extra = [flag for flag, value in given.items() if value is not None]
+    if extra:
+        _usage(f"{', '.join(extra)} do(es) not apply to {kind}: {why}")
+
+
+def _check_flags(policy: str, memory: Path | None, hae: Path | None, pathway: Path | None, variant: str,
+                 judge: str | None, commit_judge: str | None, admit_after_ms: float | None, camera: list[str],
+                 device: str | None) -> dict[str, str]:
+    """Before anything loads: every flag that ``--policy`` and ``--variant`` need but lack, or that does not
+    apply to them, is a one-line error (exit code 2). Returns the ``--camera`` map."""
+    camera_given = camera or None
+    if policy == "linear":
+        _not_for("the linear reference policy", {
+            "--memory": memory, "--hae": hae, "--pathway": pathway, "--judge": judge, "--commit-judge": commit_judge,
+            "--camera": camera_given, "--device": device, "--admit-after-ms": admit_after_ms},
+            "it keeps no memory and has no model; drop them")
+        return {}
+    lerobot = policy.startswith("lerobot:")
+    if lerobot:
+        _not_for("lerobot: policies", {"--admit-after-ms": admit_after_ms},
+                 "LeRobot samples a whole chunk inside the policy, so requests are batched by the chunk")
+    else:
+        _not_for("a TinyPi0 checkpoint", {"--camera": camera_given, "--device": device},
+                 "they map the cameras of a lerobot: checkpoint and place its weights")
+    from echo_vla.serve.echo import check_serve_inputs
+
+    try:
+        check_serve_inputs(variant, hae=hae, memory=memory, pathway=pathway)
+    except ValueError as exc:
+        _usage(str(exc))
+    if judge is not None and hae is None:
+        _usage(f"--judge decides which observations become memories; the {variant} variant without --hae and "
+               "--memory records none: drop it")
+    if commit_judge is not None and memory is None:
+        _usage("--commit-judge decides which episodes reach the memory bank: it needs --memory (and --hae)")
+    if not lerobot:
+        return {}
+    from echo_vla.cli.eval import parse_camera_map
+
+    try:
+        return parse_camera_map(camera)
+    except typer.BadParameter as exc:
+        _usage(str(exc.message))
+    return {}
 
 
 def _load_service(policy: str, memory: Path | None, hae: Path | None, pathway: Path | None, variant: str,
-                  judge: str, seed: int, commit_judge: str | None = None, admit_after_ms: float = 10.0):
+                  judge: str | None, seed: int, commit_judge: str | None = None, admit_after_ms: float | None = None,
+                  cameras: dict[str, str] | None = None, device: str | None = None):
+    """The policy service for ``--policy`` (flags already checked by :func:`_check_flags`)."""
     if policy == "linear":
-        if commit_judge is not None:
-            raise typer.BadParameter("the linear reference policy keeps no memory to commit", param_hint="--commit-judge")
-        for flag, value in (("--memory", memory), ("--hae", hae), ("--pathway", pathway)):
-            if value is not None:
-                raise typer.BadParameter("the linear reference policy keeps no memory; drop it", param_hint=flag)
         from echo_vla.serve.reference import LinearPolicyService
 
         return LinearPolicyService(seed=seed)
-    from echo_vla.fusion import VARIANTS
+    if policy.startswith("lerobot:"):
+        from echo_vla.serve.lerobot import LeRobotPolicyService
+
+        try:
+            return LeRobotPolicyService.from_spec(policy, memory=memory, hae=hae, pathway=pathway, variant=variant,
+                                                  judge=judge or "gripper", commit_judge=commit_judge, seed=seed,
+                                                  cameras=cameras, device=device)
+        except (ValueError, ImportError) as exc:  # ImportError: LeRobot missing (it needs Python >= 3.12)
+            _usage(" ".join(str(exc).split()) or type(exc).__name__)
     from echo_vla.serve.echo import EchoPolicyService
 
-    if variant not in VARIANTS:
-        raise typer.BadParameter(f"choose one of {', '.join(VARIANTS)}", param_hint="--variant")
     try:
-        return EchoPolicyService.from_paths(policy, memory=memory, hae=hae, echo=pathway, variant=variant, judge=judge,
-                                            commit_judge=commit_judge, seed=seed, admit_after_ms=admit_after_ms)
+        return EchoPolicyService.from_paths(policy, memory=memory, hae=hae, echo=pathway, variant=variant,
+                                            judge=judge or "gripper", commit_judge=commit_judge, seed=seed,
+                                            admit_after_ms=10.0 if admit_after_ms is None else admit_after_ms)
     except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
+        _usage(" ".join(str(exc).split()))
 
 
 def serve(
     policy: str = typer.Option(
-        ..., "--policy", help="A TinyPi0 checkpoint folder (config.json + model.safetensors), or 'linear' for "
+        ..., "--policy", help="A TinyPi0 checkpoint folder (config.json + model.safetensors), "
+        "lerobot:<repo-or-path> (a LeRobot pi0, pi0.5 or SmolVLA checkpoint; docs/lerobot.md), or 'linear' for "
         "the deterministic NumPy reference policy (wiring checks, no weights)."),
     memory: Path | None = typer.Option(
         None, "--memory", help="Memory bank folder (created if missing); successful episodes are committed to it."),
     hae: Path | None = typer.Option(None, "--hae", help="HyperbolicAutoencoder checkpoint (echo-vla train-hae); "
-                                    "needed by every variant except vanilla."),
+                                    "needed by every variant except vanilla (there only with --memory: the "
+                                    "served policy's sub-goal states are recorded, nothing is steered)."),
     pathway: Path | None = typer.Option(None, "--pathway", help="Trained ECHO pathway folder (echo.json + "
                                      "echo.safetensors). Omitted: a fresh one, whose zero-initialised proj leaves "
-                                     "the actions unchanged while it still records memories."),
+                                     "the actions unchanged while it still records memories. Not for vanilla."),
     variant: str = typer.Option("echo", "--variant", help="ECHO variant: vanilla | short_term | flat_knn | "
                                 "hyperbolic_knn | cone_tree | echo."),
-    judge: str = typer.Option("gripper", "--judge", help="Sub-goal transitions: 'gripper' (grasp/release from the "
-                              "LIBERO or Meta-World state, plus client marks) or 'client' (only observations the "
-                              "client sends with \"subgoal\": name)."),
+    judge: str | None = typer.Option(None, "--judge", help="Sub-goal transitions: 'gripper' (the default: "
+                                     "grasp/release from the LIBERO or Meta-World state, plus client marks) or "
+                                     "'client' (only observations the client sends with \"subgoal\": name)."),
     commit_judge: str = typer.Option("none", "--commit-judge", help="Who decides an episode that ends without "
                                      "\"episode_end\" (a boundary, a disconnect): 'none' discards it; 'gripper' "
                                      "commits it when every grasp and release its instruction implies happened."),
@@ -83,9 +141,16 @@ def serve(
     idle_timeout_s: float = typer.Option(120.0, "--idle-timeout-s", help="Close a connection that sends no "
                                          "message for this many seconds (frees its slot); 0 disables."),
     workers: int = typer.Option(16, "--workers", min=1, help="Request worker threads (about one per robot)."),
-    admit_after_ms: float = typer.Option(10.0, "--admit-after-ms", min=0.0, help="While chunks are being "
-                                         "sampled, a new request joins them at the first denoising step after "
-                                         "it (the oldest waiting) has waited this long; 0: at the next step."),
+    admit_after_ms: float | None = typer.Option(None, "--admit-after-ms", min=0.0, help="TinyPi0: while chunks "
+                                                "are being sampled, a new request joins them at the first denoising "
+                                                "step after it (the oldest waiting) has waited this long (default "
+                                                "10); 0: at the next step."),
+    camera: list[str] = typer.Option([], "--camera", metavar="CHECKPOINT_KEY=ENV_CAMERA", help="lerobot: read a "
+                                     "checkpoint camera from observation/image (=image) or observation/wrist_image "
+                                     "(=wrist_image) where the names do not match, e.g. "
+                                     "--camera observation.images.cam0=image (repeatable)."),
+    device: str | None = typer.Option(None, "--device", help="lerobot: torch device of the policy (default: the "
+                                      "checkpoint's); ECHO and the bank stay on the CPU."),
     torch_threads: int = typer.Option(
         1, "--torch-threads", min=1, help="Intra-op threads for the policy. One is fastest for small per-request "
         "batches and never spins against other processes."),
@@ -118,23 +183,25 @@ def serve(
         import torch
 
         torch.set_num_threads(torch_threads)
-    if judge not in ("gripper", "client"):
+    if judge is not None and judge not in ("gripper", "client"):
         raise typer.BadParameter("choose 'gripper' or 'client'", param_hint="--judge")
+    if commit_judge not in ("none", "gripper"):
+        raise typer.BadParameter("choose 'none' or 'gripper'", param_hint="--commit-judge")
+    cameras = _check_flags(policy, memory, hae, pathway, variant, judge,
+                           None if commit_judge == "none" else commit_judge, admit_after_ms, camera, device)
     try:  # before loading the model: a busy port is known in a millisecond
         check_port_free(host, port)
     except ListenError as exc:
         _fail(str(exc))
     if policy != "linear":
         typer.echo("echo-vla serve: loading and warming up (model, text encoder, memory kernels) before listening")
-    if commit_judge not in ("none", "gripper"):
-        raise typer.BadParameter("choose 'none' or 'gripper'", param_hint="--commit-judge")
     try:
         boundaries = BoundaryConfig(start_pose=boundary_start_pose, min_jump=boundary_min_jump,
                                     start_tol=boundary_start_tol, idle_gap_s=boundary_idle_gap_s or None)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--boundary-*") from None
     service = _load_service(policy, memory, hae, pathway, variant, judge, seed,
-                            None if commit_judge == "none" else commit_judge, admit_after_ms)
+                            None if commit_judge == "none" else commit_judge, admit_after_ms, cameras, device)
     warm = getattr(service, "warm_report", None)
     if warm is not None:
         kernel = f", beam-search kernel {warm['beam_kernel']}" if "beam_kernel" in warm else ""
@@ -144,6 +211,9 @@ def serve(
                           idle_timeout_s=idle_timeout_s or None, boundaries=boundaries)
     server = PolicyServer(service, config)
     meta = service.metadata()
+    if meta.get("cameras"):  # lerobot: which wire key feeds which checkpoint camera
+        pairs = ", ".join(f"{wire} -> {key}" for wire, key in meta["cameras"].items())
+        typer.echo(f"echo-vla serve: cameras {pairs}")
 
     bank = meta.get("memory") if isinstance(meta.get("memory"), dict) else None
     bank_text = f"{bank.get('entries')} committed entries" if bank else "none"
