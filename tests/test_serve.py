@@ -399,6 +399,55 @@ def test_serve_on_a_busy_port_is_one_line(monkeypatch, race):
     assert "in use" in lines[0] and "--port 0" in lines[0]
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--policy", "linear", "--camera", "observation.images.cam0=image"],
+     "--camera do(es) not apply to the linear reference policy"),
+    (["--policy", "linear", "--judge", "client", "--memory", "m"],
+     "--memory, --judge do(es) not apply to the linear reference policy"),
+    (["--policy", "runs/no-such-policy", "--device", "cpu"], "--device do(es) not apply to a TinyPi0 checkpoint"),
+    (["--policy", "runs/no-such-policy", "--variant", "vanilla", "--pathway", "p"],
+     "--pathway does not apply to the vanilla variant"),
+    (["--policy", "runs/no-such-policy", "--variant", "vanilla", "--memory", "m"], "--memory needs --hae"),
+    (["--policy", "runs/no-such-policy", "--variant", "vanilla", "--hae", "h"],
+     "--hae with the vanilla variant only encodes the memories it records"),
+    (["--policy", "runs/no-such-policy", "--variant", "vanilla", "--judge", "client"],
+     "--judge decides which observations become memories"),
+    (["--policy", "runs/no-such-policy", "--variant", "short_term", "--hae", "h", "--commit-judge", "gripper"],
+     "--commit-judge decides which episodes reach the memory bank: it needs --memory"),
+    (["--policy", "runs/no-such-policy", "--variant", "bogus"], "unknown variant 'bogus'"),
+    (["--policy", "lerobot:nobody/policy", "--variant", "vanilla", "--admit-after-ms", "5"],
+     "--admit-after-ms do(es) not apply to lerobot: policies"),
+])
+def test_serve_flags_that_do_not_apply_are_one_line_errors(args, message):
+    """Each is refused before anything loads, in one line (exit code 2), never ignored."""
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    res = CliRunner().invoke(app, ["serve", "--port", "0", *args])
+    assert res.exit_code == 2, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("echo-vla serve: error: ") and message in lines[0], res.output
+
+
+def test_serve_lerobot_without_lerobot_says_how_to_get_it():
+    pytest.importorskip("websockets")
+    try:
+        import lerobot  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        pytest.skip("LeRobot is installed here: tests/lerobot_integration/test_lerobot_serve.py serves it")
+    from typer.testing import CliRunner
+
+    from echo_vla.cli import app
+
+    res = CliRunner().invoke(app, ["serve", "--port", "0", "--policy", "lerobot:nobody/policy", "--variant", "vanilla"])
+    assert res.exit_code == 2, res.output
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("echo-vla serve: error: ")]
+    assert len(errors) == 1 and "LeRobot is not installed: it needs Python >= 3.12" in errors[0], res.output
+
+
 # --------------------------------------------------------------------- episodes without client help
 def pose(x: float, width: float = 0.078, seed: int = 0) -> np.ndarray:
     """A LIBERO-layout state: hand position (x moves), axis-angle, finger joints (+w/2, -w/2)."""
