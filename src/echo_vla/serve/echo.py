@@ -1,6 +1,9 @@
 """Serving TinyPi0 with ECHO memory behind the :mod:`echo_vla.serve.protocol` contract.
 
-One :class:`EchoPolicyService` holds what every robot shares: the policy weights, the HAE and the trained
+:class:`EchoServiceBase` is the part every backbone shares (this module's TinyPi0 service and
+:class:`echo_vla.serve.lerobot.LeRobotPolicyService`); :func:`check_serve_inputs` and :func:`open_echo` are
+the flag rules and the ECHO loading of ``echo-vla serve``. One :class:`EchoPolicyService` holds what every
+robot shares: the policy weights, the HAE and the trained
 memory pathway, the durable :class:`~echo_vla.memory.store.MemoryBank` and its background consolidator.
 Each connection's :class:`EchoSession` holds one robot's episode state: its own ``EchoMemory`` view (short-term
 buffer, pending entries, traces) over the shared modules and bank, the sampling-noise generator (seeded per
