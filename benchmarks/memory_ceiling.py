@@ -1,10 +1,15 @@
 """The retrieval ceiling of the memory-matters benchmark (docs/eval.md "Where the goal is lost").
 
 On a finished ``run_memory_matters`` run folder (``make demo`` writes ``runs/demo/memory_matters``), trains the
-ECHO pathway twice with the same policy, HAE, bank, initialisation, steps and alpha_0, and reports its
+ECHO pathway once per arm with the same policy, HAE, bank, initialisation, steps and alpha_0, and reports its
 validation flow-matching loss on the ``val`` configurations:
 
-* ``retrieved``: memories from the bank's cone tree, exactly as the benchmark's ``pathway`` stage retrieves;
+* ``retrieved``: memories from the bank's cone tree, each match read as itself (the paper's reading,
+  ``EchoConfig.lookahead="none"``);
+* ``outcome``: the same search, each match read at its episode's last sub-goal memory
+  (``lookahead="outcome"``);
+* ``start_outcome``: asked with the episode's first frame against the bank's ``start`` memories, each match
+  read at its outcome (``query="episode_start"``, ``lookahead="outcome"``: what the ``pathway`` stage runs);
 * ``goal_memory``: retrieval replaced by an oracle that hands over the memory of the configuration's *last*
   sub-goal (the ``success`` transition: the hand or the object at the hidden goal) from the other demo of the
   same configuration. It needs the configuration's name, so it exists only offline: it measures what the
@@ -83,7 +88,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="a MemoryMattersConfig field the run was made with (e.g. pathway_draws=2)")
-    ap.add_argument("--arms", default="retrieved,goal_memory")
+    ap.add_argument("--arms", default="retrieved,outcome,start_outcome,goal_memory")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/memory_ceiling.json"))
     args = ap.parse_args()
     for stage in ("policy", "hae", "memory"):
@@ -107,7 +112,9 @@ def main() -> None:
         for arm in args.arms.split(","):
             torch.manual_seed(cfg.seed)
             ec = EchoConfig(variant="echo", k_ret=cfg.k_ret, alpha_0=args.alpha, latent_dim=cfg.latent_dim,
-                            consolidate_on_end=False, exclude_same_episode=True)
+                            consolidate_on_end=False, exclude_same_episode=True,
+                            lookahead="outcome" if arm in ("outcome", "start_outcome") else "none",
+                            query="episode_start" if arm == "start_outcome" else "current")
             oracle = GoalMemoryOracle(bank) if arm == "goal_memory" else None
             echo = EchoMemory(hae, policy.config.expert_width, memory=bank, config=ec, retriever=oracle)
             if oracle is not None:

@@ -117,3 +117,65 @@ def test_lookahead_is_validated_and_old_configs_read_the_paper_way():
     old = EchoConfig().to_dict()
     del old["lookahead"]
     assert EchoConfig.from_dict(old).lookahead == "none"
+
+
+def test_episode_start_query_asks_with_the_first_lookup_until_reset(tree):
+    """``query="episode_start"``: every lookup of an episode retrieves for its first looked-up state."""
+    torch.manual_seed(0)
+    hae = HyperbolicAutoencoder(8, latent_dim=DIM - 1, hidden_dim=16, dropout=0.0).eval()
+    cfg = dict(variant="echo", k_ret=3, latent_dim=DIM - 1, heads=1, lookahead="outcome")
+    start = EchoMemory(hae, 8, memory=tree, config=EchoConfig(query="episode_start", **cfg)).eval()
+    now = EchoMemory(hae, 8, memory=tree, config=EchoConfig(**cfg)).eval()
+    g = torch.Generator().manual_seed(3)
+    hs = [torch.randn(1, 2, 8, generator=g) * 3 for _ in range(4)]
+    mask = torch.ones(1, 2, dtype=torch.bool)
+    suffix = torch.zeros(1, 4, 8)
+
+    def ids(echo, states):
+        echo.reset("t", episode_id="new")
+        with torch.no_grad():
+            for h in states:
+                echo.residual(h, mask, suffix)
+        return [tuple(t["ids"]) for t in echo.traces]
+
+    asked_start = ids(start, hs)
+    assert len(set(asked_start)) == 1  # one answer for the whole episode: the first state's
+    asked_now = ids(now, hs)
+    assert asked_now[0] == asked_start[0] and len(set(asked_now)) > 1  # the paper's query follows the state
+    assert ids(start, hs[2:])[0] == asked_now[2]  # reset: the next episode starts from its own first state
+    with pytest.raises(ValueError, match="query must be one of current, episode_start"):
+        EchoConfig(query="first")
+
+
+def test_training_context_asks_with_each_episodes_first_sample(tree):
+    from echo_vla.training.common import sample_context
+
+    hae = HyperbolicAutoencoder(8, latent_dim=DIM - 1, hidden_dim=16, dropout=0.0).eval()
+    echo = EchoMemory(hae, 8, memory=tree, config=EchoConfig(variant="echo", k_ret=3, latent_dim=DIM - 1, heads=1,
+                                                             lookahead="outcome", query="episode_start"))
+    z = torch.from_numpy(tree.table.z[[7, 50, 90, 3, 11]])
+    episode = torch.tensor([0, 0, 0, 1, 1])
+    step = torch.tensor([10, 0, 5, 4, 2])  # episode 0 starts at row 1, episode 1 at row 4
+    _, _, mem_z, valid = sample_context(echo, z, episode, step, 5, ["a", "b"])
+    first = {0: echo.retrieve(z[1:2]), 1: echo.retrieve(z[4:5])}
+    for row, e in enumerate(episode.tolist()):
+        torch.testing.assert_close(mem_z[row], first[e].z[0])
+        assert valid[row].all()
+
+
+def test_memory_entries_can_record_each_episodes_start():
+    from types import SimpleNamespace
+
+    from echo_vla.eval.pipeline import memory_entries
+
+    hae = HyperbolicAutoencoder(8, latent_dim=DIM - 1, hidden_dim=16, dropout=0.0)
+    ep = SimpleNamespace(events=[SimpleNamespace(step=6, name="near_object", description=""),
+                                 SimpleNamespace(step=14, name="success", description="")],
+                         hidden=np.random.default_rng(0).normal(size=(20, 8)).astype(np.float32),
+                         action=np.zeros((20, 2), np.float32), instruction="reach", episode_id="e1", task="reach-v3")
+    plain = memory_entries(hae, [ep], 4)
+    with_start = memory_entries(hae, [ep], 4, start=True)
+    assert [e.step for e in plain] == [6, 14] and [e.step for e in with_start] == [0, 6, 14]
+    assert with_start[0].subgoal == "reach: start" and torch.equal(with_start[1].z, plain[0].z)
+    table = EntryTable.from_entries(with_start)
+    assert outcome_rows(table.episode_id.to_list(), table.step).tolist() == [2, 2, 2]

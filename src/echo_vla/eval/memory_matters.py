@@ -107,6 +107,9 @@ class MemoryMattersConfig:
     # memory, which holds the hidden goal; "none", the matched memory itself (the paper), whose stage the robot
     # is in now (docs/eval.md "Where the goal is lost")
     lookahead: str = "outcome"
+    # which state asks the memory (EchoConfig.query): "episode_start", the episode's first frame, compared with
+    # the banks' "start" memories (the scene as each remembered task was given); "current", the state now
+    query: str = "episode_start"
     max_steps: int = 150
     replan_every: int = 5
     tree_leaf_capacity: int = 32
@@ -126,6 +129,8 @@ class MemoryMattersConfig:
             raise ValueError(f"alphas must be non-empty values in (0, 1], got {self.alphas}")
         if self.lookahead not in ("none", "outcome"):
             raise ValueError(f"lookahead must be 'none' or 'outcome', got {self.lookahead!r}")
+        if self.query not in ("current", "episode_start"):
+            raise ValueError(f"query must be 'current' or 'episode_start', got {self.query!r}")
         if self.demo_noise < 0:
             raise ValueError(f"demo_noise must be >= 0, got {self.demo_noise}")
         unknown = [t for t in self.tasks if not t.endswith("-v3")]
@@ -258,19 +263,26 @@ def with_policy_hidden(policy: Any, episodes: Sequence[Any]) -> list[Any]:
     return out
 
 
-def build_bank_from(path: Path, entries: Sequence[Any], cfg: MemoryMattersConfig) -> Any:
-    """A consolidated bank (full ECHO) holding ``entries``."""
+def tree_config(cfg: MemoryMattersConfig) -> Any:
+    """The banks' tree settings. No de-duplication: two demos of one configuration start from the same frame,
+    and merging their identical ``start`` memories would keep one episode's link to its outcome and drop the
+    other's (half the pathway's training lookups then found only their own, excluded, episode)."""
     from echo_vla.memory import ConeTreeConfig
 
+    return ConeTreeConfig(leaf_capacity=cfg.tree_leaf_capacity, min_split_size=cfg.tree_min_split, seed=cfg.seed,
+                          dedup_dist=0.0)
+
+
+def build_bank_from(path: Path, entries: Sequence[Any], cfg: MemoryMattersConfig) -> Any:
+    """A consolidated bank (full ECHO) holding ``entries``."""
     from .pipeline import build_bank
 
-    tree_cfg = ConeTreeConfig(leaf_capacity=cfg.tree_leaf_capacity, min_split_size=cfg.tree_min_split, seed=cfg.seed)
-    return build_bank(path, entries, consolidate=True, config=tree_cfg)
+    return build_bank(path, entries, consolidate=True, config=tree_config(cfg))
 
 
 def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_configs: dict[str, str], *, k: int,
                         every: int, beam_width: int = 3, rank: str = "distance",
-                        lookahead: str = "none") -> dict[str, Any]:
+                        lookahead: str = "none", query: str = "current") -> dict[str, Any]:
     """How often retrieval from a query state finds memories of the same configuration (from another
     episode), top-1 and among the top ``k``, overall and per stage (the sub-goal the episode heads for); and how
     often it finds the configuration's *goal memory* (the last sub-goal memory of another episode of the same
@@ -279,7 +291,8 @@ def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_conf
     Queries are the states an online lookup would see: every ``every`` steps of each episode. ``rank``: the
     cone tree's ranking ("phi", "distance"), or "exact" for exact Lorentz kNN over the bank. ``lookahead``:
     "outcome" wraps the retriever in :class:`~echo_vla.memory.OutcomeRetriever` (what ``EchoConfig.lookahead``
-    does online).
+    does online). ``query``: "episode_start" asks every lookup with the episode's first frame
+    (``EchoConfig.query``).
     """
     from echo_vla.memory import ConeTreeRetriever, HyperbolicKNN, OutcomeRetriever, outcome_rows
 
@@ -288,6 +301,8 @@ def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_conf
         retr = OutcomeRetriever(retr)
     elif lookahead != "none":
         raise ValueError(f"lookahead must be 'none' or 'outcome', got {lookahead!r}")
+    if query not in ("current", "episode_start"):
+        raise ValueError(f"query must be 'current' or 'episode_start', got {query!r}")
     table = bank.tree.table
     ids = table.ids.to_list()
     goal_ids = {ids[r] for r in set(outcome_rows(table.episode_id.to_list(), table.step).tolist())}
@@ -299,6 +314,8 @@ def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_conf
             events = sorted(ep.events, key=lambda e: e.step)
             steps = list(range(0, ep.state.shape[0], every))
             z = hae.encode(torch.from_numpy(ep.hidden[steps])).float()
+            if query == "episode_start":
+                z = z[:1].expand(len(steps), -1)
             for t, q in zip(steps, z, strict=True):
                 res = retr.search(q, 2 * k)
                 hit_ids = [e.id for e in res.entries[0] if e.episode_id != ep.episode_id][:k]
@@ -316,7 +333,7 @@ def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_conf
     n = max(tot["n"], 1)
     return {"top1_same_config": tot["top1"] / n, "topk_same_config": tot["topk"] / n,
             "top1_goal_memory": tot["goal1"] / n, "topk_goal_memory": tot["goalk"] / n, "k": k,
-            "lookahead": lookahead, "lookups": tot["n"], "by_stage": stages}
+            "lookahead": lookahead, "query": query, "lookups": tot["n"], "by_stage": stages}
 
 
 # ---------------------------------------------------------------------------------------------- rollouts
@@ -438,8 +455,10 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     horizon = policy.config.chunk_size
 
     def bank_entries(model: Any) -> dict[str, list[Any]]:
-        ent = {role: memory_entries(model, hidden[role], horizon) for role in ("pathway", "val", "eval", "wrong")}
-        ent["pathway"] += memory_entries(model, extra_pathway, horizon)
+        start = cfg.query == "episode_start"
+        ent = {role: memory_entries(model, hidden[role], horizon, start=start)
+               for role in ("pathway", "val", "eval", "wrong")}
+        ent["pathway"] += memory_entries(model, extra_pathway, horizon, start=start)
         return ent
 
     def memory_stage(d: Path) -> dict[str, Any]:
@@ -455,8 +474,8 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                 bank.close()
         return out
 
-    runner.run("memory", {"leaf": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split,
-                          "draws": cfg.pathway_draws}, memory_stage,
+    runner.run("memory", {"leaf": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split, "dedup": 0.0,
+                          "draws": cfg.pathway_draws, "start": cfg.query == "episode_start"}, memory_stage,
                after=("hae",))
 
     def open_bank(name: str, parent: str = "first_frame") -> Any:
@@ -469,24 +488,27 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     #    attribute the change to the HAE and to the ranking ------------------------------------------------
     def precision_stage(d: Path) -> dict[str, Any]:
         out = {}
-        rows = (("before", "instruction", "phi", "none"),
-                ("instruction_hae_distance", "instruction", "distance", "none"),
-                ("first_frame_hae_phi", "first_frame", "phi", "none"),
-                ("first_frame_hae_distance", "first_frame", "distance", "none"),
-                ("first_frame_hae_exact", "first_frame", "exact", "none"),
-                ("after", "first_frame", "distance", cfg.lookahead))
-        for label, parent, rank, lookahead in rows:
+        rows = (("before", "instruction", "phi", "none", "current"),
+                ("instruction_hae_distance", "instruction", "distance", "none", "current"),
+                ("first_frame_hae_phi", "first_frame", "phi", "none", "current"),
+                ("first_frame_hae_distance", "first_frame", "distance", "none", "current"),
+                ("first_frame_hae_exact", "first_frame", "exact", "none", "current"),
+                ("first_frame_hae_outcome", "first_frame", "distance", "outcome", "current"),
+                ("after", "first_frame", "distance", cfg.lookahead, cfg.query))
+        for label, parent, rank, lookahead, query in rows:
             bank = open_bank("train", parent)
             try:
                 configs = _bank_configs(bank)
                 out[label] = {"parent": parent, "rank": rank,
                               **retrieval_precision(haes[parent], bank, hidden["val"], configs, k=cfg.k_ret,
-                                                    every=cfg.replan_every, rank=rank, lookahead=lookahead)}
+                                                    every=cfg.replan_every, rank=rank, lookahead=lookahead,
+                                                    query=query)}
             finally:
                 bank.close()
         return out
 
-    runner.run("precision", {"k": cfg.k_ret, "every": cfg.replan_every, "rows": 6, "lookahead": cfg.lookahead},
+    runner.run("precision", {"k": cfg.k_ret, "every": cfg.replan_every, "rows": 7, "lookahead": cfg.lookahead,
+                             "query": cfg.query},
                precision_stage,
                after=("memory",))
 
@@ -524,7 +546,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                 "short_term": {"alpha_0": chosen, "val_loss": hist["val_loss"][-1]}}
 
     runner.run("pathway", {"steps": cfg.pathway_steps, "draws": cfg.pathway_draws, "module_lr": cfg.pathway_module_lr, "alphas": cfg.alphas,
-                           "k": cfg.k_ret, "rank": "distance", "lookahead": cfg.lookahead,
+                           "k": cfg.k_ret, "rank": "distance", "lookahead": cfg.lookahead, "query": cfg.query,
                            "select": "val_success", "vanilla_val": True}, pathway_stage, after=("memory",))
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
     paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
@@ -586,7 +608,8 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     def lifelong_stage(d: Path) -> dict[str, Any]:
         return run_lifelong(policy, hae, lambda name, mem: load_echo(name, mem), d, cfg, chosen)
 
-    runner.run("lifelong", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen},
+    runner.run("lifelong", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen,
+                            "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0},
                lifelong_stage, after=("pathway",))
 
     sweep = runner.records["pathway"].summary["sweep"]
@@ -643,6 +666,7 @@ def _echo(hae: Any, policy: Any, bank: Any, variant: str, alpha: float, cfg: Mem
     from echo_vla.fusion import EchoConfig, EchoMemory
 
     ec = EchoConfig(variant=variant, k_ret=cfg.k_ret, alpha_0=alpha, latent_dim=cfg.latent_dim, lookahead=cfg.lookahead,
+                    query=cfg.query,
                     consolidate_on_end=False, exclude_same_episode=True,
                     short_term_attention=variant == "short_term")
     return EchoMemory(hae, policy.config.expert_width, memory=bank, config=ec)
@@ -735,13 +759,11 @@ def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], ou
     round, its verified successes are committed to the bank and consolidated (the robot's idle time), so
     trial k can use the memories of trials 1..k-1. The bank starts empty: on trial 1 ECHO finds nothing and
     injects nothing. Vanilla and the short-term control run the same episodes: the flat lines."""
-    from echo_vla.memory import ConeTreeConfig
     from echo_vla.memory.store import MemoryBank
 
     from .pipeline import memory_entries, usable
 
-    tree_cfg = ConeTreeConfig(leaf_capacity=cfg.tree_leaf_capacity, min_split_size=cfg.tree_min_split, seed=cfg.seed)
-    bank = MemoryBank.create(out / "bank", int(cfg.latent_dim) + 1, config=tree_cfg)
+    bank = MemoryBank.create(out / "bank", int(cfg.latent_dim) + 1, config=tree_config(cfg))
     start_entries = len(bank.tree)
     arms = {"vanilla": lambda: None, "short_term": lambda: load_echo("short_term", None),
             "echo": lambda: load_echo(f"echo_alpha{alpha:g}", bank)}
@@ -764,7 +786,8 @@ def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], ou
                         if arm == "echo":
                             good = usable(eps)
                             for ep in good:  # the online loop: pool, then commit after the consistency check
-                                bank.append_many(memory_entries(hae, [ep], policy.config.chunk_size))
+                                bank.append_many(memory_entries(hae, [ep], policy.config.chunk_size,
+                                                                start=cfg.query == "episode_start"))
                                 bank.commit(ep.episode_id)
                             added += len(good)
                 report = bank.consolidate()  # idle time between rounds

@@ -89,8 +89,12 @@ def action_chunk(ep: Episode, t: int, horizon: int) -> np.ndarray:
 
 
 @torch.no_grad()
-def memory_entries(hae: Any, episodes: Sequence[Episode], horizon: int) -> list[Any]:
-    """One ``MemoryEntry`` per sub-goal transition of each usable episode, encoded by ``hae``."""
+def memory_entries(hae: Any, episodes: Sequence[Episode], horizon: int, *, start: bool = False) -> list[Any]:
+    """One ``MemoryEntry`` per sub-goal transition of each usable episode, encoded by ``hae``.
+
+    ``start``: also one ``"start"`` entry per episode, its first frame (the scene as the task was given, step
+    0): what ``EchoConfig.query="episode_start"`` compares a new episode's first frame with.
+    """
     from echo_vla.memory import MemoryEntry
 
     hae.eval()
@@ -99,13 +103,14 @@ def memory_entries(hae: Any, episodes: Sequence[Episode], horizon: int) -> list[
         events = sorted(ep.events, key=lambda e: e.step)
         if not events:
             continue
-        h = torch.from_numpy(np.stack([ep.hidden[ev.step] for ev in events]))
-        z = hae.encode(h).float()
-        for ev, zi in zip(events, z, strict=True):
+        steps = ([0] if start else []) + [int(ev.step) for ev in events]
+        texts = ([f"{ep.instruction}: start"] if start else []) + [subgoal_text(ep, ev) for ev in events]
+        z = hae.encode(torch.from_numpy(np.stack([ep.hidden[t] for t in steps]))).float()
+        for t, text, zi in zip(steps, texts, z, strict=True):
             out.append(MemoryEntry(
-                z=zi, instruction=ep.instruction, subgoal=subgoal_text(ep, ev),
-                actions=torch.from_numpy(action_chunk(ep, ev.step, horizon)), episode_id=ep.episode_id or "",
-                step=int(ev.step), source=ep.task,
+                z=zi, instruction=ep.instruction, subgoal=text,
+                actions=torch.from_numpy(action_chunk(ep, t, horizon)), episode_id=ep.episode_id or "",
+                step=t, source=ep.task,
             ))
     return out
 

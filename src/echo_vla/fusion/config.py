@@ -10,6 +10,7 @@ VARIANTS = ("vanilla", "short_term", "flat_knn", "hyperbolic_knn", "cone_tree", 
 
 # variant -> which retriever it searches the memory bank with
 LOOKAHEAD_MODES = ("none", "outcome")
+QUERY_MODES = ("current", "episode_start")
 
 RETRIEVER_OF = {"flat_knn": "euclidean", "hyperbolic_knn": "hyperbolic", "cone_tree": "cone_tree", "echo": "cone_tree"}
 
@@ -41,6 +42,10 @@ class EchoConfig:
     # which memory a match reads: "none" the matched sub-goal memory itself (the paper), "outcome" the last
     # sub-goal memory of the matched episode (memory.OutcomeRetriever; a departure, docs/architecture.md)
     lookahead: str = "none"
+    # which latent state queries the long-term memory: "current" z_t (the paper), or "episode_start" z_1, the
+    # episode's first looked-up state (the scene as the task was given: compared with the bank's "start"
+    # memories, eval.pipeline.memory_entries(start=True)); a departure, docs/architecture.md
+    query: str = "current"
     alpha_0: float = 0.03  # App. D.2
     synthesis: bool = True  # one synthesised slot (Eq. 6); a learned null slot when off
     latent_dim: int = 512  # n (App. A.2); must match the HAE
@@ -64,6 +69,8 @@ class EchoConfig:
             raise ValueError(f"rank must be 'phi' or 'distance', got {self.rank!r}")
         if self.lookahead not in LOOKAHEAD_MODES:
             raise ValueError(f"lookahead must be one of {', '.join(LOOKAHEAD_MODES)}, got {self.lookahead!r}")
+        if self.query not in QUERY_MODES:
+            raise ValueError(f"query must be one of {', '.join(QUERY_MODES)}, got {self.query!r}")
         if not 0.0 <= self.alpha_0 <= 1.0:
             raise ValueError(f"alpha_0 must be in [0, 1], got {self.alpha_0}")
         if self.latent_dim % self.heads:

@@ -351,6 +351,8 @@ class EchoMemory(nn.Module):
         self.traces = []
         self.pending = []
         self._lookups = 0
+        self._start: tuple[Any, Any] | None = None  # (z_1, log0 z_1) of this episode
+        self._start = None
 
     def _backend(self, h: torch.Tensor) -> StepBackend:
         """The numpy backend for one query without autograd, where it applies; else the torch one (batches,
@@ -379,13 +381,16 @@ class EchoMemory(nn.Module):
         q = ops.logmap0(z)
         if len(self.buffer) and self.buffer._items[-1].shape[0] != B:
             self.buffer.reset()  # a different batch is a different rollout
+            self._start = None
+        if self._start is None:
+            self._start = (z, q)  # the episode's first looked-up state (EchoConfig.query="episode_start")
         z_short = ops.push(self.buffer, z, q)
         t1 = time.perf_counter()
         mem = valid = None
         if cfg.attends_buffer:
             mem, valid = self.buffer_slots(B, z.shape[-1])
         elif cfg.uses_retrieval:
-            found = self._retrieve(ops, z, q)
+            found = self._retrieve(ops, *(self._start if cfg.query == "episode_start" else (z, q)))
             mem, valid = found.z, found.valid
             trace.update(ids=found.ids[0] if B == 1 else found.ids, scores=_trace_value(found.scores, B),
                          retrieval=found.traces[0] if B == 1 else found.traces)

@@ -22,7 +22,8 @@ def sample_context(echo: EchoMemory, z: torch.Tensor, episode: torch.Tensor, ste
     and frame; ``z_short``: the short-term buffer over the frames looked up at (every ``stride``) before it
     in the same episode; ``mem_z [N, K, n+1]``/``mem_valid [N, K]``: the buffer's slots for the variants that
     attend it, the memories retrieved for ``z`` for the retrieval variants (each episode excluding itself by
-    its name ``episode_names[e]``), None for the others."""
+    its name ``episode_names[e]``; with ``EchoConfig.query="episode_start"`` for the ``z`` of the episode's
+    earliest sample, as online), None for the others."""
     cfg = echo.config
     z_short = short_term_means(z, episode, step, stride, cfg.short_term_len, c=echo.c)
     mem_z = mem_valid = None
@@ -36,7 +37,11 @@ def sample_context(echo: EchoMemory, z: torch.Tensor, episode: torch.Tensor, ste
             for e in torch.unique(episode).tolist():
                 rows = torch.nonzero(episode == e).flatten()
                 echo.episode_id = episode_names[e]  # exclude_same_episode filters on this
-                found = echo.retrieve(z[rows])
+                if cfg.query == "episode_start":  # every sample asks with its episode's first frame
+                    first = rows[torch.argmin(step[rows])]
+                    found = echo.retrieve(z[first : first + 1].expand(len(rows), -1))
+                else:
+                    found = echo.retrieve(z[rows])
                 mem_z[rows], mem_valid[rows] = found.z, found.valid
         finally:
             echo.episode_id = saved
