@@ -295,6 +295,21 @@ def test_memory_commit_discard_and_failed_requests(tmp_path):
     reopened.close()
 
 
+def test_episode_start_query_records_the_first_frame_as_a_start_memory(tmp_path):
+    """With ``EchoConfig.query="episode_start"`` the session records each episode's first frame as a "start"
+    memory (what later episodes' first frames are compared with), committed with the episode."""
+    policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
+    echo.config.query, echo.config.lookahead = "episode_start", "outcome"
+    service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
+    with BackgroundServer(service, ServerConfig(port=0)) as srv:
+        with PolicyClient(srv.url) as client:
+            client.infer(wire(0))
+            client.infer(dict(wire(1), subgoal="grasp bowl"))
+            summary = client.end_episode(True)
+            kept = [bank.get(i) for i in summary["entry_ids"]]
+    assert [(e.subgoal, e.step) for e in kept] == [("start", 0), ("grasp bowl", 1)]
+
+
 def test_gripper_judge_records_grasp_and_release(tmp_path):
     policy, echo, bank = echo_parts(tmp_path, variant="cone_tree")
     service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="gripper")

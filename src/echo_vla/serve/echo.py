@@ -738,6 +738,8 @@ class EchoSession(SwapsEpisodes):
             tracker = self.tracker
             if self.echo is not None:
                 tracker, names = self._transitions(state, obs.get(SUBGOAL_KEY))
+                if self.steps == 0 and self.echo.config.query == "episode_start":
+                    names = ["start", *names]  # what a later episode's first frame is compared with
                 for name in names:  # durable in the pool when this returns; committed only on success
                     entry = self.echo.record_transition(row.h_last, name, row.actions, step=self.steps)
                     self.recorded.append(entry.id)
