@@ -67,6 +67,7 @@ ENV_KWARGS = {"hide_goal": True, "initial_obs": True}
 STATE_DIM = 57  # 39-d observation (goal zeroed) + the 18-d first frame
 ARMS = ("vanilla", "short_term", "echo", "wrong_memory", "echo_paper_alpha")
 PAPER_ALPHA = 0.03
+PRECISION_K = 4  # retrieval precision is reported top-1 and top-4, whatever k_ret the pathway uses
 
 
 @dataclass
@@ -99,10 +100,15 @@ class MemoryMattersConfig:
     hae_contrast: float = 0.1
     latent_dim: int = 512
     hae_hidden: int = 256
-    pathway_steps: int = 800
+    # with the goal memory retrieved, the validation loss after 800 steps was 0.171 at lr 3e-4 / alpha_0 1 and
+    # 0.178 at lr 1e-3 / alpha_0 0.3 (the oracle's: 0.170 / 0.176; benchmarks/memory_ceiling.py, val configurations)
+    pathway_steps: int = 1200
+    pathway_lr: float = 3e-4
     pathway_module_lr: float | None = None  # PathwayTrainConfig.module_lr (alignment, gate, null slot)
     alphas: tuple[float, ...] = (0.03, 0.3, 1.0)
-    k_ret: int = 4
+    # one memory: asked with the start, the top-1 is the configuration's own goal memory in 98% of validation
+    # lookups, and the next ones are other configurations' goals that attention cannot tell apart
+    k_ret: int = 1
     # the memory a retrieval match reads (EchoConfig.lookahead): "outcome", the matched episode's last sub-goal
     # memory, which holds the hidden goal; "none", the matched memory itself (the paper), whose stage the robot
     # is in now (docs/eval.md "Where the goal is lost")
@@ -500,14 +506,14 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
             try:
                 configs = _bank_configs(bank)
                 out[label] = {"parent": parent, "rank": rank,
-                              **retrieval_precision(haes[parent], bank, hidden["val"], configs, k=cfg.k_ret,
+                              **retrieval_precision(haes[parent], bank, hidden["val"], configs, k=PRECISION_K,
                                                     every=cfg.replan_every, rank=rank, lookahead=lookahead,
                                                     query=query)}
             finally:
                 bank.close()
         return out
 
-    runner.run("precision", {"k": cfg.k_ret, "every": cfg.replan_every, "rows": 7, "lookahead": cfg.lookahead,
+    runner.run("precision", {"k": PRECISION_K, "every": cfg.replan_every, "rows": 7, "lookahead": cfg.lookahead,
                              "query": cfg.query},
                precision_stage,
                after=("memory",))
@@ -545,7 +551,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
         return {"sweep": sweep, "chosen_alpha": chosen, "vanilla_val": base,
                 "short_term": {"alpha_0": chosen, "val_loss": hist["val_loss"][-1]}}
 
-    runner.run("pathway", {"steps": cfg.pathway_steps, "draws": cfg.pathway_draws, "module_lr": cfg.pathway_module_lr, "alphas": cfg.alphas,
+    runner.run("pathway", {"steps": cfg.pathway_steps, "lr": cfg.pathway_lr, "draws": cfg.pathway_draws, "module_lr": cfg.pathway_module_lr, "alphas": cfg.alphas,
                            "k": cfg.k_ret, "rank": "distance", "lookahead": cfg.lookahead, "query": cfg.query,
                            "select": "val_success", "vanilla_val": True}, pathway_stage, after=("memory",))
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
@@ -658,8 +664,8 @@ def _rollout_successes(policy: Any, echo: Any, role: str, cfg: MemoryMattersConf
 def _ptc(cfg: MemoryMattersConfig) -> Any:
     from echo_vla.training import PathwayTrainConfig
 
-    return PathwayTrainConfig(steps=cfg.pathway_steps, seed=cfg.seed, stride=cfg.replan_every, eval_every=200,
-                              module_lr=cfg.pathway_module_lr)
+    return PathwayTrainConfig(steps=cfg.pathway_steps, lr=cfg.pathway_lr, seed=cfg.seed, stride=cfg.replan_every,
+                              eval_every=200, module_lr=cfg.pathway_module_lr)
 
 
 def _echo(hae: Any, policy: Any, bank: Any, variant: str, alpha: float, cfg: MemoryMattersConfig) -> Any:
