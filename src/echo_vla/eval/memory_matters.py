@@ -36,6 +36,11 @@ alpha_0 = 0.03).
   lookup state of the episode is a child, and a weak contrastive parent-child term (``hae_contrast``) teaches
   a child to be nearer its own scene than other scenes' children;
 * the cone tree ranks children by distance (``EchoConfig.rank``), not by phi;
+* the memory is asked with the episode's first frame (``EchoConfig.query="episode_start"``, compared with the
+  ``start`` memory every stored episode carries) and each match is read at its outcome, the last sub-goal
+  memory of the matched episode (``EchoConfig.lookahead="outcome"``), one memory per lookup (``k_ret = 1``):
+  the goal lives only in that memory (docs/eval.md "Asking for the goal memory"); the banks do not
+  de-duplicate (:func:`tree_config`);
 * alpha_0 is picked on the validation configurations by a sweep that retrains the pathway at each value (the
   paper's 0.03 is reported beside it).
 """
