@@ -138,10 +138,7 @@ class MemoryMattersConfig:
             raise ValueError("eval_draws must be >= 1 and lifelong_trials >= 2 (a curve needs two points)")
         if not self.alphas or any(not 0 < a <= 1 for a in self.alphas):
             raise ValueError(f"alphas must be non-empty values in (0, 1], got {self.alphas}")
-        if self.lookahead not in ("none", "outcome"):
-            raise ValueError(f"lookahead must be 'none' or 'outcome', got {self.lookahead!r}")
-        if self.query not in ("current", "episode_start"):
-            raise ValueError(f"query must be 'current' or 'episode_start', got {self.query!r}")
+        _check_retrieval_modes(self.lookahead, self.query)
         if self.demo_noise < 0:
             raise ValueError(f"demo_noise must be >= 0, got {self.demo_noise}")
         unknown = [t for t in self.tasks if not t.endswith("-v3")]
@@ -184,6 +181,15 @@ class MemoryMattersConfig:
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+def _check_retrieval_modes(lookahead: str, query: str) -> None:
+    from echo_vla.fusion.config import LOOKAHEAD_MODES, QUERY_MODES
+
+    if lookahead not in LOOKAHEAD_MODES:
+        raise ValueError(f"lookahead must be 'none' or 'outcome', got {lookahead!r}")
+    if query not in QUERY_MODES:
+        raise ValueError(f"query must be 'current' or 'episode_start', got {query!r}")
+
+
 SEP = "__"  # episode ids are file names: no "/"
 
 
@@ -308,12 +314,9 @@ def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_conf
     from echo_vla.memory import ConeTreeRetriever, HyperbolicKNN, OutcomeRetriever, outcome_rows
 
     retr = HyperbolicKNN(bank) if rank == "exact" else ConeTreeRetriever(bank, beam_width=beam_width, rank=rank)
+    _check_retrieval_modes(lookahead, query)
     if lookahead == "outcome":
         retr = OutcomeRetriever(retr)
-    elif lookahead != "none":
-        raise ValueError(f"lookahead must be 'none' or 'outcome', got {lookahead!r}")
-    if query not in ("current", "episode_start"):
-        raise ValueError(f"query must be 'current' or 'episode_start', got {query!r}")
     table = bank.tree.table
     ids = table.ids.to_list()
     goal_ids = {ids[r] for r in set(outcome_rows(table.episode_id.to_list(), table.step).tolist())}
@@ -324,11 +327,10 @@ def retrieval_precision(hae: Any, bank: Any, episodes: Sequence[Any], entry_conf
             own = config_of_episode(ep.episode_id)
             events = sorted(ep.events, key=lambda e: e.step)
             steps = list(range(0, ep.state.shape[0], every))
-            z = hae.encode(torch.from_numpy(ep.hidden[steps])).float()
-            if query == "episode_start":
-                z = z[:1].expand(len(steps), -1)
-            for t, q in zip(steps, z, strict=True):
-                res = retr.search(q, 2 * k)
+            asks = steps[:1] if query == "episode_start" else steps  # the start asks once for the whole episode
+            z = hae.encode(torch.from_numpy(ep.hidden[asks])).float()
+            results = [retr.search(q, 2 * k) for q in z] * (len(steps) // len(asks))
+            for t, res in zip(steps, results, strict=True):
                 hit_ids = [e.id for e in res.entries[0] if e.episode_id != ep.episode_id][:k]
                 same = [entry_configs.get(i, "") == own for i in hit_ids]
                 goal = [s and i in goal_ids for s, i in zip(same, hit_ids, strict=True)]

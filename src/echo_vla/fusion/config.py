@@ -8,10 +8,10 @@ from typing import Any
 # Table 3, in the paper's order.
 VARIANTS = ("vanilla", "short_term", "flat_knn", "hyperbolic_knn", "cone_tree", "echo")
 
-# variant -> which retriever it searches the memory bank with
-LOOKAHEAD_MODES = ("none", "outcome")
-QUERY_MODES = ("current", "episode_start")
+LOOKAHEAD_MODES = ("none", "outcome")  # EchoConfig.lookahead
+QUERY_MODES = ("current", "episode_start")  # EchoConfig.query
 
+# variant -> which retriever it searches the memory bank with
 RETRIEVER_OF = {"flat_knn": "euclidean", "hyperbolic_knn": "hyperbolic", "cone_tree": "cone_tree", "echo": "cone_tree"}
 
 

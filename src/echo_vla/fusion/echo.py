@@ -155,6 +155,8 @@ class EchoMemory(nn.Module):
         self.traces: list[dict] = []
         self.pending: list[Any] = []  # entries recorded this episode (also appended to a bank's pool)
         self._lookups = 0
+        # EchoConfig.query="episode_start": (z_1, log0 z_1, its retrieval, the retriever it came from)
+        self._start: tuple[Any, Any, Retrieved | None, Any] | None = None
         # run a single query without autograd on numpy (same numbers as the torch pathway, to float32
         # rounding); False forces the torch pathway everywhere
         self.fast_inference = True
@@ -242,6 +244,17 @@ class EchoMemory(nn.Module):
         hits: list[Hit] = [self._search_row(retr, row) for row in ops.queries(z_query)]
         mem, valid, scores = ops.pad(hits, cfg.k_ret, z.shape[-1])
         return Retrieved(mem, valid, scores, [h[2] for h in hits], [h[3] for h in hits])
+
+    def _start_retrieval(self, ops: StepBackend) -> Retrieved:
+        """``query="episode_start"``: the episode's first state asks once; it asks again only when the retriever
+        changes (a bank that was committed to or consolidated) or the backend does."""
+        retr = self.retriever
+        z1, q1, found, seen = self._start
+        key = (id(retr), self._retriever_key, type(ops))
+        if found is None or seen != key:
+            found = self._retrieve(ops, z1, q1)
+            self._start = (z1, q1, found, key)
+        return found
 
     def _search_row(self, retr: Any, q: torch.Tensor) -> tuple[np.ndarray, np.ndarray, list[str], dict]:
         """One query's hits, at most K_ret: ``(vectors [m, n+1], scores [m], ids, retriever trace)`` (float32
@@ -351,7 +364,6 @@ class EchoMemory(nn.Module):
         self.traces = []
         self.pending = []
         self._lookups = 0
-        self._start: tuple[Any, Any] | None = None  # (z_1, log0 z_1) of this episode
         self._start = None
 
     def _backend(self, h: torch.Tensor) -> StepBackend:
@@ -383,14 +395,14 @@ class EchoMemory(nn.Module):
             self.buffer.reset()  # a different batch is a different rollout
             self._start = None
         if self._start is None:
-            self._start = (z, q)  # the episode's first looked-up state (EchoConfig.query="episode_start")
+            self._start = (z, q, None, None)  # the episode's first looked-up state
         z_short = ops.push(self.buffer, z, q)
         t1 = time.perf_counter()
         mem = valid = None
         if cfg.attends_buffer:
             mem, valid = self.buffer_slots(B, z.shape[-1])
         elif cfg.uses_retrieval:
-            found = self._retrieve(ops, *(self._start if cfg.query == "episode_start" else (z, q)))
+            found = self._start_retrieval(ops) if cfg.query == "episode_start" else self._retrieve(ops, z, q)
             mem, valid = found.z, found.valid
             trace.update(ids=found.ids[0] if B == 1 else found.ids, scores=_trace_value(found.scores, B),
                          retrieval=found.traces[0] if B == 1 else found.traces)

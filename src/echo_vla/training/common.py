@@ -37,12 +37,12 @@ def sample_context(echo: EchoMemory, z: torch.Tensor, episode: torch.Tensor, ste
             for e in torch.unique(episode).tolist():
                 rows = torch.nonzero(episode == e).flatten()
                 echo.episode_id = episode_names[e]  # exclude_same_episode filters on this
-                if cfg.query == "episode_start":  # every sample asks with its episode's first frame
+                if cfg.query == "episode_start":  # every sample asks with its episode's first frame: one search
                     first = rows[torch.argmin(step[rows])]
-                    found = echo.retrieve(z[first : first + 1].expand(len(rows), -1))
+                    found = echo.retrieve(z[first : first + 1])
                 else:
                     found = echo.retrieve(z[rows])
-                mem_z[rows], mem_valid[rows] = found.z, found.valid
+                mem_z[rows], mem_valid[rows] = found.z, found.valid  # one row broadcasts over the episode
         finally:
             echo.episode_id = saved
     return z, z_short, mem_z, mem_valid
