@@ -10,6 +10,9 @@ validation flow-matching loss on the ``val`` configurations:
   (``lookahead="outcome"``);
 * ``start_outcome``: asked with the episode's first frame against the bank's ``start`` memories, each match
   read at its outcome (``query="episode_start"``, ``lookahead="outcome"``: what the ``pathway`` stage runs);
+* ``start_match``: ``start_outcome`` with s_t taken from the start match at temperature ``--match-tau``
+  (``EchoConfig.match_tau``): a lookup whose best start match is another configuration injects (almost)
+  nothing;
 * ``goal_memory``: retrieval replaced by an oracle that hands over the memory of the configuration's *last*
   sub-goal (the ``success`` transition: the hand or the object at the hidden goal) from the other demo of the
   same configuration. It needs the configuration's name, so it exists only offline: it measures what the
@@ -88,7 +91,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="a MemoryMattersConfig field the run was made with (e.g. pathway_draws=2)")
-    ap.add_argument("--arms", default="retrieved,outcome,start_outcome,goal_memory")
+    ap.add_argument("--arms", default="retrieved,outcome,start_outcome,start_match,goal_memory")
+    ap.add_argument("--match-tau", type=float, default=1e-3, help="EchoConfig.match_tau of the start_match arm")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/memory_ceiling.json"))
     args = ap.parse_args()
     for stage in ("policy", "hae", "memory"):
@@ -113,8 +117,9 @@ def main() -> None:
             torch.manual_seed(cfg.seed)
             ec = EchoConfig(variant="echo", k_ret=cfg.k_ret, alpha_0=args.alpha, latent_dim=cfg.latent_dim,
                             consolidate_on_end=False, exclude_same_episode=True,
-                            lookahead="outcome" if arm in ("outcome", "start_outcome") else "none",
-                            query="episode_start" if arm == "start_outcome" else "current")
+                            lookahead="outcome" if arm in ("outcome", "start_outcome", "start_match") else "none",
+                            query="episode_start" if arm in ("start_outcome", "start_match") else "current",
+                            match_tau=args.match_tau if arm == "start_match" else None)
             oracle = GoalMemoryOracle(bank) if arm == "goal_memory" else None
             echo = EchoMemory(hae, policy.config.expert_width, memory=bank, config=ec, retriever=oracle)
             if oracle is not None:

@@ -156,10 +156,11 @@ def test_training_context_asks_with_each_episodes_first_sample(tree):
     z = torch.from_numpy(tree.table.z[[7, 50, 90, 3, 11]])
     episode = torch.tensor([0, 0, 0, 1, 1])
     step = torch.tensor([10, 0, 5, 4, 2])  # episode 0 starts at row 1, episode 1 at row 4
-    _, _, mem_z, valid = sample_context(echo, z, episode, step, 5, ["a", "b"])
+    _, _, mem_z, valid, scores = sample_context(echo, z, episode, step, 5, ["a", "b"])
     first = {0: echo.retrieve(z[1:2]), 1: echo.retrieve(z[4:5])}
     for row, e in enumerate(episode.tolist()):
         torch.testing.assert_close(mem_z[row], first[e].z[0])
+        torch.testing.assert_close(scores[row], first[e].scores[0])
         assert valid[row].all()
 
 

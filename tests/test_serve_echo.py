@@ -225,11 +225,17 @@ def test_fresh_pathway_leaves_actions_unchanged(tmp_path):
     assert service.closed and bank._closed
 
 
-@pytest.mark.parametrize("variant", ["short_term", "echo"])
+@pytest.mark.parametrize("variant", ["short_term", "echo", "echo_start"])
 def test_each_robot_gets_its_own_memory_state_in_a_batch(tmp_path, variant):
+    """Batched rows equal each robot's own EchoMemory; "echo_start": every lookup asks with the robot's own
+    episode start (``query="episode_start"``) and s_t comes from that match (``match_tau``)."""
     import threading
 
-    policy, echo, bank = echo_parts(tmp_path, variant=variant, proj_scale=0.5, prefill=24)
+    start = variant == "echo_start"
+    policy, echo, bank = echo_parts(tmp_path, variant="echo" if start else variant, proj_scale=0.5,
+                                    prefill=80 if start else 24)
+    if start:
+        echo.config.query, echo.config.lookahead, echo.config.match_tau = "episode_start", "outcome", 1.0
     prompts = ["put the bowl on the plate", "open the top drawer", "turn on the stove"]
     seqs = {p: [wire(k + 3 * i, p)["observation/state"] for k in range(4)] for i, p in enumerate(prompts)}
     want = {p: local_echo_episode(policy, echo, seqs[p], p, 0) for p in prompts}
@@ -255,8 +261,11 @@ def test_each_robot_gets_its_own_memory_state_in_a_batch(tmp_path, variant):
     assert service.batcher.rows > service.batcher.batches  # some batches held several robots
     sessions_traces = [t for t in service.router.sessions if getattr(t, "echo", None) is not None]
     assert sessions_traces and all(len(s.echo.traces) == 4 for s in sessions_traces)
-    if variant == "echo":
+    if variant != "short_term":
         assert all(len(s.echo.traces[-1]["ids"]) == 2 for s in sessions_traces)  # k_ret memories retrieved
+    if start:  # one answer per episode, the first frame's; the robots' first frames differ, and so do theirs
+        assert all(len({tuple(t["ids"]) for t in s.echo.traces}) == 1 for s in sessions_traces)
+        assert len({tuple(s.echo.traces[0]["ids"]) for s in sessions_traces}) > 1
     for p in prompts:
         for g, w in zip(got[p], want[p], strict=True):
             np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)

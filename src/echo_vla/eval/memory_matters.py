@@ -121,6 +121,11 @@ class MemoryMattersConfig:
     # which state asks the memory (EchoConfig.query): "episode_start", the episode's first frame, compared with
     # the banks' "start" memories (the scene as each remembered task was given); "current", the state now
     query: str = "episode_start"
+    # s_t from the start match at this temperature (EchoConfig.match_tau): in the training bank two episodes of
+    # one configuration start d_L = 0 apart and the nearest start of another configuration >= 0.0026 (1% quantile
+    # 0.0029), so 1e-3 keeps s_t = 1 for the configuration's own memory and <= 0.07 for any other; with it the
+    # pathway's validation loss after 1,200 steps fell from 0.168 to 0.160 (the goal-memory oracle's: 0.158)
+    match_tau: float | None = 1e-3
     max_steps: int = 150
     replan_every: int = 5
     tree_leaf_capacity: int = 32
@@ -139,6 +144,8 @@ class MemoryMattersConfig:
         if not self.alphas or any(not 0 < a <= 1 for a in self.alphas):
             raise ValueError(f"alphas must be non-empty values in (0, 1], got {self.alphas}")
         _check_retrieval_modes(self.lookahead, self.query)
+        if self.match_tau is not None and not self.match_tau > 0:
+            raise ValueError(f"match_tau must be > 0 or None (the paper's s_t), got {self.match_tau}")
         if self.demo_noise < 0:
             raise ValueError(f"demo_noise must be >= 0, got {self.demo_noise}")
         unknown = [t for t in self.tasks if not t.endswith("-v3")]
@@ -162,7 +169,7 @@ class MemoryMattersConfig:
                     values[key] = tuple(kind(x) for x in items)
                 elif isinstance(cur, bool):
                     values[key] = raw.strip().lower() in ("1", "true", "yes", "on")
-                elif cur is None or key == "pathway_module_lr":  # optional float
+                elif cur is None or key in ("pathway_module_lr", "match_tau"):  # optional float
                     values[key] = None if raw.strip().lower() in ("", "none") else float(raw)
                 else:
                     values[key] = type(cur)(raw.strip())
@@ -560,7 +567,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
 
     runner.run("pathway", {"steps": cfg.pathway_steps, "lr": cfg.pathway_lr, "draws": cfg.pathway_draws, "module_lr": cfg.pathway_module_lr, "alphas": cfg.alphas,
                            "k": cfg.k_ret, "rank": "distance", "lookahead": cfg.lookahead, "query": cfg.query,
-                           "select": "val_success", "vanilla_val": True}, pathway_stage, after=("memory",))
+                           "match_tau": cfg.match_tau, "select": "val_success", "vanilla_val": True}, pathway_stage, after=("memory",))
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
     paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
 
@@ -679,7 +686,7 @@ def _echo(hae: Any, policy: Any, bank: Any, variant: str, alpha: float, cfg: Mem
     from echo_vla.fusion import EchoConfig, EchoMemory
 
     ec = EchoConfig(variant=variant, k_ret=cfg.k_ret, alpha_0=alpha, latent_dim=cfg.latent_dim, lookahead=cfg.lookahead,
-                    query=cfg.query,
+                    query=cfg.query, match_tau=cfg.match_tau if variant != "short_term" else None,
                     consolidate_on_end=False, exclude_same_episode=True,
                     short_term_attention=variant == "short_term")
     return EchoMemory(hae, policy.config.expert_width, memory=bank, config=ec)

@@ -20,7 +20,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from echo_vla.fusion.modules import gate_mix, synthesis_weight, synthesis_weight_np
+from echo_vla.fusion.modules import (
+    gate_mix,
+    match_similarity,
+    match_similarity_np,
+    synthesis_weight,
+    synthesis_weight_np,
+)
 from echo_vla.geometry import kernels as K
 
 if TYPE_CHECKING:
@@ -53,6 +59,10 @@ class StepBackend(Protocol):
     def memory_slots(self, z: Any, mem: Any, valid: Any, synthesis: bool) -> tuple[Any, Any, Any]:
         """``(tangent slots [K+1], their validity, s_t)``: log0 of the memories plus the synthesised (Eq. 6) or
         null slot; ``s_t = exp(-d_L(z, m_1))``, 0 without a hit."""
+
+    def match_similarity(self, scores: Any, valid: Any, tau: float) -> Any:
+        """s_t from the retrieval's best match (``EchoConfig.match_tau``): ``exp(-d_L(q, m_1) / tau)`` read off
+        the retriever's score of its first hit, 0 without a hit."""
 
     def attend(self, q: Any, slots: Any, valid: Any) -> tuple[Any, Any]:
         """``(z_mem, attention weights)``: the alignment's cross-attention (App. C.2)."""
@@ -162,6 +172,9 @@ class TorchStep:
         s_t = torch.where(valid[:, 0].bool(), torch.exp(-d_top[:, 0]), torch.zeros(B))
         return slots, slot_valid, s_t
 
+    def match_similarity(self, scores: Tensor, valid: Tensor, tau: float) -> Tensor:
+        return torch.where(valid[:, 0].bool(), match_similarity(scores[:, 0], tau), torch.zeros(scores.shape[0]))
+
     def attend(self, q: Tensor, slots: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         # the extra slot is always valid, so no row is fully masked; same weights as echo.alignment.attn
         return attend(self.echo.alignment.attn, q, slots, valid)
@@ -263,6 +276,9 @@ class NumpyStep:
             slots[k] = self.w["null"]
         slot_valid = np.append(valid, True)
         return slots, slot_valid, float(np.exp(-d_top[0])) if valid[0] else 0.0
+
+    def match_similarity(self, scores: np.ndarray, valid: np.ndarray, tau: float) -> float:
+        return match_similarity_np(float(scores[0]), tau) if valid[0] else 0.0
 
     def attend(self, q: np.ndarray, slots: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         w = self.w

@@ -46,6 +46,12 @@ class EchoConfig:
     # episode's first looked-up state (the scene as the task was given: compared with the bank's "start"
     # memories, eval.pipeline.memory_entries(start=True)); a departure, docs/architecture.md
     query: str = "current"
+    # s_t (Eq. 9, App. D.2) from the retrieval's match with a temperature: None, the paper's exp(-d_L(z_t, m_1))
+    # with m_1 the first memory slot (with lookahead="outcome" that is the outcome memory); tau,
+    # exp(-d_L(q, m) / tau) with q the vector that asked (z_1 for query="episode_start") and m the memory it
+    # matched (fusion.modules.match_similarity): a small tau injects only when the scene is one the memory has
+    # seen, and nothing when the best match is another scene; a departure, docs/architecture.md
+    match_tau: float | None = None
     alpha_0: float = 0.03  # App. D.2
     synthesis: bool = True  # one synthesised slot (Eq. 6); a learned null slot when off
     latent_dim: int = 512  # n (App. A.2); must match the HAE
@@ -71,6 +77,12 @@ class EchoConfig:
             raise ValueError(f"lookahead must be one of {', '.join(LOOKAHEAD_MODES)}, got {self.lookahead!r}")
         if self.query not in QUERY_MODES:
             raise ValueError(f"query must be one of {', '.join(QUERY_MODES)}, got {self.query!r}")
+        if self.match_tau is not None:
+            if not self.match_tau > 0:
+                raise ValueError(f"match_tau must be > 0 (or None for the paper's s_t), got {self.match_tau}")
+            if self.retriever_kind == "euclidean":
+                raise ValueError("match_tau reads the retriever's score as exp(-d_L); the flat_knn variant's "
+                                 "Euclidean retriever scores otherwise: leave match_tau unset for it")
         if not 0.0 <= self.alpha_0 <= 1.0:
             raise ValueError(f"alpha_0 must be in [0, 1], got {self.alpha_0}")
         if self.latent_dim % self.heads:

@@ -245,6 +245,17 @@ class EchoMemory(nn.Module):
         mem, valid, scores = ops.pad(hits, cfg.k_ret, z.shape[-1])
         return Retrieved(mem, valid, scores, [h[2] for h in hits], [h[3] for h in hits])
 
+    def lookup(self, z: torch.Tensor) -> Retrieved:
+        """What one online lookup retrieves for ``z [B, n+1]``: the memories for ``z`` itself
+        (``query="current"``) or for the episode's first looked-up state (``query="episode_start"``; the first
+        call of an episode records it). The per-robot step of a batched server, which fuses the batch itself."""
+        return self._lookup(TorchStep(self), z.detach().float(), None)
+
+    def _lookup(self, ops: StepBackend, z: Any, q: Any) -> Retrieved:
+        if self._start is None:
+            self._start = (z, q, None, None)  # the episode's first looked-up state
+        return self._start_retrieval(ops) if self.config.query == "episode_start" else self._retrieve(ops, z, q)
+
     def _start_retrieval(self, ops: StepBackend) -> Retrieved:
         """``query="episode_start"``: the episode's first state asks once; it asks again only when the retriever
         changes (a bank that was committed to or consolidated) or the backend does."""
@@ -317,11 +328,13 @@ class EchoMemory(nn.Module):
         z_short: torch.Tensor | None,
         mem_z: torch.Tensor | None = None,
         mem_valid: torch.Tensor | None = None,
+        mem_scores: torch.Tensor | None = None,
     ) -> FusionOutput:
         """The differentiable part: alignment, gate, decode and injection for a batch.
 
         ``z_short [B, n]`` (tangent mean of the buffer; ``None`` uses log0 z), ``mem_z [B, K, n+1]`` with
-        ``mem_valid [B, K]`` (``None`` for the variants without retrieval).
+        ``mem_valid [B, K]`` (``None`` for the variants without retrieval), ``mem_scores [B, K]`` the
+        retriever's scores of those memories (``Retrieved.scores``; needed with ``EchoConfig.match_tau``).
         """
         cfg = self.config
         ops = TorchStep(self)
@@ -335,16 +348,22 @@ class EchoMemory(nn.Module):
         if (cfg.uses_retrieval or cfg.attends_buffer) and (mem_z is None or mem_valid is None):
             what = "the buffer's states" if cfg.attends_buffer else "retrieved memories"
             raise ValueError(f"variant {cfg.variant!r} needs {what} (mem_z, mem_valid)")
+        if cfg.match_tau is not None and cfg.uses_retrieval and mem_scores is None:
+            raise ValueError("EchoConfig.match_tau takes s_t from the retrieval's scores: pass mem_scores")
         return self._fuse(ops, h_last, z, q, q if z_short is None else z_short,
-                          None if mem_z is None else mem_z.float(), mem_valid)
+                          None if mem_z is None else mem_z.float(), mem_valid, mem_scores)
 
     def _fuse(self, ops: StepBackend, h_last: torch.Tensor, z: Any, q: Any, z_short: Any, mem: Any | None,
-              valid: Any | None) -> FusionOutput:
+              valid: Any | None, scores: Any | None = None) -> FusionOutput:
         """Slots, attention, gate, decode and injection (Sec. 3.3-3.4) on ``ops``; ``q = log0 z``, ``mem`` None
-        for the variants without long-term memory (and without the buffer's states as slots)."""
+        for the variants without long-term memory (and without the buffer's states as slots); ``scores`` the
+        retriever's scores of ``mem`` (s_t with ``match_tau``)."""
         z_mem = attn = None
+        tau = self.config.match_tau
         if mem is not None:
             slots, slot_valid, s_t = ops.memory_slots(z, mem, valid, self.config.synthesis)
+            if tau is not None and scores is not None:  # the buffer's slots (short_term) have no scores
+                s_t = ops.match_similarity(scores, valid, tau)
             z_mem, attn = ops.attend(q, slots, slot_valid)
             beta, z_ctx = ops.gate(z_short, z_mem)  # Eq. (8)
         else:  # short-term only: z_ctx = z_short, and alpha follows how well the buffer matches now
@@ -394,20 +413,18 @@ class EchoMemory(nn.Module):
         if len(self.buffer) and self.buffer._items[-1].shape[0] != B:
             self.buffer.reset()  # a different batch is a different rollout
             self._start = None
-        if self._start is None:
-            self._start = (z, q, None, None)  # the episode's first looked-up state
         z_short = ops.push(self.buffer, z, q)
         t1 = time.perf_counter()
-        mem = valid = None
+        mem = valid = scores = None
         if cfg.attends_buffer:
             mem, valid = self.buffer_slots(B, z.shape[-1])
         elif cfg.uses_retrieval:
-            found = self._start_retrieval(ops) if cfg.query == "episode_start" else self._retrieve(ops, z, q)
-            mem, valid = found.z, found.valid
+            found = self._lookup(ops, z, q)
+            mem, valid, scores = found.z, found.valid, found.scores
             trace.update(ids=found.ids[0] if B == 1 else found.ids, scores=_trace_value(found.scores, B),
                          retrieval=found.traces[0] if B == 1 else found.traces)
         t2 = time.perf_counter()
-        out = self._fuse(ops, h_last, z, q, z_short, mem, valid)
+        out = self._fuse(ops, h_last, z, q, z_short, mem, valid, scores)
         t3 = time.perf_counter()
         trace.update(s_t=_trace_value(out.s_t, B), alpha_t=_trace_value(out.alpha_t, B),
                      beta=_trace_value(out.beta, B), buffer=len(self.buffer),

@@ -45,6 +45,28 @@ def injection_strength(s_t: torch.Tensor, alpha_0: float) -> torch.Tensor:
     return float(alpha_0) * s_t.float().clamp(0.0, 1.0)
 
 
+def match_similarity(score: torch.Tensor, tau: float) -> torch.Tensor:
+    """s_t of App. D.2 measured on the retrieval's match, with a temperature: ``exp(-d_L(q, m) / tau)``.
+
+    ``score`` is a Lorentz retriever's score of its best hit, ``exp(-d_L(q, m))`` (cone tree, live tree,
+    exact kNN), where ``q`` is the vector that asked and ``m`` the memory it matched: so
+    ``score ** (1 / tau)``. ``tau = 1`` is the paper's similarity; a small ``tau`` keeps s_t near 1 only for a
+    near-identical match (``EchoConfig.match_tau``). Scores <= 0 (no hit) give 0; float32 safety: the log is
+    taken of the score clamped to [1e-30, 1], so ``d`` stays finite and non-negative.
+    """
+    s = score.float()
+    d = -torch.log(s.clamp(1e-30, 1.0))
+    return torch.where(s > 0, torch.exp(-d / float(tau)), torch.zeros_like(s))
+
+
+def match_similarity_np(score: float, tau: float) -> float:
+    """:func:`match_similarity` for one score (the one-query step)."""
+    if not score > 0:
+        return 0.0
+    d = -float(np.log(min(max(float(score), 1e-30), 1.0)))
+    return float(np.exp(-d / float(tau)))
+
+
 def prior_difference(alpha_t: torch.Tensor, v_prior: torch.Tensor, h_last: torch.Tensor) -> torch.Tensor:
     """The argument of proj in Eq. (9): ``alpha_t (v_prior - h_last)``; ``alpha_t [B]`` or ``[B, 1]``."""
     a = alpha_t.reshape(-1, *([1] * (v_prior.dim() - 1)))

@@ -291,14 +291,17 @@ class _RowRouter:
             e.buffer.push(z[i:i + 1])
             z_short.append(e.buffer.mean())
         t1 = time.perf_counter()
-        mem_z = mem_valid = None
+        mem_z = mem_valid = mem_scores = None
         found = []
         if proto.config.uses_retrieval:
-            found = [e.retrieve(z[i:i + 1]) for i, e in enumerate(echos)]  # each robot excludes its own episode
+            # each robot asks as its own EchoMemory would (its episode's start with query="episode_start") and
+            # excludes its own episode
+            found = [e.lookup(z[i:i + 1]) for i, e in enumerate(echos)]
             mem_z = torch.cat([f.z for f in found])
             mem_valid = torch.cat([f.valid for f in found])
+            mem_scores = torch.cat([f.scores for f in found])
         t2 = time.perf_counter()
-        out = proto.fuse(h_last, z, torch.cat(z_short), mem_z, mem_valid)
+        out = proto.fuse(h_last, z, torch.cat(z_short), mem_z, mem_valid, mem_scores)
         t3 = time.perf_counter()
         ms = {"encode": 1e3 * (t1 - t0) / B, "retrieve": 1e3 * (t2 - t1) / B, "fuse": 1e3 * (t3 - t2) / B}
         for i, e in enumerate(echos):

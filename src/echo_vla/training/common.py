@@ -11,27 +11,29 @@ import torch
 from echo_vla.fusion.echo import EchoMemory, short_term_means, short_term_slots
 from echo_vla.policies.base import BackboneAdapter
 
-Context = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]
+Context = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]
 
 
 @torch.no_grad()
 def sample_context(echo: EchoMemory, z: torch.Tensor, episode: torch.Tensor, step: torch.Tensor, stride: int,
                    episode_names: Sequence[str] | Mapping[int, str]) -> Context:
-    """``(z, z_short, mem_z, mem_valid)`` for every sample: what the online loop would have had at that
+    """``(z, z_short, mem_z, mem_valid, mem_scores)`` for every sample: what the online loop would have had at that
     frame (Eq. 7). ``z [N, n+1]``: the samples' latent states; ``episode``/``step [N]``: their episode index
     and frame; ``z_short``: the short-term buffer over the frames looked up at (every ``stride``) before it
     in the same episode; ``mem_z [N, K, n+1]``/``mem_valid [N, K]``: the buffer's slots for the variants that
     attend it, the memories retrieved for ``z`` for the retrieval variants (each episode excluding itself by
     its name ``episode_names[e]``; with ``EchoConfig.query="episode_start"`` for the ``z`` of the episode's
-    earliest sample, as online), None for the others."""
+    earliest sample, as online), None for the others; ``mem_scores [N, K]``: the retriever's scores of those
+    memories (None without retrieval)."""
     cfg = echo.config
     z_short = short_term_means(z, episode, step, stride, cfg.short_term_len, c=echo.c)
-    mem_z = mem_valid = None
+    mem_z = mem_valid = mem_scores = None
     if cfg.attends_buffer:
         mem_z, mem_valid = short_term_slots(z, episode, step, stride, cfg.short_term_len, cfg.k_ret, c=echo.c)
     elif cfg.uses_retrieval:
         mem_z = torch.zeros(len(z), cfg.k_ret, z.shape[1])
         mem_valid = torch.zeros(len(z), cfg.k_ret, dtype=torch.bool)
+        mem_scores = torch.zeros(len(z), cfg.k_ret)
         saved = echo.episode_id
         try:
             for e in torch.unique(episode).tolist():
@@ -42,10 +44,11 @@ def sample_context(echo: EchoMemory, z: torch.Tensor, episode: torch.Tensor, ste
                     found = echo.retrieve(z[first : first + 1])
                 else:
                     found = echo.retrieve(z[rows])
-                mem_z[rows], mem_valid[rows] = found.z, found.valid  # one row broadcasts over the episode
+                # one row broadcasts over the episode
+                mem_z[rows], mem_valid[rows], mem_scores[rows] = found.z, found.valid, found.scores
         finally:
             echo.episode_id = saved
-    return z, z_short, mem_z, mem_valid
+    return z, z_short, mem_z, mem_valid, mem_scores
 
 
 class SampleContext:
@@ -55,7 +58,7 @@ class SampleContext:
     def __init__(self, echo: EchoMemory, *, encode: bool = False, device: torch.device | None = None) -> None:
         self.echo, self.encode, self.device = echo, encode, device
         self.context: Context | None = None
-        self.z = self.z_short = self.mem_z = self.mem_valid = None
+        self.z = self.z_short = self.mem_z = self.mem_valid = self.mem_scores = None
 
     def select(self, rows: torch.Tensor) -> None:
         assert self.context is not None, "set .context first"
@@ -63,12 +66,13 @@ class SampleContext:
         def pick(t: torch.Tensor | None) -> torch.Tensor | None:
             return None if t is None else t[rows].to(self.device)
 
-        self.z, self.z_short, self.mem_z, self.mem_valid = (pick(t) for t in self.context)
+        self.z, self.z_short, self.mem_z, self.mem_valid, self.mem_scores = (pick(t) for t in self.context)
 
     def residual(self, h: torch.Tensor, h_mask: torch.Tensor, suffix: torch.Tensor) -> torch.Tensor:
         h_last = BackboneAdapter.pick_last(h, h_mask).detach().float()
         z = self.echo.hae.encode(h_last) if self.encode else self.z
-        return self.echo.fuse(h_last, z, self.z_short, self.mem_z, self.mem_valid).residual.to(suffix.dtype)
+        out = self.echo.fuse(h_last, z, self.z_short, self.mem_z, self.mem_valid, self.mem_scores)
+        return out.residual.to(suffix.dtype)
 
 
 class ZeroResidual:
