@@ -66,6 +66,41 @@ def test_stage_runner_caches_and_invalidates_downstream(tmp_path):
     assert calls == ["a", "b", "a", "b"] and not r3.records["b"].cached
 
 
+def test_submitted_stages_run_beside_the_caller_and_cache_like_run(tmp_path):
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    release = threading.Event()
+    calls: list[str] = []
+
+    def slow(d):
+        release.wait(10)  # holds until the caller has gone on with another stage
+        calls.append("side")
+        (d / "out.txt").write_text("x")
+        return {"v": 1}
+
+    def fail(d):
+        raise RuntimeError("worker died")
+
+    with ThreadPoolExecutor(1) as pool:
+        r = StageRunner(tmp_path, log=lambda s: None)
+        r.run("a", {}, lambda d: calls.append("a") or {})
+        r.submit("side", {"k": 1}, slow, after=("a",), executor=pool)
+        r.run("main", {}, lambda d: calls.append("main") or release.set() or {}, after=("a",))
+        assert "side" not in r.records  # recorded once waited for
+        r.run("after_side", {}, lambda d: {}, after=("side",))  # waits for it through ``after``
+        assert calls == ["a", "main", "side"] and r.records["side"].summary == {"v": 1}
+        assert (tmp_path / "side" / "out.txt").read_text() == "x"
+        r.submit("broken", {}, fail, executor=pool)
+        with pytest.raises(RuntimeError, match="worker died"):
+            r.wait("broken")
+    assert not (tmp_path / "broken" / "stage.json").exists()  # a failed stage runs again next time
+    r2 = StageRunner(tmp_path, log=lambda s: None)
+    r2.run("a", {}, lambda d: calls.append("a2") or {})
+    r2.submit("side", {"k": 1}, slow, after=("a",), executor=None)  # cached: nothing runs
+    assert r2.wait("side").cached and calls == ["a", "main", "side"]
+
+
 def test_demo_config_overrides_and_rejects_bad_input():
     cfg = DemoConfig().override(["bc_steps=10", "source_tasks=reach-v3,push-v3", "eval_seeds=4,5", "figures=false"])
     assert cfg.bc_steps == 10 and cfg.source_tasks == ("reach-v3", "push-v3")

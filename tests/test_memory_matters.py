@@ -113,6 +113,21 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     again = run_memory_matters(cfg, tmp_path / "mm", progress=False, log=lines.append)
     assert all(s["cached"] for s in again["stages"].values())
     assert again["memory_matters"]["arms"] == mm["arms"]
+    # the goal-blind policy's success is the vanilla arm's first noise draw (the same episodes)
+    first = [o for o, d in zip(saved["arms"]["vanilla"], saved["draws"], strict=True) if d == 0]
+    assert gap["hidden_success"]["successes"] == sum(first)
+    # the gap and lifelong stages in a side process give the same results as in this one
+    import shutil
+
+    for stage in ("gap", "lifelong"):
+        shutil.rmtree(tmp_path / "mm" / stage)
+    side = run_memory_matters(cfg, tmp_path / "mm", progress=False, log=lines.append, side_process=True)
+    assert not side["stages"]["gap"]["cached"] and not side["stages"]["lifelong"]["cached"]
+    assert side["stages"]["eval"]["cached"]
+    assert side["lifelong"]["arms"] == life["arms"] and side["lifelong"]["final_entries"] == life["final_entries"]
+    got = side["memory_matters"]["information_gap"]
+    assert got["visible_success"] == gap["visible_success"] and got["hidden_success"] == gap["hidden_success"]
+    assert got["visible_val_loss"] == pytest.approx(gap["visible_val_loss"], rel=1e-3)
 
 
 def out_entries(tmp_path, name: str) -> int:

@@ -416,11 +416,12 @@ def run_demo(config: DemoConfig | None = None, run_dir: str | Path = "runs/demo"
 
 
 def _memory_matters_worker(mm_cfg: Any, run_dir: str, force: bool) -> dict[str, Any]:
-    """The memory-matters benchmark in a spawned process (one torch thread, prefixed log lines)."""
+    """The memory-matters benchmark in a spawned process (one torch thread, prefixed log lines), its side stages
+    in a third (``run_memory_matters(side_process=True)``)."""
     from .memory_matters import run_memory_matters
 
     torch.set_num_threads(1)
-    return run_memory_matters(mm_cfg, run_dir, force=force, progress=False,
+    return run_memory_matters(mm_cfg, run_dir, force=force, progress=False, side_process=True,
                               log=lambda line: print(f"[memory matters] {line}", flush=True))
 
 

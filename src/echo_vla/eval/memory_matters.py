@@ -48,6 +48,7 @@ alpha_0 = 0.03).
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import time
 import zlib
@@ -386,13 +387,27 @@ def _make_envs(role: str, task: str, n: int) -> list[Any]:
 
 # ---------------------------------------------------------------------------------------------- pipeline
 def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: bool = False, progress: bool = True,
-                       log: Callable[[str], None] = print) -> dict[str, Any]:
+                       log: Callable[[str], None] = print, side_process: bool = False) -> dict[str, Any]:
     """Run (or resume) the benchmark under ``run_dir`` (stages cached like the demo's); returns the
-    ``memory_matters``, ``lifelong``, ``retrieval_precision`` and ``alpha_sweep`` summaries."""
+    ``memory_matters``, ``lifelong``, ``retrieval_precision`` and ``alpha_sweep`` summaries.
+
+    ``side_process``: the two stages nothing else waits for run in a second process while this one goes on
+    (``gap`` beside the HAE, banks and pathway; ``lifelong`` beside the paired evaluation): on two cores
+    that keeps both busy. Every stage seeds its own rollouts, so the results are the same either way."""
+    if not side_process:
+        return _run_memory_matters(cfg, Path(run_dir), force, progress, log, None)
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as side:
+        return _run_memory_matters(cfg, Path(run_dir), force, progress, log, side)
+
+
+def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, progress: bool,
+                        log: Callable[[str], None], side: Any) -> dict[str, Any]:
     from echo_vla.envs import read_episodes
 
     torch.manual_seed(cfg.seed)
-    run_dir = Path(run_dir)
     runner = StageRunner(run_dir, force=force, log=log)
     t_start = time.perf_counter()
     tasks = list(cfg.tasks)
@@ -435,10 +450,9 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     extra_pathway = [ep for r in pathway_roles[1:] for ep in with_policy_hidden(policy, role_eps(r))]
 
     # 3. the information gap: held-out BC loss and success of goal-blind vs goal-seeing cloning -------------
-    def gap_stage(d: Path) -> dict[str, Any]:
-        return information_gap(policy, role_eps("policy"), role_eps("val"), cfg, d)
-
-    runner.run("gap", {"steps": cfg.gap_bc_steps, "batch": cfg.bc_batch}, gap_stage, after=("policy",))
+    #    (the goal-blind policy's success is the vanilla arm's first noise draw: the same episodes)
+    runner.submit("gap", {"steps": cfg.gap_bc_steps, "batch": cfg.bc_batch, "hidden_success": "eval vanilla draw 0"},
+                  functools.partial(_gap_job, cfg, str(run_dir)), after=("policy",), executor=side)
 
     # 4. HAE: "first_frame" (after: scene parents, every lookup state a child, the contrastive term) and
     #    "instruction" (before: the paper's objective with instruction parents) for the precision comparison
@@ -572,11 +586,12 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
 
     def load_echo(name: str, memory: Any) -> Any:
-        from echo_vla.fusion import EchoMemory
+        return _load_echo(run_dir, hae, name, memory)
 
-        e = EchoMemory.load(runner.dir("pathway") / name, hae, memory=memory)
-        e.config.consolidate_on_end = False
-        return e
+    # 9. lifelong (memory grows while the robot works), beside the paired evaluation --------------------------
+    runner.submit("lifelong", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen,
+                               "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0},
+                  functools.partial(_lifelong_job, cfg, str(run_dir), chosen), after=("pathway",), executor=side)
 
     # 8. the paired evaluation -------------------------------------------------------------------------------
     def eval_stage(d: Path) -> dict[str, Any]:
@@ -587,6 +602,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                 "echo_paper_alpha": lambda: load_echo(f"echo_alpha{paper_alpha:g}", banks["eval"])}
         outcomes: dict[str, list[bool]] = {a: [] for a in arms}
         keys: list[str] = []
+        draws: list[int] = []
         lookups: list[dict[str, Any]] = []
         configs = _bank_configs(banks["eval"])
         try:
@@ -596,6 +612,7 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
                 try:
                     for draw in range(cfg.eval_draws):
                         keys += [config_id("eval", task, v) for v in variants]
+                        draws += [draw] * len(variants)
                         for arm, make in arms.items():
                             eps, tr = _run_arm(policy, make(), "eval", task, variants, envs, draw=draw, cfg=cfg,
                                                traces=arm == "echo")
@@ -611,31 +628,27 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
         finally:
             for b in banks.values():
                 b.close()
-        write_json(d / "outcomes.json", {"configs": keys, "arms": outcomes})
+        write_json(d / "outcomes.json", {"configs": keys, "draws": draws, "arms": outcomes})
         groups = keys  # the bootstrap resamples whole configurations (every draw of one together)
         summary = {"protocol": _protocol(cfg), "tasks": tasks, "configs_per_task": cfg.eval_configs,
                    "draws": cfg.eval_draws, "alpha_0": chosen, "paper_alpha_0": paper_alpha,
                    "arms": {a: rate_summary(o) for a, o in outcomes.items()},
                    "paired": {f"echo_vs_{a}": paired_summary(outcomes["echo"], outcomes[a], groups)
                               for a in arms if a != "echo"},
-                   "online_retrieval": _online_precision(lookups)}
+                   "online_retrieval": _online_precision(lookups),
+                   "vanilla_first_draw": rate_summary([o for o, k in zip(outcomes["vanilla"], draws, strict=True)
+                                                       if k == 0])}
         return summary
 
     runner.run("eval", {"configs": cfg.eval_configs, "draws": cfg.eval_draws, "alpha": chosen}, eval_stage,
                after=("pathway",))
 
-    # 9. lifelong: memory grows while the robot works ----------------------------------------------------------
-    def lifelong_stage(d: Path) -> dict[str, Any]:
-        return run_lifelong(policy, hae, lambda name, mem: load_echo(name, mem), d, cfg, chosen)
-
-    runner.run("lifelong", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen,
-                            "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0},
-               lifelong_stage, after=("pathway",))
-
+    ev = runner.records["eval"].summary
+    gap = {**runner.wait("gap").summary, "hidden_success": ev["vanilla_first_draw"]}
     sweep = runner.records["pathway"].summary["sweep"]
     return {
-        "memory_matters": {**runner.records["eval"].summary, "information_gap": runner.records["gap"].summary},
-        "lifelong": runner.records["lifelong"].summary,
+        "memory_matters": {**{k: v for k, v in ev.items() if k != "vanilla_first_draw"}, "information_gap": gap},
+        "lifelong": runner.wait("lifelong").summary,
         "retrieval_precision": runner.records["precision"].summary,
         "alpha_sweep": {"alphas": [sweep[k]["alpha_0"] for k in sweep],
                         "arms": {"echo": {"success_rate": [sweep[k]["success_rate"] for k in sweep],
@@ -651,6 +664,41 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
         "wall_s": round(time.perf_counter() - t_start, 1),
         "config": asdict(cfg),
     }
+
+
+def _load_policy(run_dir: Path) -> Any:
+    from echo_vla.policies.tiny_pi0 import TinyPi0
+
+    return TinyPi0.load(run_dir / "policy" / "policy").eval()
+
+
+def _load_echo(run_dir: Path, hae: Any, name: str, memory: Any) -> Any:
+    """The pathway ``name`` of the ``pathway`` stage over ``memory``, never consolidating after an episode."""
+    from echo_vla.fusion import EchoMemory
+
+    e = EchoMemory.load(run_dir / "pathway" / name, hae, memory=memory)
+    e.config.consolidate_on_end = False
+    return e
+
+
+def _gap_job(cfg: MemoryMattersConfig, run_dir: str, d: Path) -> dict[str, Any]:
+    """The ``gap`` stage from the run folder alone (it may run in another process)."""
+    from echo_vla.envs import read_episodes
+
+    torch.set_num_threads(1)
+    root = Path(run_dir)
+    return information_gap(_load_policy(root), list(read_episodes(root / "demos" / "policy")),
+                           list(read_episodes(root / "demos" / "val")), cfg, d, hidden_success=False)
+
+
+def _lifelong_job(cfg: MemoryMattersConfig, run_dir: str, alpha: float, d: Path) -> dict[str, Any]:
+    """The ``lifelong`` stage from the run folder alone (it may run in another process)."""
+    from echo_vla.hae import load_hae
+
+    torch.set_num_threads(1)
+    root = Path(run_dir)
+    hae = load_hae(root / "hae" / "first_frame")
+    return run_lifelong(_load_policy(root), hae, functools.partial(_load_echo, root, hae), d, cfg, alpha)
 
 
 def _protocol(cfg: MemoryMattersConfig) -> str:
@@ -716,10 +764,11 @@ def _online_precision(lookups: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def information_gap(policy: Any, policy_eps: Sequence[Any], val_eps: Sequence[Any], cfg: MemoryMattersConfig,
-                    out: Path) -> dict[str, Any]:
+                    out: Path, *, hidden_success: bool = True) -> dict[str, Any]:
     """What hiding the goal costs: held-out behaviour-cloning loss (on the val configurations) of the
     goal-blind ``policy`` and of one cloned from the same demos with the goal visible (``gap_bc_steps``), and the
-    success of each on the evaluated configurations (one noise draw)."""
+    success of each on the evaluated configurations (one noise draw). ``hidden_success=False`` leaves out the
+    goal-blind policy's rollouts (the benchmark takes them from the vanilla arm's first draw: the same episodes)."""
     from echo_vla.policies.tiny_pi0 import (
         ChunkDataset,
         InstructionTable,
@@ -748,7 +797,7 @@ def information_gap(policy: Any, policy_eps: Sequence[Any], val_eps: Sequence[An
         data = ChunkDataset.from_episodes(eps, pol.config.chunk_size)
         table = InstructionTable(pol, data.instructions)
         result[f"{name}_val_loss"] = evaluate_flow_loss(pol, data, table, torch.arange(len(data)))
-    for name, pol, hide in (("hidden", policy, True), ("visible", seeing, False)):
+    for name, pol, hide in (("hidden", policy, True), ("visible", seeing, False))[0 if hidden_success else 1:]:
         wins: list[bool] = []
         for task in cfg.tasks:
             from echo_vla.envs import make_env

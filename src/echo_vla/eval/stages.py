@@ -7,6 +7,7 @@ import json
 import shutil
 import time
 from collections.abc import Callable
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,9 +45,46 @@ class StageRunner:
         self.force = force
         self.log = log
         self.records: dict[str, StageRecord] = {}
+        self._pending: dict[str, tuple[str, dict[str, Any], Future]] = {}
 
     def dir(self, name: str) -> Path:
         return self.run_dir / name
+
+    def _key(self, config: dict[str, Any], after: tuple[str, ...]) -> str:
+        upstream = {u: self.wait(u).key for u in after}
+        return config_key({"config": config, "upstream": upstream})
+
+    def _cached(self, name: str, key: str) -> StageRecord | None:
+        marker = self.dir(name) / STAGE_FILE
+        if self.force or not marker.is_file():
+            return None
+        try:
+            saved = json.loads(marker.read_text())
+        except json.JSONDecodeError:
+            return None
+        if saved.get("key") != key:
+            return None
+        rec = StageRecord(name, key, float(saved.get("seconds", 0.0)), True, saved.get("summary", {}))
+        self.records[name] = rec
+        self.log(f"[{name}] cached ({rec.seconds:.1f} s when computed)")
+        return rec
+
+    def _fresh_dir(self, name: str) -> Path:
+        stage_dir = self.dir(name)
+        if stage_dir.exists():
+            shutil.rmtree(stage_dir)
+        stage_dir.mkdir(parents=True)
+        self.log(f"[{name}] running")
+        return stage_dir
+
+    def _finish(self, name: str, key: str, config: dict[str, Any], summary: dict[str, Any],
+                seconds: float) -> StageRecord:
+        write_json(self.dir(name) / STAGE_FILE,
+                   {"name": name, "key": key, "seconds": seconds, "config": config, "summary": summary})
+        rec = StageRecord(name, key, seconds, False, summary)
+        self.records[name] = rec
+        self.log(f"[{name}] done in {seconds:.1f} s")
+        return rec
 
     def run(
         self,
@@ -56,32 +94,50 @@ class StageRunner:
         *,
         after: tuple[str, ...] = (),
     ) -> StageRecord:
-        upstream = {u: self.records[u].key for u in after}
-        key = config_key({"config": config, "upstream": upstream})
-        stage_dir = self.dir(name)
-        marker = stage_dir / STAGE_FILE
-        if not self.force and marker.is_file():
-            try:
-                saved = json.loads(marker.read_text())
-            except json.JSONDecodeError:
-                saved = {}
-            if saved.get("key") == key:
-                rec = StageRecord(name, key, float(saved.get("seconds", 0.0)), True, saved.get("summary", {}))
-                self.records[name] = rec
-                self.log(f"[{name}] cached ({rec.seconds:.1f} s when computed)")
-                return rec
-        if stage_dir.exists():
-            shutil.rmtree(stage_dir)
-        stage_dir.mkdir(parents=True)
-        self.log(f"[{name}] running")
-        t0 = time.perf_counter()
-        summary = fn(stage_dir) or {}
-        seconds = time.perf_counter() - t0
-        write_json(marker, {"name": name, "key": key, "seconds": seconds, "config": config, "summary": summary})
-        rec = StageRecord(name, key, seconds, False, summary)
-        self.records[name] = rec
-        self.log(f"[{name}] done in {seconds:.1f} s")
-        return rec
+        key = self._key(config, after)
+        cached = self._cached(name, key)
+        if cached is not None:
+            return cached
+        summary, seconds = _timed(fn, self._fresh_dir(name))
+        return self._finish(name, key, config, summary, seconds)
+
+    def submit(
+        self,
+        name: str,
+        config: dict[str, Any],
+        fn: Callable[[Path], dict[str, Any]],
+        *,
+        after: tuple[str, ...] = (),
+        executor: Executor | None = None,
+    ) -> None:
+        """:meth:`run` with ``fn`` on ``executor`` (a process pool: ``fn`` must pickle, e.g. a
+        ``functools.partial`` of a module-level function), so the caller goes on with other stages; the
+        stage is recorded by :meth:`wait` (and by any stage that names it in ``after``). Without an executor
+        it runs here and now. The marker is written only once ``fn`` returned, so a stage whose process died
+        runs again next time."""
+        if executor is None:
+            self.run(name, config, fn, after=after)
+            return
+        key = self._key(config, after)
+        if self._cached(name, key) is None:
+            self._pending[name] = (key, config, executor.submit(_timed, fn, self._fresh_dir(name)))
+
+    def wait(self, name: str) -> StageRecord:
+        """The record of stage ``name``, waiting for it when it was :meth:`submit`-ted and still runs."""
+        if name in self._pending:
+            key, config, future = self._pending.pop(name)
+            summary, seconds = future.result()
+            return self._finish(name, key, config, summary, seconds)
+        return self.records[name]
 
     def timings(self) -> dict[str, dict[str, Any]]:
+        for name in list(self._pending):
+            self.wait(name)
         return {n: {"seconds": round(r.seconds, 2), "cached": r.cached} for n, r in self.records.items()}
+
+
+def _timed(fn: Callable[[Path], dict[str, Any]], stage_dir: Path) -> tuple[dict[str, Any], float]:
+    """``(fn(stage_dir) or {}, seconds)``: module-level so a process pool can run it."""
+    t0 = time.perf_counter()
+    summary = fn(stage_dir) or {}
+    return summary, time.perf_counter() - t0
