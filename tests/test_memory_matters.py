@@ -54,6 +54,10 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     saved = json.loads((tmp_path / "mm" / "eval" / "outcomes.json").read_text())
     assert len(saved["configs"]) == n and all(len(v) == n for v in saved["arms"].values())
     assert all(c.startswith("eval__") for c in saved["configs"])
+    # per task: the arms' successes add up to the pooled ones
+    assert set(mm["per_task"]) == set(cfg.tasks)
+    for arm, r in mm["arms"].items():
+        assert sum(mm["per_task"][t][arm]["successes"] for t in cfg.tasks) == r["successes"]
     # the information gap was measured (goal-blind vs goal-seeing cloning on the same demos)
     gap = mm["information_gap"]
     assert np.isfinite(gap["hidden_val_loss"]) and np.isfinite(gap["visible_val_loss"])
@@ -79,13 +83,24 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     assert sweep["chosen"] == sweep["alphas"][best]
     # lifelong: the bank grows by exactly the verified successes committed between rounds
     life = out["lifelong"]
-    assert set(life["arms"]) == {"vanilla", "short_term", "echo"}
+    assert set(life["arms"]) == {"vanilla", "short_term", "echo", "echo_corrections"}
     for r in life["arms"].values():
         assert len(r["success_by_trial"]) == cfg.lifelong_trials
         assert r["episodes"] == cfg.lifelong_trials * cfg.lifelong_configs * len(cfg.tasks)
     assert len(life["committed_per_trial"]) == cfg.lifelong_trials
     assert life["final_entries"] >= life["start_entries"]
     assert (life["final_entries"] > life["start_entries"]) == (sum(life["committed_per_trial"]) > 0)
+    # the corrections arm: an expert demo after every failed attempt, committed when verified; on trial 1 both
+    # ECHO arms start from an empty bank and run exactly the vanilla episodes
+    runs = json.loads((tmp_path / "mm" / "lifelong" / "outcomes.json").read_text())["arms"]
+    assert runs["echo_corrections"][0] == runs["echo"][0] == runs["vanilla"][0]
+    corr = life["corrections"]
+    per_trial = len(cfg.tasks) * cfg.lifelong_configs
+    for t, fixed in enumerate(corr["verified_demos_per_trial"]):
+        assert fixed <= per_trial - sum(runs["echo_corrections"][t])
+    assert sum(corr["verified_demos_per_trial"]) > 0 and corr["final_entries"] > 0
+    assert sum(corr["committed_per_trial"]) >= sum(corr["verified_demos_per_trial"])
+    assert "echo_corrections_last_minus_first" in life
     # the pathway trained on every draw of pathway configurations, and its bank holds memories of each
     from echo_vla.memory.store import MemoryBank
 
@@ -101,7 +116,7 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
         bank.close()
     assert roles == {"pathway", "pathway2", "val"}
     table = summary_markdown(out)
-    assert "| echo |" in table and "Lifelong" in table
+    assert "| echo |" in table and "Lifelong" in table and f"| {cfg.tasks[0]} |" in table
     # the evaluation banks were read-only: evaluating committed nothing
     for name in ("first_frame_eval", "first_frame_wrong"):
         bank = MemoryBank.open(tmp_path / "mm" / "memory" / name)

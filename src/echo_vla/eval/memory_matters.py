@@ -90,8 +90,11 @@ class MemoryMattersConfig:
     val_configs: int = 15
     eval_configs: int = 50
     eval_draws: int = 2  # noise draws per evaluated configuration
-    lifelong_configs: int = 30
+    lifelong_configs: int = 50  # per task: 150 configurations per trial
     lifelong_trials: int = 4
+    # a second ECHO arm in the lifelong protocol that also commits an operator's correction (one expert demo)
+    # after each failed attempt: the robot's own successes come only from configurations it can already solve
+    lifelong_corrections: bool = True
     demo_noise: float = 0.1  # std of the noise on the expert's executed actions (labels stay clean)
     bc_steps: int = 2000
     # the goal-seeing policy of the information-gap stage: fewer steps than the goal-blind one can only shrink
@@ -590,7 +593,8 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
 
     # 9. lifelong (memory grows while the robot works), beside the paired evaluation --------------------------
     runner.submit("lifelong", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen,
-                               "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0},
+                               "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0,
+                               "corrections": cfg.lifelong_corrections},
                   functools.partial(_lifelong_job, cfg, str(run_dir), chosen), after=("pathway",), executor=side)
 
     # 8. the paired evaluation -------------------------------------------------------------------------------
@@ -643,7 +647,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     runner.run("eval", {"configs": cfg.eval_configs, "draws": cfg.eval_draws, "alpha": chosen}, eval_stage,
                after=("pathway",))
 
-    ev = runner.records["eval"].summary
+    ev = {**runner.records["eval"].summary, "per_task": per_task_rates(runner.dir("eval") / "outcomes.json")}
     gap = {**runner.wait("gap").summary, "hidden_success": ev["vanilla_first_draw"]}
     sweep = runner.records["pathway"].summary["sweep"]
     return {
@@ -699,6 +703,14 @@ def _lifelong_job(cfg: MemoryMattersConfig, run_dir: str, alpha: float, d: Path)
     root = Path(run_dir)
     hae = load_hae(root / "hae" / "first_frame")
     return run_lifelong(_load_policy(root), hae, functools.partial(_load_echo, root, hae), d, cfg, alpha)
+
+
+def per_task_rates(outcomes_path: Path) -> dict[str, dict[str, Any]]:
+    """Success per task and arm (with its Wilson interval) from the evaluation's ``outcomes.json``."""
+    saved = load_outcomes(outcomes_path)
+    tasks = [c.split(SEP)[1] for c in saved["configs"]]
+    return {t: {arm: rate_summary([o for o, tt in zip(rows, tasks, strict=True) if tt == t])
+                for arm, rows in saved["arms"].items()} for t in dict.fromkeys(tasks)}
 
 
 def _protocol(cfg: MemoryMattersConfig) -> str:
@@ -827,64 +839,111 @@ def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], ou
     """The lifelong protocol: the robot attempts each configuration ``lifelong_trials`` times; after each
     round, its verified successes are committed to the bank and consolidated (the robot's idle time), so
     trial k can use the memories of trials 1..k-1. The bank starts empty: on trial 1 ECHO finds nothing and
-    injects nothing. Vanilla and the short-term control run the same episodes: the flat lines."""
+    injects nothing. Vanilla and the short-term control run the same episodes: the flat lines.
+
+    With ``cfg.lifelong_corrections`` a second ECHO arm, ``echo_corrections`` (its own bank, same weights),
+    also gets an operator's correction after each failed attempt: one scripted-expert demonstration of that
+    configuration (the benchmark's demo noise, seeded by trial and configuration), committed when verified,
+    as a person would teleoperate the robot through a task it got wrong."""
     from echo_vla.memory.store import MemoryBank
 
     from .pipeline import memory_entries, usable
 
-    bank = MemoryBank.create(out / "bank", int(cfg.latent_dim) + 1, config=tree_config(cfg))
-    start_entries = len(bank.tree)
-    arms = {"vanilla": lambda: None, "short_term": lambda: load_echo("short_term", None),
-            "echo": lambda: load_echo(f"echo_alpha{alpha:g}", bank)}
+    corrections = bool(cfg.lifelong_corrections)
+    banks = {"echo": MemoryBank.create(out / "bank", int(cfg.latent_dim) + 1, config=tree_config(cfg))}
+    if corrections:
+        banks["echo_corrections"] = MemoryBank.create(out / "bank_corrections", int(cfg.latent_dim) + 1,
+                                                      config=tree_config(cfg))
+    start_entries = len(banks["echo"].tree)
+    arms: dict[str, Callable[[], Any]] = {"vanilla": lambda: None, "short_term": lambda: load_echo("short_term", None)}
+    for name, b in banks.items():
+        arms[name] = functools.partial(load_echo, f"echo_alpha{alpha:g}", b)
     outcomes: dict[str, list[list[bool]]] = {a: [[] for _ in range(cfg.lifelong_trials)] for a in arms}
-    committed: list[int] = []
+    committed: dict[str, list[int]] = {name: [] for name in banks}
+    corrected: list[int] = []
     configs: list[str] = []
+    start = cfg.query == "episode_start"
+
+    def commit(bank: Any, episodes: Sequence[Any]) -> int:
+        good = usable(episodes)
+        for ep in good:  # the online loop: pool, then commit after the consistency check
+            bank.append_many(memory_entries(hae, [ep], policy.config.chunk_size, start=start))
+            bank.commit(ep.episode_id)
+        return len(good)
+
     try:
         envs_by_task = {t: _make_envs("lifelong", t, cfg.lifelong_configs) for t in cfg.tasks}
         try:
             variants = list(range(cfg.lifelong_configs))
             for trial in range(cfg.lifelong_trials):
-                added = 0
+                added = dict.fromkeys(banks, 0)
+                fixes = 0
                 for task, envs in envs_by_task.items():
                     if trial == 0:
                         configs += [config_id("lifelong", task, v) for v in variants]
                     for arm, make in arms.items():
                         eps, _ = _run_arm(policy, make(), "lifelong", task, variants, envs, draw=trial, cfg=cfg,
-                                          record=arm == "echo", suffix="trial")
+                                          record=arm in banks, suffix="trial")
                         outcomes[arm][trial] += [bool(e.success) for e in eps]
-                        if arm == "echo":
-                            good = usable(eps)
-                            for ep in good:  # the online loop: pool, then commit after the consistency check
-                                bank.append_many(memory_entries(hae, [ep], policy.config.chunk_size,
-                                                                start=cfg.query == "episode_start"))
-                                bank.commit(ep.episode_id)
-                            added += len(good)
-                report = bank.consolidate()  # idle time between rounds
-                committed.append(added)
-                del report
+                        if arm in banks:
+                            added[arm] += commit(banks[arm], eps)
+                        if arm == "echo_corrections":
+                            failed = [v for v, e in zip(variants, eps, strict=True) if not e.success]
+                            demos = correction_demos(policy, task, failed, envs, trial, cfg)
+                            added[arm] += commit(banks[arm], demos)
+                            fixes += len(demos)
+                for name, b in banks.items():
+                    b.consolidate()  # idle time between rounds
+                    committed[name].append(added[name])
+                corrected.append(fixes)
         finally:
             for envs in envs_by_task.values():
                 for env in envs:
                     env.close()
-        final_entries = len(bank.tree)
+        final_entries = {name: len(b.tree) for name, b in banks.items()}
     finally:
-        bank.close()
+        for b in banks.values():
+            b.close()
     summary: dict[str, Any] = {"arms": {}, "trials": cfg.lifelong_trials, "configs": len(configs),
-                               "start_entries": start_entries, "final_entries": final_entries,
-                               "committed_per_trial": committed}
+                               "start_entries": start_entries, "final_entries": final_entries["echo"],
+                               "committed_per_trial": committed["echo"]}
+    if corrections:
+        summary["corrections"] = {"verified_demos_per_trial": corrected,
+                                  "committed_per_trial": committed["echo_corrections"],
+                                  "final_entries": final_entries["echo_corrections"]}
     for arm, rows in outcomes.items():
         rates = [rate_summary(r) for r in rows]
         summary["arms"][arm] = {"success_by_trial": [r["success_rate"] for r in rates],
                                 "ci95_by_trial": [r["ci95"] for r in rates], "episodes": sum(len(r) for r in rows),
                                 "episodes_per_trial": len(rows[0])}
-    rise = paired_summary(outcomes["echo"][-1], outcomes["echo"][0])
-    summary["echo_last_minus_first"] = {"diff": rise["diff"], "ci95": rise["diff_ci95"],
-                                        **{k: rise[k] for k in ("wins", "losses", "p_value")}}
     pooled = {a: [x for r in rows[1:] for x in r] for a, rows in outcomes.items()}
-    summary["paired_trials_2_on"] = {f"echo_vs_{a}": paired_summary(pooled["echo"], pooled[a])
-                                     for a in arms if a != "echo"}
+    for name in banks:
+        rise = paired_summary(outcomes[name][-1], outcomes[name][0], configs)
+        summary[f"{name}_last_minus_first"] = {"diff": rise["diff"], "ci95": rise["diff_ci95"],
+                                               **{k: rise[k] for k in ("wins", "losses", "p_value")}}
+        key = "paired_trials_2_on" if name == "echo" else f"paired_trials_2_on_{name}"
+        summary[key] = {f"{name}_vs_{a}": paired_summary(pooled[name], pooled[a])
+                        for a in ("vanilla", "short_term")}
     write_json(out / "outcomes.json", {"configs": configs, "arms": outcomes})
     return summary
+
+
+def correction_demos(policy: Any, task: str, variants: Sequence[int], envs: Sequence[Any], trial: int,
+                     cfg: MemoryMattersConfig) -> list[Any]:
+    """One noisy scripted-expert demonstration of each lifelong configuration in ``variants`` (the operator's
+    correction after a failed attempt), with the policy's hidden states along it; only verified successes."""
+    from echo_vla.envs import expert_for
+    from echo_vla.rollout import rollout
+
+    out = []
+    for v in variants:
+        env = envs[v]
+        actor = NoisyExpert(expert_for(env), cfg.demo_noise,
+                            seed=zlib.crc32(f"correction/{task}/{v}/{trial}/{cfg.seed}".encode()))
+        ep = rollout(env, actor, seed=7919 * (trial + 1) + v, init_state=v, max_steps=cfg.max_steps)
+        ep.episode_id = f"{config_id('lifelong', task, v)}{SEP}fix{trial}"
+        out.append(ep)
+    return with_policy_hidden(policy, out)
 
 
 def summary_markdown(mm: dict[str, Any]) -> str:
@@ -899,6 +958,12 @@ def summary_markdown(mm: dict[str, Any]) -> str:
         cmp = f"{p['wins']} / {p['losses']} | {p['p_value']:.2g}" if p else "- | -"
         lines.append(f"| {arm} | {100 * r['success_rate']:.1f} | [{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}] "
                      f"| {r['episodes']} | {cmp} |")
+    if m.get("per_task"):
+        arms = list(m["arms"])
+        lines += ["", "Per task, success (%):", "", "| task | " + " | ".join(arms) + " |",
+                  "|---|" + "---|" * len(arms)]
+        for task, rows in m["per_task"].items():
+            lines.append(f"| {task} | " + " | ".join(f"{100 * rows[a]['success_rate']:.1f}" for a in arms) + " |")
     life = mm["lifelong"]
     lines += ["", f"Lifelong ({life['configs']} configurations, {life['trials']} trials each, memory committed and "
                   "consolidated between trials): success by trial (%)", "",
@@ -906,9 +971,13 @@ def summary_markdown(mm: dict[str, Any]) -> str:
               "|---|" + "---|" * life["trials"]]
     for arm, r in life["arms"].items():
         lines.append(f"| {arm} | " + " | ".join(f"{100 * x:.1f}" for x in r["success_by_trial"]) + " |")
-    d = life["echo_last_minus_first"]
-    lines.append(f"\nECHO last - first trial: {100 * d['diff']:+.1f} points, 95% CI [{100 * d['ci95'][0]:+.1f}, "
-                 f"{100 * d['ci95'][1]:+.1f}], McNemar p = {d['p_value']:.2g}.")
+    lines.append("")
+    for arm, label in (("echo", "ECHO (its own successes)"),
+                       ("echo_corrections", "ECHO with an operator's correction after each failure")):
+        d = life.get(f"{arm}_last_minus_first")
+        if d:
+            lines.append(f"{label}, last - first trial: {100 * d['diff']:+.1f} points, 95% CI "
+                         f"[{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], McNemar p = {d['p_value']:.2g}.")
     return "\n".join(lines) + "\n"
 
 
