@@ -15,6 +15,7 @@ from echo_vla.eval.memory_matters import (
     config_of_episode,
     run_memory_matters,
     summary_markdown,
+    swap_outcomes,
 )
 
 
@@ -32,6 +33,48 @@ def test_config_names_and_roles_are_disjoint():
         MemoryMattersConfig(eval_configs=60)
     with pytest.raises(ValueError, match="alphas"):
         MemoryMattersConfig(alphas=(0.0,))
+
+
+def test_swapped_bank_keeps_each_scene_and_reads_another_configurations_goal():
+    import torch
+
+    from echo_vla import geometry as G
+    from echo_vla.memory import (
+        ConeTree,
+        ConeTreeConfig,
+        EntryTable,
+        HyperbolicKNN,
+        MemoryEntry,
+        OutcomeRetriever,
+    )
+
+    eps = [config_id("eval", t, v) + "__d0" for t, v in (("reach-v3", 0), ("reach-v3", 1), ("reach-v3", 2),
+                                                         ("push-v3", 0))]
+    g = torch.Generator().manual_seed(0)
+    entries = []
+    for ep in eps:
+        for step, sub in ((0, "reach: start"), (12, "near_object"), (40, "success")):
+            entries.append(MemoryEntry(z=G.expmap0(torch.randn(8, generator=g)), instruction="x", subgoal=sub,
+                                       episode_id=ep, step=step, actions=torch.zeros(1, 1)))
+    swapped = swap_outcomes(entries)
+    assert sorted(e.id for e in swapped) == sorted(e.id for e in entries)  # every memory once
+    by_id = {e.id: e for e in entries}
+    for e in swapped:
+        orig = by_id[e.id]
+        if e.step == 0:
+            assert e.episode_id == orig.episode_id  # the scene is found where it was
+        elif "push-v3" in e.episode_id:
+            assert e.episode_id == orig.episode_id  # a task with one episode keeps it
+        else:  # reach: episode i reads episode i+1's sub-goals (cyclic)
+            i = eps.index(e.episode_id)
+            assert orig.episode_id == eps[(i + 1) % 3]
+    tree = ConeTree.build(EntryTable.from_entries(swapped), ConeTreeConfig(leaf_capacity=4, min_split_size=2,
+                                                                            dedup_dist=0.0))
+    retr = OutcomeRetriever(HyperbolicKNN(tree))
+    start0 = next(e for e in entries if e.episode_id == eps[0] and e.step == 0)
+    hit = retr.search(start0.z, 1).entries[0][0]
+    goal1 = next(e for e in entries if e.episode_id == eps[1] and e.subgoal == "success")
+    assert hit.id == goal1.id and hit.episode_id == eps[0]
 
 
 @pytest.mark.slow

@@ -71,7 +71,7 @@ ROLE_SEEDS = {"policy": 101, "pathway": 102, "val": 103, "eval": 104, "wrong": 1
 MAX_PATHWAY_DRAWS = sum(role.startswith("pathway") for role in ROLE_SEEDS)  # one seed per draw
 ENV_KWARGS = {"hide_goal": True, "initial_obs": True}
 STATE_DIM = 57  # 39-d observation (goal zeroed) + the 18-d first frame
-ARMS = ("vanilla", "short_term", "echo", "wrong_memory", "echo_paper_alpha")
+ARMS = ("vanilla", "short_term", "echo", "wrong_memory", "swapped_memory", "echo_paper_alpha")
 PAPER_ALPHA = 0.03
 PRECISION_K = 4  # retrieval precision is reported top-1 and top-4, whatever k_ret the pathway uses
 
@@ -301,6 +301,31 @@ def tree_config(cfg: MemoryMattersConfig) -> Any:
                           dedup_dist=0.0)
 
 
+def swap_outcomes(entries: Sequence[Any]) -> list[Any]:
+    """The swapped-memory control's bank: each episode keeps its ``start`` memory (so the scene is found, and
+    with ``match_tau`` the residual is injected at full strength) but its sub-goal memories are those of the
+    next episode of the same task (episodes in name order, cyclic), so what it reads is another
+    configuration's goal. A task with one episode keeps it as is."""
+    import dataclasses
+
+    by_ep: dict[str, list[Any]] = {}
+    for e in entries:
+        by_ep.setdefault(e.episode_id, []).append(e)
+    by_task: dict[str, list[str]] = {}
+    for ep in sorted(by_ep):
+        by_task.setdefault(config_of_episode(ep).split(SEP)[1], []).append(ep)
+    def is_start(e: Any) -> bool:  # eval.pipeline.memory_entries(start=True)'s entry
+        return e.step == 0 and e.subgoal.endswith(": start")
+
+    out: list[Any] = []
+    for eps in by_task.values():
+        for i, ep in enumerate(eps):
+            donor = eps[(i + 1) % len(eps)]
+            out += [e for e in by_ep[ep] if is_start(e)]
+            out += [dataclasses.replace(e, episode_id=ep) for e in by_ep[donor] if not is_start(e)]
+    return out
+
+
 def build_bank_from(path: Path, entries: Sequence[Any], cfg: MemoryMattersConfig) -> Any:
     """A consolidated bank (full ECHO) holding ``entries``."""
     from .pipeline import build_bank
@@ -503,7 +528,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
         for parent, model in haes.items():
             ent = bank_entries(model)
             for name, entries in (("train", ent["pathway"] + ent["val"]), ("eval", ent["eval"]),
-                                  ("wrong", ent["wrong"])):
+                                  ("wrong", ent["wrong"]), ("swapped", swap_outcomes(ent["eval"]))):
                 if parent == "instruction" and name != "train":
                     continue  # the "before" HAE only serves the retrieval-precision comparison
                 bank = build_bank_from(d / f"{parent}_{name}", entries, cfg)
@@ -511,7 +536,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                 bank.close()
         return out
 
-    runner.run("memory", {"leaf": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split, "dedup": 0.0,
+    runner.run("memory", {"leaf": cfg.tree_leaf_capacity, "min_split": cfg.tree_min_split, "dedup": 0.0, "swapped": 1,
                           "draws": cfg.pathway_draws, "start": cfg.query == "episode_start"}, memory_stage,
                after=("hae",))
 
@@ -599,10 +624,11 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
 
     # 8. the paired evaluation -------------------------------------------------------------------------------
     def eval_stage(d: Path) -> dict[str, Any]:
-        banks = {"eval": open_bank("eval"), "wrong": open_bank("wrong")}
+        banks = {"eval": open_bank("eval"), "wrong": open_bank("wrong"), "swapped": open_bank("swapped")}
         arms = {"vanilla": lambda: None, "short_term": lambda: load_echo("short_term", None),
                 "echo": lambda: load_echo(f"echo_alpha{chosen:g}", banks["eval"]),
                 "wrong_memory": lambda: load_echo(f"echo_alpha{chosen:g}", banks["wrong"]),
+                "swapped_memory": lambda: load_echo(f"echo_alpha{chosen:g}", banks["swapped"]),
                 "echo_paper_alpha": lambda: load_echo(f"echo_alpha{paper_alpha:g}", banks["eval"])}
         outcomes: dict[str, list[bool]] = {a: [] for a in arms}
         keys: list[str] = []

@@ -409,7 +409,8 @@ def plot_latency(curves: Mapping[str, Sequence[LatencyRow]], *, min_recall: floa
 
 
 # ---------------------------------------------------------------------------------------------- run results
-ARM_COLOURS = {"vanilla": "#8c8c8c", "short_term": "#ccb974", "wrong_memory": "#c44e52", "echo": "#4c72b0"}
+ARM_COLOURS = {"vanilla": "#8c8c8c", "short_term": "#ccb974", "wrong_memory": "#c44e52", "swapped_memory": "#dd8452",
+               "echo": "#4c72b0"}
 
 
 def _arm_colour(name: str, i: int) -> str:

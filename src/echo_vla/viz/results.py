@@ -108,7 +108,7 @@ class MemoryMatters:
     paired: dict[str, dict[str, float]] = field(default_factory=dict)  # "echo_vs_ARM" -> wins, losses, p_value
 
 
-ARM_ORDER = ("vanilla", "short_term", "wrong_memory", "echo")  # the story the bars tell, left to right
+ARM_ORDER = ("vanilla", "short_term", "wrong_memory", "swapped_memory", "echo")  # the story the bars tell, left to right
 
 
 def _arm_order(names: Sequence[str]) -> list[str]:
