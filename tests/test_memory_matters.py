@@ -174,14 +174,18 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     # the goal-blind policy's success is the vanilla arm's first noise draw (the same episodes)
     first = [o for o, d in zip(saved["arms"]["vanilla"], saved["draws"], strict=True) if d == 0]
     assert gap["hidden_success"]["successes"] == sum(first)
-    # the gap and lifelong stages in a side process give the same results as in this one
+    # the gap, lifelong and half of the alpha_0 sweep in a side process give the same results as in this one
     import shutil
 
-    for stage in ("gap", "lifelong"):
+    for stage in ("gap", "pathway", "eval", "lifelong"):  # a stage's key is its settings: remove them all
         shutil.rmtree(tmp_path / "mm" / stage)
     side = run_memory_matters(cfg, tmp_path / "mm", progress=False, log=lines.append, side_process=True)
-    assert not side["stages"]["gap"]["cached"] and not side["stages"]["lifelong"]["cached"]
-    assert side["stages"]["eval"]["cached"]
+    assert not any(side["stages"][s]["cached"] for s in ("gap", "pathway", "eval", "lifelong"))
+    assert side["memory_matters"]["arms"] == mm["arms"]
+    for a, b in zip(side["alpha_sweep"]["val_loss"], sweep["val_loss"], strict=True):
+        assert a == pytest.approx(b, rel=1e-4)
+    assert side["alpha_sweep"]["arms"] == sweep["arms"]
+    assert not list((tmp_path / "mm" / "pathway").glob("_bank_alpha*"))  # the side's bank copies are gone
     assert side["lifelong"]["arms"] == life["arms"] and side["lifelong"]["final_entries"] == life["final_entries"]
     got = side["memory_matters"]["information_gap"]
     assert got["visible_success"] == gap["visible_success"] and got["hidden_success"] == gap["hidden_success"]

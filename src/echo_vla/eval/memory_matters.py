@@ -462,6 +462,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
         from echo_vla.policies.tiny_pi0 import PolicyTrainConfig, TinyPi0, train_policy
 
         eps = [e for e in role_eps("policy") if e.success]
+        torch.manual_seed(cfg.seed)  # the initial weights, whichever stages were cached before
         policy = TinyPi0.from_config(state_dim=STATE_DIM, action_dim=4, state_last=True)
         hist = train_policy(policy, eps, PolicyTrainConfig(steps=cfg.bc_steps, batch_size=cfg.bc_batch,
                                                            seed=cfg.seed, progress=progress))
@@ -579,26 +580,27 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
         from echo_vla.training import train_memory_pathway
 
         train_eps, val_eps = hidden["pathway"] + extra_pathway, hidden["val"]
-        sweep = {}
+        # the sweep's trainings are independent: every second alpha_0 trains in the side process (on a copy
+        # of the bank: one process at a time may open it); each starts from the same seeded initialisation
+        away = {a: side.submit(_pathway_alpha_job, cfg, str(run_dir), a, d)
+                for a in cfg.alphas[1::2]} if side is not None else {}
+        rows: dict[float, dict[str, Any]] = {}
         bank = open_bank("train")
         try:
             for a in cfg.alphas:
-                echo = _echo(hae, policy, bank, "echo", a, cfg)
-                hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
-                echo.save(d / f"echo_alpha{a:g}")
-                write_json(d / f"echo_alpha{a:g}" / "history.json", hist)
-                echo.eval()
-                echo.config.exclude_same_episode = False  # a rollout is never in the bank
-                wins = _rollout_successes(policy, echo, "val", cfg)
-                sweep[f"{a:g}"] = {"alpha_0": a, "val_loss": hist["val_loss"][-1], "base_val_loss": hist["base_val_loss"],
-                                   **rate_summary(wins)}
-                log(f"  echo alpha_0={a:g}: pathway val loss {hist['val_loss'][-1]:.4f} (frozen base "
-                    f"{hist['base_val_loss']:.4f}), success on the val configurations {100 * np.mean(wins):.1f}%")
+                if a not in away:
+                    rows[a] = train_echo_alpha(policy, hae, bank, train_eps, val_eps, a, cfg, d)
         finally:
             bank.close()
+        rows.update({a: f.result() for a, f in away.items()})
+        sweep = {f"{a:g}": rows[a] for a in cfg.alphas}
+        for r in sweep.values():
+            log(f"  echo alpha_0={r['alpha_0']:g}: pathway val loss {r['val_loss']:.4f} (frozen base "
+                f"{r['base_val_loss']:.4f}), success on the val configurations {100 * r['success_rate']:.1f}%")
         # the validation configurations' success decides (never the evaluated ones); the loss breaks ties
         chosen = max(sweep.values(), key=lambda r: (r["success_rate"], -r["val_loss"]))["alpha_0"]
         base = rate_summary(_rollout_successes(policy, None, "val", cfg))  # alpha_0 = 0: the frozen policy
+        torch.manual_seed(cfg.seed)  # the same initialisation as every ECHO of the sweep
         echo = _echo(hae, policy, None, "short_term", chosen, cfg)
         hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
         echo.save(d / "short_term")
@@ -609,7 +611,8 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
 
     runner.run("pathway", {"steps": cfg.pathway_steps, "lr": cfg.pathway_lr, "draws": cfg.pathway_draws, "module_lr": cfg.pathway_module_lr, "alphas": cfg.alphas,
                            "k": cfg.k_ret, "rank": "distance", "lookahead": cfg.lookahead, "query": cfg.query,
-                           "match_tau": cfg.match_tau, "select": "val_success", "vanilla_val": True}, pathway_stage, after=("memory",))
+                           "match_tau": cfg.match_tau, "select": "val_success", "vanilla_val": True, "seeded_init": 1},
+               pathway_stage, after=("memory",))
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
     paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
 
@@ -709,6 +712,51 @@ def _load_echo(run_dir: Path, hae: Any, name: str, memory: Any) -> Any:
     e = EchoMemory.load(run_dir / "pathway" / name, hae, memory=memory)
     e.config.consolidate_on_end = False
     return e
+
+
+def train_echo_alpha(policy: Any, hae: Any, bank: Any, train_eps: Sequence[Any], val_eps: Sequence[Any], alpha: float,
+                     cfg: MemoryMattersConfig, d: Path) -> dict[str, Any]:
+    """One point of the alpha_0 sweep: ECHO trained at ``alpha`` from the seeded initialisation, saved as
+    ``d/echo_alpha<alpha>``, with its validation loss and its success on the validation configurations."""
+    from echo_vla.training import train_memory_pathway
+
+    torch.manual_seed(cfg.seed)  # the alignment, gate and null slot start alike at every alpha_0
+    echo = _echo(hae, policy, bank, "echo", alpha, cfg)
+    hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
+    echo.save(d / f"echo_alpha{alpha:g}")
+    write_json(d / f"echo_alpha{alpha:g}" / "history.json", hist)
+    echo.eval()
+    echo.config.exclude_same_episode = False  # a rollout is never in the bank
+    wins = _rollout_successes(policy, echo, "val", cfg)
+    return {"alpha_0": alpha, "val_loss": hist["val_loss"][-1], "base_val_loss": hist["base_val_loss"],
+            **rate_summary(wins)}
+
+
+def _pathway_alpha_job(cfg: MemoryMattersConfig, run_dir: str, alpha: float, d: Path) -> dict[str, Any]:
+    """:func:`train_echo_alpha` from the run folder alone (the side process), on a private copy of the bank."""
+    import shutil
+
+    from echo_vla.envs import read_episodes
+    from echo_vla.hae import load_hae
+    from echo_vla.memory.store import MemoryBank
+
+    torch.set_num_threads(1)
+    root = Path(run_dir)
+    policy = _load_policy(root)
+    hae = load_hae(root / "hae" / "first_frame")
+
+    def hidden(role: str) -> list[Any]:
+        return with_policy_hidden(policy, list(read_episodes(root / "demos" / role)))
+
+    train_eps = [ep for role in pathway_role_names(cfg.pathway_draws) for ep in hidden(role)]
+    copy = d / f"_bank_alpha{alpha:g}"
+    shutil.copytree(root / "memory" / "first_frame_train", copy, ignore=shutil.ignore_patterns(".lock"))
+    bank = MemoryBank.open(copy)
+    try:
+        return train_echo_alpha(policy, hae, bank, train_eps, hidden("val"), alpha, cfg, d)
+    finally:
+        bank.close()
+        shutil.rmtree(copy, ignore_errors=True)
 
 
 def _gap_job(cfg: MemoryMattersConfig, run_dir: str, d: Path) -> dict[str, Any]:
