@@ -673,7 +673,8 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                                                        if k == 0])}
         return summary
 
-    runner.run("eval", {"configs": cfg.eval_configs, "draws": cfg.eval_draws, "alpha": chosen}, eval_stage,
+    runner.run("eval", {"configs": cfg.eval_configs, "draws": cfg.eval_draws, "alpha": chosen, "arms": ARMS,
+                        "summary": 2}, eval_stage,
                after=("pathway",))
 
     ev = {**runner.records["eval"].summary, "per_task": per_task_rates(runner.dir("eval") / "outcomes.json")}
