@@ -204,8 +204,9 @@ print(auto.backend, hits.entries[0].ids == ref.entries[0].ids, hits.entries[0].i
 '''
 
 
-def test_search_falls_back_to_numpy_without_scipy(tmp_path):
-    """Defect 9: without scipy the first search failed ("scipy 0.16+ is required") instead of falling back."""
+def test_search_kernel_needs_no_scipy(tmp_path):
+    """Defect 9: without scipy the first search failed ("scipy 0.16+ is required"). The kernel's dot products
+    are now its own loops (no BLAS ``np.dot``), so it compiles without scipy and finds the same hits."""
     import os
     import subprocess
     import sys
@@ -215,8 +216,8 @@ def test_search_falls_back_to_numpy_without_scipy(tmp_path):
     done = subprocess.run([sys.executable, "-c", NO_SCIPY], capture_output=True, text=True, timeout=300, env=env)
     assert done.returncode == 0, done.stderr[-2000:]
     backend, same, found, warned = done.stdout.strip().splitlines()[-1].split(" ", 3)
-    assert (backend, same, found) == ("numpy", "True", "True")
-    assert "cannot be built" in warned and "scipy" in warned and "searching with numpy" in warned
+    assert (backend, same, found) == ("numba", "True", "True")
+    assert warned == "[]"
 
 
 def test_default_cone_ranking_is_containment_then_distance(tree, queries):

@@ -5,6 +5,11 @@ by ``phi`` -- through ``cos(phi)`` of ``lorentz_np.exterior_angle_from_inner`` -
 leaves scanned by the time-flipped inner product) in one compiled call, so a batch-size-1 search costs tens of
 microseconds instead of a few hundred numpy dispatches. ``tests/test_memory_retrieval.py`` checks that both
 paths return the same hits and traces. Import fails cleanly without numba; callers fall back to numpy.
+
+Where the tree carries int8 leaf codes (:class:`.beam.LeafCodes`, a frozen ``ConeTree``), the leaves are
+scanned on the codes -- a quarter of the bytes of ``z``, which is what a cold-cache search pays for -- and only
+the rows whose error bound (:func:`.beam.leaf_codes`) does not rule them out of the top ``k`` are scored on
+``z``: the hits are the exact top ``k`` of the collected leaves, as the plain scan's.
 """
 
 from __future__ import annotations
@@ -20,16 +25,81 @@ from echo_vla.geometry.kernels import np_dist_from_norms
 # this file, so a change to that formula needs the cached kernel cleared (__pycache__/_beam_nb*.nbi/.nbc)
 _dist_from_norms = njit(inline="always")(np_dist_from_norms)
 
-
 # reassociation lets LLVM vectorise the dot products; no "nnan"/"ninf" (the code compares with sentinels)
-@njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
-def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf, entry_start, entry_count,
-                z, qf, q0, c, bw, k, max_children, max_depth, mode):
-    """``mode``: 0 ranks children contained-first then by ``phi`` (App. C.1), 1 by centroid distance, 2
-    contained-first then by centroid distance (``rank="cone"``).
+_FM = {"reassoc", "contract", "nsz", "arcp"}
 
-    Returns (rows [<=k] nearest first, their distances, leaves, trace_nodes, trace_cos, trace_sel, depth_end,
-    candidates, fallback); with ``fallback`` (the leaves hold fewer than k entries) rows/distances are unset."""
+
+@njit(inline="always", fastmath=_FM)
+def _dots(a, lo, hi, x, out):
+    """``out[i - lo] = a[i] . x`` for rows ``lo..hi`` in float32, four rows per pass over ``x``: four
+    independent vector accumulators instead of one (a single one is bound by the FMA latency)."""
+    dim = x.shape[0]
+    r = lo
+    while r + 4 <= hi:
+        s0 = np.float32(0.0)
+        s1 = np.float32(0.0)
+        s2 = np.float32(0.0)
+        s3 = np.float32(0.0)
+        for t in range(dim):
+            xt = x[t]
+            s0 += a[r, t] * xt
+            s1 += a[r + 1, t] * xt
+            s2 += a[r + 2, t] * xt
+            s3 += a[r + 3, t] * xt
+        out[r - lo] = s0
+        out[r - lo + 1] = s1
+        out[r - lo + 2] = s2
+        out[r - lo + 3] = s3
+        r += 4
+    while r < hi:
+        s = np.float32(0.0)
+        for t in range(dim):
+            s += a[r, t] * x[t]
+        out[r - lo] = s
+        r += 1
+
+
+@njit(inline="always", fastmath=_FM)
+def _code_dots(codes, lo, hi, x, out):
+    """``out[i - lo] = codes[i] . x`` (int8 codes widened to float32), four rows per pass as :func:`_dots`."""
+    dim = x.shape[0]
+    r = lo
+    while r + 4 <= hi:
+        s0 = np.float32(0.0)
+        s1 = np.float32(0.0)
+        s2 = np.float32(0.0)
+        s3 = np.float32(0.0)
+        for t in range(dim):
+            xt = x[t]
+            s0 += np.float32(codes[r, t]) * xt
+            s1 += np.float32(codes[r + 1, t]) * xt
+            s2 += np.float32(codes[r + 2, t]) * xt
+            s3 += np.float32(codes[r + 3, t]) * xt
+        out[r - lo] = s0
+        out[r - lo + 1] = s1
+        out[r - lo + 2] = s2
+        out[r - lo + 3] = s3
+        r += 4
+    while r < hi:
+        s = np.float32(0.0)
+        for t in range(dim):
+            s += np.float32(codes[r, t]) * x[t]
+        out[r - lo] = s
+        r += 1
+
+
+@njit(cache=True, fastmath=_FM)
+def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_count, is_leaf, entry_start, entry_count,
+                z, qf, q0, c, bw, k, max_children, max_depth, mode, codes, scale, slack, x0, leaf_mu, qs, qn,
+                use_codes):
+    """``mode``: 0 ranks children contained-first then by ``phi`` (App. C.1), 1 by centroid distance, 2
+    contained-first then by centroid distance (``rank="cone"``). With ``use_codes`` the leaves are scanned on
+    ``codes``/``scale``/``slack``/``x0``/``leaf_mu`` (:class:`.beam.LeafCodes`; ``qs = qf[1:]``, ``qn = |qs|``).
+
+    Returns (rows [<=k] nearest first, their distances, leaves, trace_nodes, trace_phi, trace_omega,
+    trace_inside, trace_sel, depth_end, candidates, fallback); with ``fallback`` (the leaves hold fewer than k
+    entries) rows/distances are unset. ``trace_phi`` is ``acos`` of ``cos(phi)`` clipped to ``1e-6`` from
+    +-1, as ``beam_search_numpy`` records it."""
     dim = qf.shape[0]
     cap = bw * max_children
     beam = np.empty(bw, np.int64)
@@ -40,8 +110,11 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
     cand = np.empty(cap, np.int64)
     keys = np.empty(cap, np.float64)
     coss = np.empty(cap, np.float64)
+    cips = np.empty(max(max_children, 1), np.float32)
     t_nodes = np.empty(cap * (max_depth + 1), np.int64)
-    t_cos = np.empty(cap * (max_depth + 1), np.float64)
+    t_phi = np.empty(cap * (max_depth + 1), np.float64)
+    t_omega = np.empty(cap * (max_depth + 1), np.float64)
+    t_in = np.zeros(cap * (max_depth + 1), np.bool_)
     t_sel = np.zeros(cap * (max_depth + 1), np.bool_)
     depth_end = np.empty(max_depth + 2, np.int64)
     tpos = 0
@@ -55,7 +128,7 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
                 nl += 1
                 continue
             a = child_start[node]
-            cips = np.dot(centroid[a: a + child_count[node]], qf)  # BLAS gemv on the contiguous children
+            _dots(centroid, a, a + child_count[node], qf, cips)  # the children are contiguous rows
             for j in range(a, a + child_count[node]):
                 ipc = cips[j - a]
                 cip = c * np.float64(ipc)
@@ -77,8 +150,11 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
         order = np.argsort(keys[:m], kind="mergesort")
         nb = min(bw, m)
         for i in range(m):
-            t_nodes[tpos + i] = cand[i]
-            t_cos[tpos + i] = coss[i]
+            j = cand[i]
+            t_nodes[tpos + i] = j
+            t_phi[tpos + i] = math.acos(min(max(coss[i], -1.0 + 1e-6), 1.0 - 1e-6))
+            t_omega[tpos + i] = omega[j]
+            t_in[tpos + i] = coss[i] >= cos_omega[j]
         for i in range(nb):
             beam[i] = cand[order[i]]
             t_sel[tpos + order[i]] = True
@@ -86,26 +162,75 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
         depth_end[nd] = tpos
         nd += 1
     total = 0
+    biggest = 1
     for i in range(nl):
         total += entry_count[leaves[i]]
+        biggest = max(biggest, entry_count[leaves[i]])
     kk = min(k, total)
-    top_ip = np.full(max(kk, 1), -3.0e38, np.float32)
+    top_ip = np.full(max(kk, 1), -np.inf, np.float64)
     top_row = np.full(max(kk, 1), -1, np.int64)
     fallback = total < k
-    if not fallback:
+    buf = np.empty(biggest, np.float32)
+    if not fallback and not use_codes:
         worst = 0
         for i in range(nl):
             a = entry_start[leaves[i]]
             n_leaf = entry_count[leaves[i]]
-            ips = np.dot(z[a: a + n_leaf], qf)  # each leaf is a contiguous slice of z
+            _dots(z, a, a + n_leaf, qf, buf)  # each leaf is a contiguous slice of z
             for r in range(a, a + n_leaf):
-                ip = ips[r - a]
+                ip = np.float64(buf[r - a])
                 if ip > top_ip[worst]:
                     top_ip[worst] = ip
                     top_row[worst] = r
                     for s in range(kk):  # k is small: find the new worst by a scan
                         if top_ip[s] < top_ip[worst]:
                             worst = s
+    elif not fallback:
+        # pass 1 on the codes: an estimate and an error bound per row; tau = the k-th largest lower bound
+        est = np.empty(total, np.float64)
+        bnd = np.empty(total, np.float64)
+        rows = np.empty(total, np.int64)
+        lbs = np.full(kk, -np.inf, np.float64)
+        worst = 0
+        pos = 0
+        mu1 = np.empty(1, np.float32)
+        for i in range(nl):
+            leaf = leaves[i]
+            a = entry_start[leaf]
+            n_leaf = entry_count[leaf]
+            _dots(leaf_mu, leaf, leaf + 1, qs, mu1)
+            muq = np.float64(mu1[0])
+            _code_dots(codes, a, a + n_leaf, qs, buf)
+            for r in range(a, a + n_leaf):
+                xq = np.float64(x0[r]) * q0
+                e = muq + np.float64(scale[r]) * np.float64(buf[r - a]) - xq
+                d = np.float64(slack[r]) * qn + 1e-6 * xq
+                est[pos] = e
+                bnd[pos] = d
+                rows[pos] = r
+                pos += 1
+                lb = e - d
+                if lb > lbs[worst]:
+                    lbs[worst] = lb
+                    for s in range(kk):
+                        if lbs[s] < lbs[worst]:
+                            worst = s
+        tau = lbs[worst]
+        # pass 2: the exact <z, q>_L (float64) of every row that may still be in the top k
+        worst = 0
+        for p in range(total):
+            if est[p] + bnd[p] < tau:
+                continue
+            r = rows[p]
+            ip = 0.0
+            for t in range(dim):
+                ip += np.float64(z[r, t]) * np.float64(qf[t])
+            if ip > top_ip[worst]:
+                top_ip[worst] = ip
+                top_row[worst] = r
+                for s in range(kk):
+                    if top_ip[s] < top_ip[worst]:
+                        worst = s
     # exact distances of the hits in float64 through the squared chord (geometry.kernels, as lorentz_np.dist_rows)
     dist = np.zeros(kk, np.float64)
     if not fallback:
@@ -124,5 +249,5 @@ def beam_search(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_l
         order = np.argsort(dist, kind="mergesort")
         top_row = top_row[order]
         dist = dist[order]
-    return (top_row[:kk], dist, leaves[:nl], t_nodes[:tpos], t_cos[:tpos], t_sel[:tpos], depth_end[:nd], total,
-            fallback)
+    return (top_row[:kk], dist, leaves[:nl], t_nodes[:tpos], t_phi[:tpos], t_omega[:tpos], t_in[:tpos],
+            t_sel[:tpos], depth_end[:nd], total, fallback)

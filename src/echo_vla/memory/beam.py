@@ -8,14 +8,15 @@ and consolidation's near-duplicate lookup (:meth:`.builder.TreeBuilder.dedup_aga
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+import math
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
 from .lorentz_np import dist_rows
 
-__all__ = ["TreeView", "RANK_MODES", "beam_search_numpy", "cone_rank_key", "exact_rows", "fallback_rows",
-           "rank_by_distance"]
+__all__ = ["TreeView", "RANK_MODES", "LeafCodes", "leaf_codes", "beam_search_numpy", "beam_search_kernel",
+           "SearchTrace", "trace_depths", "cone_rank_key", "exact_rows", "fallback_rows", "rank_by_distance"]
 
 # the numba kernel's ``mode`` argument for each ``rank``
 RANK_MODES = {"phi": 0, "distance": 1, "cone": 2}
@@ -56,6 +57,75 @@ class TreeView(Protocol):
 
     @property
     def max_depth(self) -> int: ...
+
+
+class LeafCodes(NamedTuple):
+    r"""int8 codes of a frozen tree's leaf entries, what the numba search scans instead of ``z``
+    (:func:`leaf_codes`). Row ``r`` of leaf ``l``: ``z_r,s ~= leaf_mu[l] + scale[r] * codes[r]``; ``x0 [N]`` is
+    ``z_r,0``; ``slack[r]`` bounds the error of the code estimate of ``<z_r, q>_L`` per unit ``|q_s|``."""
+
+    codes: np.ndarray  # [N, n] int8
+    scale: np.ndarray  # [N] float32
+    slack: np.ndarray  # [N] float32
+    x0: np.ndarray  # [N] float32
+    leaf_mu: np.ndarray  # [num_nodes, n] float32 (rows of internal nodes are zero)
+
+
+def code_error_slack(err_norm: np.ndarray, mu_norm: np.ndarray, code_norm: np.ndarray, n: int) -> np.ndarray:
+    r"""Per-row bound ``s_r`` with ``|est_r - <z_r, q>_L| <= s_r |q_s| + 1e-6 z_r,0 q_0`` for every query.
+
+    ``est_r = fl(mu . q_s) + scale_r fl(code_r . q_s) - z_r,0 q_0``: the quantisation error
+    ``e_r = z_r,s - mu - scale_r code_r`` contributes ``|e_r . q_s| <= |e_r| |q_s|`` (Cauchy-Schwarz); each
+    float32 dot product of length ``n``, in any summation order, errs by at most
+    ``gamma_n sum |a_t b_t| <= gamma_n |a| |q_s|`` with ``gamma_n = n u / (1 - n u)``, ``u = 2^-24``
+    (Higham, Accuracy and Stability, Eq. 3.5), taken as ``1.01 n u`` plus a margin.
+    """
+    gamma = 1.01 * n * 2.0 ** -24 + 1e-7
+    s = err_norm * (1.0 + 1e-6) + gamma * (mu_norm + code_norm) + 1e-30
+    return np.nextafter(s.astype(np.float32), np.float32(np.inf))  # rounded up into float32
+
+
+def leaf_codes(z: np.ndarray, is_leaf: np.ndarray, entry_start: np.ndarray, entry_count: np.ndarray,
+               chunk: int = 16384) -> LeafCodes:
+    r"""Quantise every leaf entry's spatial part to int8 around its leaf's mean: ``code_r =
+    round((z_r,s - mu_l) / scale_r)`` with ``scale_r = max_t |z_r,t - mu_l,t| / 127``.
+
+    Residuals from the leaf mean are ~0.6x the norm of ``z_s`` on the benchmark data, and their rounding
+    error (``|e_r|`` ~0.05 against ``|z_s|`` ~10) leaves ~12 of ~1,300 collected entries to score on ``z``
+    at 1e5 memories. The error norms are computed in float64 from the stored float32 values, so the bound of
+    :func:`code_error_slack` holds for the stored vectors exactly.
+    """
+    n_rows, dim = z.shape
+    ns = dim - 1
+    m = is_leaf.shape[0]
+    leaf_mu = np.zeros((m, ns), np.float32)
+    leaf_of_row = np.zeros(n_rows, np.int64)
+    for leaf in np.nonzero(is_leaf)[0]:
+        a, b = int(entry_start[leaf]), int(entry_start[leaf] + entry_count[leaf])
+        if b > a:
+            leaf_mu[leaf] = z[a:b, 1:].astype(np.float64).mean(0)
+            leaf_of_row[a:b] = leaf
+    mu_norm = np.linalg.norm(leaf_mu.astype(np.float64), axis=1)
+    codes = np.zeros((n_rows, ns), np.int8)
+    scale = np.zeros(n_rows, np.float32)
+    slack = np.zeros(n_rows, np.float32)
+    for a in range(0, n_rows, chunk):
+        b = min(n_rows, a + chunk)
+        mu = leaf_mu[leaf_of_row[a:b]].astype(np.float64)
+        res = z[a:b, 1:].astype(np.float64) - mu
+        sc = (np.abs(res).max(1) / 127.0).astype(np.float32)
+        sc[sc == 0] = np.float32(1.0)
+        cd = np.clip(np.rint(res / sc[:, None].astype(np.float64)), -127, 127)
+        rec = cd * sc[:, None].astype(np.float64)
+        codes[a:b] = cd.astype(np.int8)
+        scale[a:b] = sc
+        slack[a:b] = code_error_slack(np.linalg.norm(res - rec, axis=1), mu_norm[leaf_of_row[a:b]],
+                                      np.linalg.norm(rec, axis=1), ns)
+    return LeafCodes(codes, scale, slack, np.ascontiguousarray(z[:, 0]), leaf_mu)
+
+
+_NO_CODES = LeafCodes(np.zeros((0, 1), np.int8), np.zeros(0, np.float32), np.zeros(0, np.float32),
+                      np.zeros(0, np.float32), np.zeros((0, 1), np.float32))
 
 
 def exact_rows(z: np.ndarray, qf: np.ndarray, k: int) -> np.ndarray:
@@ -182,3 +252,126 @@ def beam_search_numpy(tree: TreeView, q: np.ndarray, k: int, *, beam_width: int,
     rows, scores = rank_by_distance(z, rows, q, c)
     tr = {"depths": depths, "leaves": leaves, "candidates": total, "beam_width": bw, "fallback": bool(fallback)}
     return rows, scores, tr
+
+
+def trace_depths(nodes: np.ndarray, phi: np.ndarray, omega: np.ndarray, inside: np.ndarray, selected: np.ndarray,
+                 depth_end: np.ndarray) -> list[dict]:
+    """The per-depth records of a search trace from the kernel's flat arrays (``depth_end[d]`` ends depth
+    ``d + 1``): ``{"depth", "nodes", "phi", "omega", "inside", "selected"}`` lists, as
+    :func:`beam_search_numpy` records them."""
+    nodes_l, phi_l, omega_l = nodes.tolist(), phi.tolist(), omega.tolist()
+    inside_l, sel_l = inside.tolist(), selected.tolist()
+    depths, a = [], 0
+    for d, b in enumerate(depth_end.tolist(), 1):
+        depths.append({"depth": d, "nodes": nodes_l[a:b], "phi": phi_l[a:b], "omega": omega_l[a:b],
+                       "inside": inside_l[a:b], "selected": sel_l[a:b]})
+        a = b
+    return depths
+
+
+class SearchTrace(dict):
+    """The trace of a kernel search: a plain ``dict`` whose ``"depths"`` list is built on first read.
+
+    Building the per-depth lists costs more than the rest of a control-loop search's Python work, and most
+    callers never read them. The kernel's arrays are the search's own copies, so reading later gives what
+    the search saw. Every read path (``[]``, ``get``, iteration, ``keys``/``items``/``values``, ``==``,
+    ``dict(t)``, ``{**t}``, ``|``, ``copy``, pickling, ``repr``) builds it first; key order is the eager one.
+    """
+
+    __slots__ = ("_raw",)
+
+    def __init__(self, base: dict, raw: tuple | None) -> None:
+        super().__init__(base)
+        self._raw = raw
+
+    def _fill(self) -> SearchTrace:
+        raw = self._raw
+        if raw is not None:
+            self._raw = None
+            dict.__setitem__(self, "depths", trace_depths(*raw))
+        return self
+
+    def __getitem__(self, key: Any) -> Any:
+        if key == "depths":
+            self._fill()
+        return dict.__getitem__(self, key)
+
+    def get(self, key: Any, default: Any = None) -> Any:
+        if key == "depths":
+            self._fill()
+        return dict.get(self, key, default)
+
+    def __iter__(self):  # type: ignore[override]
+        return dict.__iter__(self._fill())
+
+    def keys(self):  # type: ignore[override]
+        return dict.keys(self._fill())
+
+    def items(self):  # type: ignore[override]
+        return dict.items(self._fill())
+
+    def values(self):  # type: ignore[override]
+        return dict.values(self._fill())
+
+    def copy(self) -> dict:  # type: ignore[override]
+        return dict(self.items())
+
+    def pop(self, *args: Any) -> Any:  # type: ignore[override]
+        return dict.pop(self._fill(), *args)
+
+    def popitem(self) -> tuple:  # type: ignore[override]
+        return dict.popitem(self._fill())
+
+    def setdefault(self, key: Any, default: Any = None) -> Any:  # type: ignore[override]
+        return dict.setdefault(self._fill(), key, default)
+
+    def __eq__(self, other: object) -> bool:
+        return dict.__eq__(self._fill(), other._fill() if isinstance(other, SearchTrace) else other)
+
+    def __ne__(self, other: object) -> bool:
+        return not self == other
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __or__(self, other: Any) -> dict:  # type: ignore[override]
+        return dict.__or__(dict(self.items()), other)
+
+    def __ror__(self, other: Any) -> dict:  # type: ignore[override]
+        return dict.__or__(dict(other), dict(self.items()))
+
+    def __repr__(self) -> str:
+        return dict.__repr__(self._fill())
+
+    def __reduce__(self) -> tuple:
+        return dict, (dict(self.items()),)
+
+
+def beam_search_kernel(kernel: Any, tree: TreeView, q: np.ndarray, k: int, *, beam_width: int, rank: str,
+                       trace: bool) -> tuple[np.ndarray, np.ndarray, dict]:
+    """:func:`beam_search_numpy` run by the numba ``kernel`` (:mod:`._beam_nb`): the same hits and trace.
+
+    A tree with a ``search_codes()`` method (a frozen :class:`~echo_vla.memory.tree.ConeTree`) is scanned on
+    its int8 :class:`LeafCodes` with an exact re-score; a live view on ``z``."""
+    c = tree.c
+    qf = q.copy()
+    qs = np.ascontiguousarray(q[1:])
+    qn2 = float(qs @ qs)
+    q0 = math.sqrt(1.0 / c + qn2)
+    qf[0] = -q0
+    get_codes = getattr(tree, "search_codes", None)
+    lc = get_codes() if get_codes is not None else None
+    use = lc is not None
+    lc = lc if use else _NO_CODES
+    rows, dist, leaves, t_nodes, t_phi, t_omega, t_in, t_sel, depth_end, total, fallback = kernel(
+        tree.centroid, tree.c_c0, tree.snorm, tree.omega, tree.cos_omega, tree.child_start, tree.child_count,
+        tree.is_leaf, tree.entry_start, tree.entry_count, tree.table.z, qf, q0, c, beam_width, k, tree.max_fanout,
+        tree.max_depth, RANK_MODES[rank], lc.codes, lc.scale, lc.slack, lc.x0, lc.leaf_mu, qs, math.sqrt(qn2) * (1.0 + 1e-4),
+        use)
+    if fallback:
+        rows, scores = rank_by_distance(tree.table.z, fallback_rows(tree, qf, k), q, c)
+    else:
+        scores = np.exp(-dist)
+    base = {"depths": [], "leaves": leaves.tolist(), "candidates": int(total), "beam_width": beam_width,
+            "fallback": bool(fallback)}
+    raw = (t_nodes, t_phi, t_omega, t_in, t_sel, depth_end) if trace and t_nodes.size else None
+    return rows, scores, SearchTrace(base, raw)

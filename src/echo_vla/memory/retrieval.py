@@ -21,7 +21,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .beam import RANK_MODES, TreeView, beam_search_numpy, exact_rows, fallback_rows, rank_by_distance
+from .beam import (
+    RANK_MODES,
+    TreeView,
+    beam_search_kernel,
+    beam_search_numpy,
+    exact_rows,
+    rank_by_distance,
+)
 from .entry import EntryList, EntryTable, SearchResult
 from .live import LiveConeTree, LiveView
 from .tree import ConeTree
@@ -195,35 +202,8 @@ class ConeTreeRetriever:
     def _search_one(self, tree: TreeView, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict]:
         if self._kernel is None or len(tree) == 0:
             return beam_search_numpy(tree, q, k, beam_width=self.beam_width, rank=self.rank, trace=self.trace)
-        c = tree.c
-        qf = q.copy()
-        q0 = float(np.sqrt(1.0 / c + float(q[1:] @ q[1:])))
-        qf[0] = -q0
-        cc = tree.child_count
-        rows, dist, leaves, t_nodes, t_cos, t_sel, depth_end, total, fallback = self._kernel(
-            tree.centroid, tree.c_c0, tree.snorm, tree.cos_omega, tree.child_start, cc, tree.is_leaf,
-            tree.entry_start, tree.entry_count, tree.table.z, qf, q0, c, self.beam_width, k,
-            tree.max_fanout, tree.max_depth, RANK_MODES[self.rank])
-        if fallback:
-            rows, scores = rank_by_distance(tree.table.z, fallback_rows(tree, qf, k), q, c)
-        else:
-            scores = np.exp(-dist)
-        depths: list[dict] = []
-        if self.trace and t_nodes.size:
-            # one conversion per array, then list slices per depth (the trace is built on every search)
-            nodes_l = t_nodes.tolist()
-            phi_l = np.arccos(np.clip(t_cos, -1.0 + 1e-6, 1.0 - 1e-6)).tolist()
-            omega_l = tree.omega[t_nodes].tolist()
-            inside_l = (t_cos >= tree.cos_omega[t_nodes]).tolist()
-            sel_l = t_sel.tolist()
-            a = 0
-            for d, b in enumerate(depth_end.tolist(), 1):
-                depths.append({"depth": d, "nodes": nodes_l[a:b], "phi": phi_l[a:b], "omega": omega_l[a:b],
-                               "inside": inside_l[a:b], "selected": sel_l[a:b]})
-                a = b
-        tr = {"depths": depths, "leaves": leaves.tolist(), "candidates": int(total), "beam_width": self.beam_width,
-              "fallback": bool(fallback)}
-        return rows, scores, tr
+        return beam_search_kernel(self._kernel, tree, q, k, beam_width=self.beam_width, rank=self.rank,
+                                  trace=self.trace)
 
 
 class HyperbolicKNN:

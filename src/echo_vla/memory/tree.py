@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from .beam import LeafCodes, leaf_codes
 from .builder import ConeTreeConfig, build_layout, consolidate_layout
 from .entry import EntryTable, StringColumn
 from .lorentz_np import half_aperture_np
@@ -92,6 +93,16 @@ class ConeTree:
         self.max_fanout = int(self.child_count.max()) if m else 0
         self.is_leaf = self.child_count == 0
         self.is_leaf[0] = m == 1 and len(table) > 0  # the root is a leaf only in a one-node tree
+        self._codes: LeafCodes | None = None
+
+    def search_codes(self) -> LeafCodes | None:
+        """The int8 leaf codes the numba search scans (:func:`~echo_vla.memory.beam.leaf_codes`), made on first
+        use (a search, or ``ConeTreeRetriever.warmup``) and kept; None for a tree with no entries.
+
+        The tree is immutable, so two threads racing here compute the same codes and either result serves."""
+        if self._codes is None and len(self.table):
+            self._codes = leaf_codes(self.table.z, self.is_leaf, self.entry_start, self.entry_count)
+        return self._codes
 
     # ------------------------------------------------------------------ basic read API
     def __len__(self) -> int:

@@ -1,0 +1,129 @@
+"""The int8 leaf-code scan of the numba search: its error bound holds, and it returns the plain scan's hits.
+
+Also the lazy trace dict of a kernel search reads like the eager one everywhere.
+"""
+
+import copy
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from echo_vla.memory import ConeTree, ConeTreeConfig, ConeTreeRetriever, EntryTable
+from echo_vla.memory.beam import SearchTrace, beam_search_kernel, beam_search_numpy, leaf_codes
+from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+
+ALT = SyntheticConfig(dim=129, branching=(6, 10, 12), spread=(0.8, 0.4, 0.25), instance_spread=0.08, latent_dims=4,
+                      latent_spread=0.2, instance_radius=2.5, radius_jitter=0.3)
+
+
+@pytest.fixture(scope="module", params=["echo", "alt"])
+def case(request):
+    cfg, hseed = (SyntheticConfig(dim=129), 0) if request.param == "echo" else (ALT, 7)
+    z, _ = synthetic_memories(6000, cfg, seed=0, hierarchy_seed=hseed)
+    q, _ = synthetic_memories(30, cfg, seed=1, hierarchy_seed=hseed)
+    tree = ConeTree.build(EntryTable.from_arrays(z), ConeTreeConfig(leaf_capacity=256, min_split_size=32, seed=0))
+    return tree, q
+
+
+def test_code_estimate_error_is_within_its_bound(case):
+    """|est_r - <z_r, q>_L| <= slack_r |q_s| + 1e-6 z_r,0 q_0 for every row and query (beam.code_error_slack),
+    with est computed in float32 as the kernel does."""
+    tree, q = case
+    lc = tree.search_codes()
+    z = tree.table.z
+    leaf_of_row = np.zeros(len(z), np.int64)
+    for leaf in np.nonzero(tree.is_leaf)[0]:
+        leaf_of_row[tree.entry_start[leaf]: tree.entry_start[leaf] + tree.entry_count[leaf]] = leaf
+    for x in q:
+        qs = x[1:].astype(np.float32)
+        q0 = float(np.sqrt(1.0 + float(qs.astype(np.float64) @ qs)))
+        exact = z[:, 1:].astype(np.float64) @ qs.astype(np.float64) - z[:, 0].astype(np.float64) * q0
+        muq = (lc.leaf_mu[leaf_of_row] @ qs).astype(np.float64)
+        est = muq + lc.scale.astype(np.float64) * (lc.codes.astype(np.float32) @ qs) - lc.x0.astype(np.float64) * q0
+        bound = lc.slack.astype(np.float64) * np.linalg.norm(qs.astype(np.float64)) + 1e-6 * lc.x0 * q0
+        assert np.all(np.abs(est - exact) <= bound)
+        assert np.median(bound) < 0.05 * np.median(np.abs(exact))  # tight enough to prune
+
+
+def test_codes_round_trip_and_shapes(case):
+    tree, _ = case
+    lc = leaf_codes(tree.table.z, tree.is_leaf, tree.entry_start, tree.entry_count)
+    n, d = tree.table.z.shape
+    assert lc.codes.shape == (n, d - 1) and lc.codes.dtype == np.int8 and np.abs(lc.codes).max() <= 127
+    assert lc.leaf_mu.shape == (tree.num_nodes, d - 1) and np.all(lc.leaf_mu[~tree.is_leaf] == 0)
+    np.testing.assert_array_equal(lc.x0, tree.table.z[:, 0])
+    again = tree.search_codes()
+    assert again is tree.search_codes()  # made once
+    for a, b in zip(lc, again, strict=True):
+        np.testing.assert_array_equal(a, b)  # deterministic
+
+
+class _NoCodes:
+    """The tree's read view without ``search_codes``: the kernel scans ``z`` (as for a live view)."""
+
+    def __init__(self, tree):
+        self._t = tree
+
+    def __getattr__(self, name):
+        if name == "search_codes":
+            raise AttributeError(name)
+        return getattr(self._t, name)
+
+    def __len__(self):
+        return len(self._t)
+
+
+@pytest.mark.parametrize("rank", ["distance", "cone", "phi"])
+def test_code_scan_returns_the_plain_scans_hits(case, rank):
+    pytest.importorskip("numba")
+    tree, q = case
+    kern = ConeTreeRetriever(tree, backend="numba")._kernel
+    plain = _NoCodes(tree)
+    for bw in (1, 2, 3, 5, 8):
+        for k in (1, 10, 37):
+            for x in q:
+                a = beam_search_kernel(kern, tree, x, k, beam_width=bw, rank=rank, trace=True)
+                b = beam_search_kernel(kern, plain, x, k, beam_width=bw, rank=rank, trace=True)
+                c = beam_search_numpy(tree, x, k, beam_width=bw, rank=rank, trace=True)
+                np.testing.assert_array_equal(a[0], b[0])
+                np.testing.assert_array_equal(a[0], c[0])
+                np.testing.assert_allclose(a[1], c[1], rtol=1e-9)
+                assert a[2]["leaves"] == c[2]["leaves"] and a[2]["candidates"] == c[2]["candidates"]
+                for da, dc in zip(a[2]["depths"], c[2]["depths"], strict=True):
+                    assert da["nodes"] == dc["nodes"] and da["selected"] == dc["selected"]
+                    assert da["inside"] == dc["inside"]
+                    np.testing.assert_allclose(da["phi"], dc["phi"], atol=1e-5)
+                    np.testing.assert_allclose(da["omega"], dc["omega"])
+
+
+def test_lazy_trace_reads_like_a_dict(case):
+    pytest.importorskip("numba")
+    tree, q = case
+    r = ConeTreeRetriever(tree, beam_width=3, count_hits=False, backend="numba")
+    eager = beam_search_numpy(tree, q[0], 10, beam_width=3, rank="cone")[2]
+
+    def fresh() -> SearchTrace:
+        t = r.search(q[0], 10).trace[0]
+        assert isinstance(t, SearchTrace) and isinstance(t, dict)
+        return t
+
+    def same(d: dict) -> None:
+        assert list(d) == list(eager)
+        assert [x["nodes"] for x in d["depths"]] == [x["nodes"] for x in eager["depths"]]
+
+    same(dict(fresh()))
+    same({**fresh()})
+    same(fresh().copy())
+    same(copy.deepcopy(fresh()))
+    same(pickle.loads(pickle.dumps(fresh())))
+    same(json.loads(json.dumps(fresh())))
+    same(fresh() | {})
+    same({} | fresh())
+    t = fresh()
+    assert t.get("depths") and len(t) == len(eager) and "depths" in t
+    assert list(t.keys()) == list(eager) and len(list(t.items())) == len(eager)
+    assert fresh() == fresh() and not (fresh() != fresh())
+    assert "depths" in repr(fresh()) and "'nodes'" in repr(fresh())
+    assert ConeTreeRetriever(tree, beam_width=3, count_hits=False, trace=False).search(q[0], 10).trace[0]["depths"] == []
