@@ -127,3 +127,13 @@ def test_lazy_trace_reads_like_a_dict(case):
     assert fresh() == fresh() and not (fresh() != fresh())
     assert "depths" in repr(fresh()) and "'nodes'" in repr(fresh())
     assert ConeTreeRetriever(tree, beam_width=3, count_hits=False, trace=False).search(q[0], 10).trace[0]["depths"] == []
+
+
+def test_numba_codes_equal_the_numpy_codes(case):
+    pytest.importorskip("numba")
+    tree, _ = case
+    args = (tree.table.z, tree.is_leaf, tree.entry_start, tree.entry_count)
+    a, b = leaf_codes(*args, backend="numpy"), leaf_codes(*args, backend="numba")
+    for name in ("codes", "scale", "x0", "leaf_mu"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    np.testing.assert_allclose(a.slack, b.slack, rtol=1e-6)  # norms summed in another order

@@ -251,3 +251,54 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
         dist = dist[order]
     return (top_row[:kk], dist, leaves[:nl], t_nodes[:tpos], t_phi[:tpos], t_omega[:tpos], t_in[:tpos],
             t_sel[:tpos], depth_end[:nd], total, fallback)
+
+
+@njit(cache=True)
+def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma):
+    """numba form of :func:`.beam.leaf_codes` (same arithmetic, one pass per leaf): ``(codes, scale, slack,
+    leaf_mu)``; see there and :func:`.beam.code_error_slack` for the formulas."""
+    n_rows, dim = z.shape
+    ns = dim - 1
+    codes = np.zeros((n_rows, ns), np.int8)
+    scale = np.zeros(n_rows, np.float32)
+    slack = np.zeros(n_rows, np.float32)
+    leaf_mu = np.zeros((num_nodes, ns), np.float32)
+    acc = np.zeros(ns, np.float64)
+    mu = np.zeros(ns, np.float64)
+    res = np.zeros(ns, np.float64)
+    for leaf in leaves:
+        a = entry_start[leaf]
+        b = a + entry_count[leaf]
+        if b <= a:
+            continue
+        acc[:] = 0.0
+        for r in range(a, b):  # row by row, as numpy's mean over axis 0
+            for t in range(ns):
+                acc[t] += np.float64(z[r, t + 1])
+        mun = 0.0
+        for t in range(ns):
+            leaf_mu[leaf, t] = np.float32(acc[t] / (b - a))
+            mu[t] = np.float64(leaf_mu[leaf, t])
+            mun += mu[t] * mu[t]
+        mun = math.sqrt(mun)
+        for r in range(a, b):
+            m = 0.0
+            for t in range(ns):
+                res[t] = np.float64(z[r, t + 1]) - mu[t]
+                m = max(m, abs(res[t]))
+            sc = np.float32(m / 127.0)
+            if sc == 0:
+                sc = np.float32(1.0)
+            sc64 = np.float64(sc)
+            e2 = 0.0
+            c2 = 0.0
+            for t in range(ns):
+                cd = min(max(np.rint(res[t] / sc64), -127.0), 127.0)
+                codes[r, t] = np.int8(cd)
+                rec = cd * sc64
+                e2 += (res[t] - rec) ** 2
+                c2 += rec * rec
+            scale[r] = sc
+            s = math.sqrt(e2) * (1.0 + 1e-6) + gamma * (mun + math.sqrt(c2)) + 1e-30
+            slack[r] = np.nextafter(np.float32(s), np.float32(np.inf))
+    return codes, scale, slack, leaf_mu

@@ -71,6 +71,11 @@ class LeafCodes(NamedTuple):
     leaf_mu: np.ndarray  # [num_nodes, n] float32 (rows of internal nodes are zero)
 
 
+def code_gamma(n: int) -> float:
+    """``gamma_n`` of :func:`code_error_slack`: the float32 rounding bound of a length-``n`` dot product."""
+    return 1.01 * n * 2.0 ** -24 + 1e-7
+
+
 def code_error_slack(err_norm: np.ndarray, mu_norm: np.ndarray, code_norm: np.ndarray, n: int) -> np.ndarray:
     r"""Per-row bound ``s_r`` with ``|est_r - <z_r, q>_L| <= s_r |q_s| + 1e-6 z_r,0 q_0`` for every query.
 
@@ -80,13 +85,13 @@ def code_error_slack(err_norm: np.ndarray, mu_norm: np.ndarray, code_norm: np.nd
     ``gamma_n sum |a_t b_t| <= gamma_n |a| |q_s|`` with ``gamma_n = n u / (1 - n u)``, ``u = 2^-24``
     (Higham, Accuracy and Stability, Eq. 3.5), taken as ``1.01 n u`` plus a margin.
     """
-    gamma = 1.01 * n * 2.0 ** -24 + 1e-7
+    gamma = code_gamma(n)
     s = err_norm * (1.0 + 1e-6) + gamma * (mu_norm + code_norm) + 1e-30
     return np.nextafter(s.astype(np.float32), np.float32(np.inf))  # rounded up into float32
 
 
 def leaf_codes(z: np.ndarray, is_leaf: np.ndarray, entry_start: np.ndarray, entry_count: np.ndarray,
-               chunk: int = 16384) -> LeafCodes:
+               chunk: int = 16384, backend: str = "auto") -> LeafCodes:
     r"""Quantise every leaf entry's spatial part to int8 around its leaf's mean: ``code_r =
     round((z_r,s - mu_l) / scale_r)`` with ``scale_r = max_t |z_r,t - mu_l,t| / 127``.
 
@@ -98,12 +103,21 @@ def leaf_codes(z: np.ndarray, is_leaf: np.ndarray, entry_start: np.ndarray, entr
     n_rows, dim = z.shape
     ns = dim - 1
     m = is_leaf.shape[0]
+    if backend != "numpy":
+        try:
+            from ._beam_nb import quantize_leaves
+        except ImportError:
+            quantize_leaves = None
+        if quantize_leaves is not None:  # the same arithmetic compiled: ~20x faster than the chunks below
+            codes, scale, slack, leaf_mu = quantize_leaves(z, np.nonzero(is_leaf)[0], entry_start, entry_count, m,
+                                                           code_gamma(ns))
+            return LeafCodes(codes, scale, slack, np.ascontiguousarray(z[:, 0]), leaf_mu)
     leaf_mu = np.zeros((m, ns), np.float32)
     leaf_of_row = np.zeros(n_rows, np.int64)
     for leaf in np.nonzero(is_leaf)[0]:
         a, b = int(entry_start[leaf]), int(entry_start[leaf] + entry_count[leaf])
         if b > a:
-            leaf_mu[leaf] = z[a:b, 1:].astype(np.float64).mean(0)
+            leaf_mu[leaf] = z[a:b, 1:].astype(np.float64).sum(0) / (b - a)
             leaf_of_row[a:b] = leaf
     mu_norm = np.linalg.norm(leaf_mu.astype(np.float64), axis=1)
     codes = np.zeros((n_rows, ns), np.int8)

@@ -184,9 +184,13 @@ class TreeBuilder:
     def weighted_sum(self, rows: np.ndarray) -> np.ndarray:
         """``sum_i count_i z_i`` over ``rows`` (float32 products in chunks, accumulated in float64)."""
         acc = np.zeros(self.dim, np.float64)
+        # a bulk build passes arange(N): slice z instead of gathering a copy (the same product, no copy)
+        contiguous = rows.size > 0 and int(rows[-1]) - int(rows[0]) == rows.size - 1 and bool(
+            np.all(np.diff(rows) == 1))
         for a in range(0, rows.size, 65536):
             r = rows[a: a + 65536]
-            acc += (self.count[r].astype(np.float32) @ self.table.z[r]).astype(np.float64)
+            zr = self.table.z[int(r[0]): int(r[-1]) + 1] if contiguous else self.table.z[r]
+            acc += (self.count[r].astype(np.float32) @ zr).astype(np.float64)
         return acc
 
     def new_leaf(self, parent: BuildNode, rows: np.ndarray) -> BuildNode:
@@ -315,14 +319,18 @@ class TreeBuilder:
             rows = node.rows
             node.rows = None
             # children sums from one product; the other is the parent's minus it
+            # each child's block is copied once (it is the next split's input) and reused for the sum
+            block_b = block[mask]
             wb = self.count[rows[mask]]
-            sum_b = (wb.astype(np.float32) @ block[mask]).astype(np.float64)
+            sum_b = (wb.astype(np.float32) @ block_b).astype(np.float64)
             a = BuildNode(node, rows[~mask], self.dim)
             b = BuildNode(node, rows[mask], self.dim)
             a.sum, b.sum = node.sum - sum_b, sum_b
             node.children.extend([a, b])
-            stack.append((a, depth + 1, block[~mask]))
-            stack.append((b, depth + 1, block[mask]))
+            block_a = block[~mask]
+            del block  # the parent's block is not needed any more: free it before the children split
+            stack.append((a, depth + 1, block_a))
+            stack.append((b, depth + 1, block_b))
 
     # ------------------------------------------------------------------ near-duplicates
     def dedup_leaf(self, leaf: BuildNode, first_new: int = 0, block: np.ndarray | None = None) -> None:

@@ -124,6 +124,7 @@ def two_means_np(
     labels = np.full(n, -1, np.int64)
     w32 = w.astype(np.float32)
     total_sum = (w32 @ x).astype(np.float64)
+    x64: np.ndarray | None = None  # the float64 x that ``(w32 * labels) @ x`` casts to: cast once, not per step
     for _ in range(iters):
         cf = cents.astype(np.float32)
         cf[:, 0] = -cf[:, 0]
@@ -136,6 +137,8 @@ def two_means_np(
         labels = new
         if changed == 0:
             break
-        s1 = ((w32 * labels) @ x).astype(np.float64)
+        if x64 is None:
+            x64 = x.astype(np.float64)
+        s1 = (w32 * labels) @ x64  # float32 * int64 is float64: the product numpy ran on the cast x
         cents = centroid_from_sum(np.stack([total_sum - s1, s1]), c)
     return labels, cents.astype(np.float32)
