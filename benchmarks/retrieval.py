@@ -7,7 +7,10 @@ Exact Lorentz kNN is maximum-inner-product search with the query's time coordina
 with ``q'``; usearch-Lorentz uses a numba-compiled ``acosh(-<x, y>_L)`` metric.
 
 Every search runs on one thread, one query at a time (the control-loop case); builds may use two threads.
-Writes rows ``{method, n, param, recall_at_10, p50_ms, p99_ms, build_s, dataset, ...}`` to --out.
+Writes rows ``{method, n, param, recall_at_10, p50_ms, p99_ms, build_s, dataset, run, load_1m, ...}`` to --out
+(``run``: when the row was measured; ``--merge`` keeps the rows of other sizes/datasets with their own ``run``).
+The cone tree's ``build_s`` includes its int8 leaf codes (``codes_s``), which the numba search scans; its
+hits are mapped to ids through ``EntryList.rows`` (``hits_via``), as the peers return integer keys.
 
 Two data generators (``--datasets``): ``echo`` (``SyntheticConfig()``: 4 levels, branching 8/8/8/16, radius 3)
 and ``alt`` (an independently parameterised hierarchy: 3 levels, branching 6/10/12, other spreads, noise,
@@ -143,13 +146,14 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
         rec = float(np.mean([len(set(np.asarray(h).tolist()) & set(g.tolist())) / K
                              for h, g in zip(hits, gt, strict=False)]))
         row = {"method": method, "n": n, "param": param, "recall_at_10": round(rec, 4), "p50_ms": None,
-               "p99_ms": None, "build_s": None, "dataset": dataset, "batch": 64,
+               "p99_ms": None, "build_s": None, "dataset": dataset, "batch": 64, "load_1m": round(os.getloadavg()[0], 2),
                "queries_per_s": round(len(hits) / dt, 1), **extra}
         rows.append(row)
         log(f"  {method:16s} {param:22s} recall {rec:.3f}  {row['queries_per_s']:,.0f} queries/s at batch 64")
 
     def add(method, param, res, build_s=None, **extra):
-        row = {"method": method, "n": n, "param": param, **res, "build_s": build_s, "dataset": dataset, **extra}
+        row = {"method": method, "n": n, "param": param, **res, "build_s": build_s, "dataset": dataset,
+               "load_1m": round(os.getloadavg()[0], 2), **extra}
         rows.append(row)
         log(f"  {method:16s} {param:22s} recall {res['recall_at_10']:.3f}  p50 {res['p50_ms']:.3f} ms  "
             f"p99 {res['p99_ms']:.3f} ms" + (f"  build {build_s:.1f} s" if build_s is not None else ""))
@@ -162,22 +166,32 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
     # ECHO cone tree
     t0 = time.perf_counter()
     tree = ConeTree.build(EntryTable.from_arrays(z, ids=[str(i) for i in range(n)]), ConeTreeConfig(seed=0))
-    build_s = time.perf_counter() - t0
+    build_s = time.perf_counter() - t0  # includes the int8 leaf codes the numba search scans
+    t1 = time.perf_counter()
+    codes = tree.search_codes()
+    if codes is not None:  # time the codes alone (once more) to report their share of build_s
+        from echo_vla.memory.beam import leaf_codes
+
+        leaf_codes(tree.table.z, tree.is_leaf, tree.entry_start, tree.entry_count)
+    codes_s = round(time.perf_counter() - t1, 2)
     stats = tree.stats()
-    log(f"  cone tree built in {build_s:.1f} s: {stats}")
+    log(f"  cone tree built in {build_s:.1f} s (leaf codes {codes_s} s of it): {stats}")
+    # rows of the tree's table -> the benchmark's integer ids, as the peers return them (keys / labels)
+    id_of_row = np.array([int(s) for s in tree.table.ids], np.int64)
     fresh: dict[tuple[str, int], float] = {}
     for method, rank in (("cone_tree", "cone"), ("cone_tree_phi", "phi"), ("cone_tree_dist", "distance")):
         if rank not in args.ranks:
             continue
         for bw in args.beams:
             r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, rank=rank)
-            res = measure(lambda x, r=r: [int(i) for i in r.search(x, K).entries[0].ids], q, gt)
+            res = measure(lambda x, r=r: id_of_row[r.search(x, K).entries[0].rows], q, gt)
             fresh[(rank, bw)] = res["recall_at_10"]
             add(method, f"beam_width={bw}", res, build_s, beam_width=bw, backend=r.backend, rank=rank,
+                codes_s=codes_s, hits_via="EntryList.rows",
                 **({"tree": stats, "config": tree.config.to_dict()} if method == "cone_tree" else {}))
     for bw in args.batch_beams:  # many robots at once: batches of 64 queries, one thread
         r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, trace=False)
-        add_batch("cone_tree_batch64", f"beam_width={bw}", lambda xb, r=r: [[int(i) for i in e.ids]
+        add_batch("cone_tree_batch64", f"beam_width={bw}", lambda xb, r=r: [id_of_row[e.rows]
                                                                             for e in r.search(xb, K).entries],
                   beam_width=bw, rank="cone")
     if n <= args.bank_max_n:
@@ -437,10 +451,14 @@ def main() -> None:
                 if not (r["n"] in args.sizes and r.get("dataset", "echo") in args.datasets)]
     rows: list = []
     load0 = [round(x, 2) for x in os.getloadavg()]
+    run = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     t_all = time.perf_counter()
     for n in args.sizes:
         for dataset in args.datasets:
             run_size(n, args, rows, dataset)
+            for r in rows:
+                r.setdefault("run", run)  # which run measured the row (--merge keeps older runs' rows)
+                r.setdefault("dataset", dataset)
             Path(args.out).parent.mkdir(parents=True, exist_ok=True)
             Path(args.out).write_text(json.dumps(sorted(kept + rows, key=lambda r: r["n"]), indent=1))
     cpu = platform.processor()

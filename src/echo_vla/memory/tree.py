@@ -12,6 +12,7 @@ of the leaves (so every subtree's entries are the contiguous range ``[sub_lo, su
 
 from __future__ import annotations
 
+import importlib.util
 from collections import Counter
 from collections.abc import Iterator
 from typing import Any, NamedTuple
@@ -25,6 +26,9 @@ from .entry import EntryTable, StringColumn
 from .lorentz_np import half_aperture_np
 
 __all__ = ["ConeTree", "NodeInfo"]
+
+# the leaf codes only serve the numba search: without numba a build does not make them
+_HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
 
 class NodeInfo(NamedTuple):
@@ -250,7 +254,7 @@ class ConeTree:
         config = config or ConeTreeConfig()
         if isinstance(table, np.ndarray):
             table = EntryTable.from_arrays(table)
-        return cls(*build_layout(table, config), config)
+        return cls(*build_layout(table, config), config)._with_codes()
 
     def consolidated(self, new: EntryTable, config: ConeTreeConfig | None = None) -> ConeTree:
         """A new tree holding this tree's entries plus ``new`` (this one is left unchanged).
@@ -264,4 +268,11 @@ class ConeTree:
             return self
         if len(self) == 0:
             return ConeTree.build(new, config)
-        return ConeTree(*consolidate_layout(self, new, config), config)
+        return ConeTree(*consolidate_layout(self, new, config), config)._with_codes()
+
+    def _with_codes(self) -> ConeTree:
+        """Make the leaf codes now where the numba search will use them, so that the first search after a
+        build or consolidation does not pay for them (a tree read from disk makes them on first use)."""
+        if _HAVE_NUMBA:
+            self.search_codes()
+        return self
