@@ -100,8 +100,9 @@ class ConeTree:
         self._codes: LeafCodes | None = None
 
     def search_codes(self) -> LeafCodes | None:
-        """The int8 leaf codes the numba search scans (:func:`~echo_vla.memory.beam.leaf_codes`), made on first
-        use (a search, or ``ConeTreeRetriever.warmup``) and kept; None for a tree with no entries.
+        """The int8 leaf codes the numba search scans (:func:`~echo_vla.memory.beam.leaf_codes`), kept once made:
+        by :meth:`build` / :meth:`consolidated` where numba is installed, else (a tree read from disk) by the
+        first search or ``ConeTreeRetriever.warmup``; None for a tree with no entries.
 
         The tree is immutable, so two threads racing here compute the same codes and either result serves."""
         if self._codes is None and len(self.table):
