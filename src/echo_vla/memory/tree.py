@@ -12,6 +12,7 @@ of the leaves (so every subtree's entries are the contiguous range ``[sub_lo, su
 
 from __future__ import annotations
 
+import importlib.util
 from collections import Counter
 from collections.abc import Iterator
 from typing import Any, NamedTuple
@@ -19,11 +20,15 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from .beam import LeafCodes, leaf_codes
 from .builder import ConeTreeConfig, build_layout, consolidate_layout
 from .entry import EntryTable, StringColumn
 from .lorentz_np import half_aperture_np
 
 __all__ = ["ConeTree", "NodeInfo"]
+
+# the leaf codes only serve the numba search: without numba a build does not make them
+_HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
 
 class NodeInfo(NamedTuple):
@@ -92,6 +97,17 @@ class ConeTree:
         self.max_fanout = int(self.child_count.max()) if m else 0
         self.is_leaf = self.child_count == 0
         self.is_leaf[0] = m == 1 and len(table) > 0  # the root is a leaf only in a one-node tree
+        self._codes: LeafCodes | None = None
+
+    def search_codes(self) -> LeafCodes | None:
+        """The int8 leaf codes the numba search scans (:func:`~echo_vla.memory.beam.leaf_codes`), kept once made:
+        by :meth:`build` / :meth:`consolidated` where numba is installed, else (a tree read from disk) by the
+        first search or ``ConeTreeRetriever.warmup``; None for a tree with no entries.
+
+        The tree is immutable, so two threads racing here compute the same codes and either result serves."""
+        if self._codes is None and len(self.table):
+            self._codes = leaf_codes(self.table.z, self.is_leaf, self.entry_start, self.entry_count)
+        return self._codes
 
     # ------------------------------------------------------------------ basic read API
     def __len__(self) -> int:
@@ -239,7 +255,7 @@ class ConeTree:
         config = config or ConeTreeConfig()
         if isinstance(table, np.ndarray):
             table = EntryTable.from_arrays(table)
-        return cls(*build_layout(table, config), config)
+        return cls(*build_layout(table, config), config)._with_codes()
 
     def consolidated(self, new: EntryTable, config: ConeTreeConfig | None = None) -> ConeTree:
         """A new tree holding this tree's entries plus ``new`` (this one is left unchanged).
@@ -253,4 +269,11 @@ class ConeTree:
             return self
         if len(self) == 0:
             return ConeTree.build(new, config)
-        return ConeTree(*consolidate_layout(self, new, config), config)
+        return ConeTree(*consolidate_layout(self, new, config), config)._with_codes()
+
+    def _with_codes(self) -> ConeTree:
+        """Make the leaf codes now where the numba search will use them, so that the first search after a
+        build or consolidation does not pay for them (a tree read from disk makes them on first use)."""
+        if _HAVE_NUMBA:
+            self.search_codes()
+        return self
