@@ -31,8 +31,9 @@ _FM = {"reassoc", "contract", "nsz", "arcp"}
 
 @njit(inline="always", fastmath=_FM)
 def _dots(a, lo, hi, x, out):
-    """``out[i - lo] = a[i] . x`` for rows ``lo..hi`` in float32, four rows per pass over ``x``: four
-    independent vector accumulators instead of one (a single one is bound by the FMA latency)."""
+    """``out[i - lo] = a[i] . x`` for rows ``lo..hi`` in float32 (float32 rows, or int8 codes widened), four
+    rows per pass over ``x``: four independent vector accumulators instead of one (a single one is bound by
+    the FMA latency). numba compiles one version per row dtype."""
     dim = x.shape[0]
     r = lo
     while r + 4 <= hi:
@@ -42,10 +43,10 @@ def _dots(a, lo, hi, x, out):
         s3 = np.float32(0.0)
         for t in range(dim):
             xt = x[t]
-            s0 += a[r, t] * xt
-            s1 += a[r + 1, t] * xt
-            s2 += a[r + 2, t] * xt
-            s3 += a[r + 3, t] * xt
+            s0 += np.float32(a[r, t]) * xt
+            s1 += np.float32(a[r + 1, t]) * xt
+            s2 += np.float32(a[r + 2, t]) * xt
+            s3 += np.float32(a[r + 3, t]) * xt
         out[r - lo] = s0
         out[r - lo + 1] = s1
         out[r - lo + 2] = s2
@@ -54,36 +55,7 @@ def _dots(a, lo, hi, x, out):
     while r < hi:
         s = np.float32(0.0)
         for t in range(dim):
-            s += a[r, t] * x[t]
-        out[r - lo] = s
-        r += 1
-
-
-@njit(inline="always", fastmath=_FM)
-def _code_dots(codes, lo, hi, x, out):
-    """``out[i - lo] = codes[i] . x`` (int8 codes widened to float32), four rows per pass as :func:`_dots`."""
-    dim = x.shape[0]
-    r = lo
-    while r + 4 <= hi:
-        s0 = np.float32(0.0)
-        s1 = np.float32(0.0)
-        s2 = np.float32(0.0)
-        s3 = np.float32(0.0)
-        for t in range(dim):
-            xt = x[t]
-            s0 += np.float32(codes[r, t]) * xt
-            s1 += np.float32(codes[r + 1, t]) * xt
-            s2 += np.float32(codes[r + 2, t]) * xt
-            s3 += np.float32(codes[r + 3, t]) * xt
-        out[r - lo] = s0
-        out[r - lo + 1] = s1
-        out[r - lo + 2] = s2
-        out[r - lo + 3] = s3
-        r += 4
-    while r < hi:
-        s = np.float32(0.0)
-        for t in range(dim):
-            s += np.float32(codes[r, t]) * x[t]
+            s += np.float32(a[r, t]) * x[t]
         out[r - lo] = s
         r += 1
 
@@ -200,7 +172,7 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
             n_leaf = entry_count[leaf]
             _dots(leaf_mu, leaf, leaf + 1, qs, mu1)
             muq = np.float64(mu1[0])
-            _code_dots(codes, a, a + n_leaf, qs, buf)
+            _dots(codes, a, a + n_leaf, qs, buf)
             for r in range(a, a + n_leaf):
                 xq = np.float64(x0[r]) * q0
                 e = muq + np.float64(scale[r]) * np.float64(buf[r - a]) - xq
