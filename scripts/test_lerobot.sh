@@ -110,6 +110,11 @@ EOF
 if [[ ! -f "$STAMP" || "$(cat "$STAMP")" != "$(fingerprint)" ]]; then
     install
 fi
+# a venv shared between checkouts (LEROBOT_VENV) keeps echo-vla installed from the first one: point it here
+if [[ "$("$VENV/bin/python" -c 'import echo_vla, os; print(os.path.dirname(os.path.dirname(echo_vla.__file__)))' 2>/dev/null)" != "$PWD/src" ]]; then
+    echo "== echo-vla installed (editable) from $PWD"
+    pip_ install -qq --no-deps --no-build-isolation -e .
+fi
 echo "== $(du -sh "$VENV" | cut -f1) in $VENV"
 # --confcutdir keeps conftest.py files above tests/lerobot_integration (written for the main 3.11 venv) out of this run.
 # tests/ holds helpers both suites import (cli_text); --confcutdir keeps the main suite's conftest out
