@@ -104,7 +104,7 @@ def main() -> None:
     hae = load_hae(args.run / "hae" / "first_frame")
 
     def hidden(role: str) -> list[Any]:
-        return mm.with_policy_hidden(policy, list(read_episodes(args.run / "demos" / role)))
+        return mm.with_policy_hidden(policy, list(read_episodes(mm.role_demo_dir(args.run, role))))
 
     train_eps = [ep for role in mm.pathway_role_names(cfg.pathway_draws) for ep in hidden(role)]
     val_eps = hidden("val")

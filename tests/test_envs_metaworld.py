@@ -114,3 +114,33 @@ def test_collect_cli_writes_readable_episodes(tmp_path):
     assert summary["tasks"]["metaworld:reach-v3"]["success"] == 2
     bad = CliRunner().invoke(app, ["collect", "--env", "nope", "--out", str(out)])
     assert bad.exit_code != 0 and "bad environment spec" in words(bad.output)
+
+
+@pytest.mark.parametrize("task", ["pick-place-v3", "push-v3"])
+def test_fast_contact_test_is_bit_identical_to_metaworlds(task):
+    """The vectorised ``touching_object`` (the reward's grasp test) gives Meta-World's own answer at every
+    step, so trajectories, rewards and sub-goal flags are unchanged bit for bit; the expert's noisy
+    actions make the pads touch and leave the object."""
+    from echo_vla.envs.metaworld import MetaWorldEnv
+
+    runs, touching = {}, 0
+    for fast in (False, True):
+        env = MetaWorldEnv(task, max_steps=100, fast_contacts=fast)
+        expert, rng, rows = expert_for(env), np.random.default_rng(0), []
+        try:
+            for v in range(2):
+                obs = env.reset(seed=v, init_state=v)
+                for _ in range(100):
+                    obs, reward, _, info = env.step(expert(obs) + rng.normal(0.0, 0.3, 4))
+                    if fast:
+                        ours = env.raw.touching_main_object
+                        theirs = type(env.raw).touching_object(env.raw, env.raw._get_id_main_object())
+                        assert ours == theirs
+                        touching += bool(ours)
+                    rows.append((obs["privileged_state"], reward, info["grasp_success"], info["success"]))
+        finally:
+            env.close()
+        runs[fast] = rows
+    assert touching > 0  # the test saw the pads on the object, not only the trivial "no contact" case
+    for slow, fast in zip(runs[False], runs[True], strict=True):
+        assert np.array_equal(slow[0], fast[0]) and slow[1:] == fast[1:]

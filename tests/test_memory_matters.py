@@ -136,7 +136,9 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     # the corrections arm: an expert demo after every failed attempt, committed when verified; on trial 1 both
     # ECHO arms start from an empty bank and run exactly the vanilla episodes
     runs = json.loads((tmp_path / "mm" / "lifelong" / "outcomes.json").read_text())["arms"]
-    assert runs["echo_corrections"][0] == runs["echo"][0] == runs["vanilla"][0]
+    vanilla = json.loads((tmp_path / "mm" / "lifelong_vanilla" / "outcomes.json").read_text())["arms"]["vanilla"]
+    assert set(runs) == {"short_term", "echo", "echo_corrections"}  # vanilla ran in its own stage
+    assert runs["echo_corrections"][0] == runs["echo"][0] == vanilla[0]
     corr = life["corrections"]
     per_trial = len(cfg.tasks) * cfg.lifelong_configs
     for t, fixed in enumerate(corr["verified_demos_per_trial"]):
@@ -148,7 +150,7 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     from echo_vla.memory.store import MemoryBank
 
     hist = json.loads((tmp_path / "mm" / "pathway" / "short_term" / "history.json").read_text())
-    demos = json.loads((tmp_path / "mm" / "demos" / "stage.json").read_text())["summary"]
+    demos = json.loads((tmp_path / "mm" / "role_demos" / "stage.json").read_text())["summary"]
     assert set(demos) >= {"pathway", "pathway2"} and "pathway3" not in demos
     usable = sum(demos[r][t]["verified_successes"] for r in ("pathway", "pathway2") for t in demos[r])
     assert hist["train_episodes"] == usable
@@ -177,10 +179,11 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     # the gap, lifelong and half of the alpha_0 sweep in a side process give the same results as in this one
     import shutil
 
-    for stage in ("gap", "pathway", "eval", "lifelong"):  # a stage's key is its settings: remove them all
+    redo = ("role_demos", "gap", "pathway", "eval", "lifelong", "lifelong_vanilla")
+    for stage in redo:  # a stage's key is its settings: remove them all
         shutil.rmtree(tmp_path / "mm" / stage)
     side = run_memory_matters(cfg, tmp_path / "mm", progress=False, log=lines.append, side_process=True)
-    assert not any(side["stages"][s]["cached"] for s in ("gap", "pathway", "eval", "lifelong"))
+    assert not any(side["stages"][s]["cached"] for s in redo)
     assert side["memory_matters"]["arms"] == mm["arms"]
     for a, b in zip(side["alpha_sweep"]["val_loss"], sweep["val_loss"], strict=True):
         assert a == pytest.approx(b, rel=1e-4)

@@ -12,12 +12,17 @@ coordinates as seen at reset) to every observation, the scene as it was when the
 multi-frame VLA prefix keeps its first image. ``obs["privileged_state"]`` always holds the full 39-d vector for
 scripted experts and judges. ``variant_seed`` picks another set of 50 goal/object variations (Meta-World's
 ``MT1(task, seed=variant_seed)``), so protocols can draw many distinct configurations.
+
+``fast_contacts=True`` (the default) replaces Meta-World's per-contact Python loop in ``touching_object`` (the
+grasp test every pick / push reward runs each step) by array masks with the same sums in the same order: the
+same answer bit for bit (``tests/test_envs_metaworld.py``), a step ~1.2x faster on the demo's tasks.
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import types
 from typing import Any
 
 import numpy as np
@@ -61,6 +66,27 @@ GOAL_SLICE = slice(36, 39)  # the goal position in the 39-d observation
 FRAME_DIMS = 18  # hand xyz, gripper, object 1 pose (7), object 2 pose (7): one frame without the goal
 
 
+def _touching_object(env: Any, object_geom_id: int) -> bool:
+    """Meta-World's ``SawyerXYZEnv.touching_object`` (both finger pads press on the object) without building a
+    Python object per contact: the pad/object contacts are selected on the contact arrays, and their normal
+    forces are summed in contact order exactly as Meta-World sums them, so the result is bit-identical. The
+    per-contact loop was a quarter of a push / pick-place step (the reward calls it every step)."""
+    model_id = id(env.model)
+    ids = env.__dict__.get("_echo_pad_ids")
+    if ids is None or ids[0] != model_id:
+        ids = (model_id, env.data.geom("leftpad_geom").id, env.data.geom("rightpad_geom").id)
+        env.__dict__["_echo_pad_ids"] = ids
+    contact = env.data.contact
+    g1, g2 = np.asarray(contact.geom1), np.asarray(contact.geom2)
+    on_object = (g1 == object_geom_id) | (g2 == object_geom_id)
+    force, address = env.data.efc_force, np.asarray(contact.efc_address)
+    for pad in ids[1:]:
+        rows = np.flatnonzero(on_object & ((g1 == pad) | (g2 == pad)))
+        if not 0 < sum(force[address[i]] for i in rows):
+            return False
+    return True
+
+
 def instruction_for(task: str) -> str:
     """The instruction for a Meta-World task name (a generic phrase for tasks without a curated one)."""
     return INSTRUCTIONS.get(task, task.removesuffix("-v3").replace("-", " "))
@@ -90,7 +116,7 @@ class MetaWorldEnv:
 
     def __init__(self, task: str, *, render: bool = False, camera: str = "corner2", image_size: int = 224,
                  max_steps: int | None = None, hide_goal: bool = False, initial_obs: bool = False,
-                 variant_seed: int = 0) -> None:
+                 variant_seed: int = 0, fast_contacts: bool = True) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
         import metaworld
 
@@ -108,6 +134,8 @@ class MetaWorldEnv:
         if render:
             kwargs = {"render_mode": "rgb_array", "camera_name": camera, "width": image_size, "height": image_size}
         self._env = self._bench.train_classes[task](**kwargs)
+        if fast_contacts:
+            self._env.touching_object = types.MethodType(_touching_object, self._env)
         self.max_steps = int(max_steps or self._env.max_path_length)  # 500
         self.action_dim = int(self._env.action_space.shape[0])
         self._last_raw: np.ndarray | None = None

@@ -219,6 +219,12 @@ def pathway_role_names(draws: int) -> list[str]:
     return ["pathway"] + [f"pathway{k}" for k in range(2, draws + 1)]
 
 
+def role_demo_dir(run_dir: str | Path, role: str) -> Path:
+    """Where a role's expert demos live in a benchmark folder: the policy's in the ``demos`` stage, every other
+    role's in ``role_demos`` (collected in the side process while the policy trains)."""
+    return Path(run_dir) / ("demos" if role == "policy" else "role_demos") / role
+
+
 def env_kwargs(role: str) -> dict[str, Any]:
     return {**ENV_KWARGS, "variant_seed": ROLE_SEEDS[role]}
 
@@ -442,20 +448,17 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     base = {"tasks": tasks, "noise": cfg.demo_noise, "max_steps": cfg.max_steps, "seed": cfg.seed,
             "seeds": ROLE_SEEDS, "env": ENV_KWARGS}
 
-    # 1. expert demos per role ---------------------------------------------------------------------------
+    # 1. expert demos per role: the policy's first, the other roles' in the side process while it trains ----
     pathway_roles = pathway_role_names(cfg.pathway_draws)
     roles = {"policy": (cfg.policy_configs, 1), **{r: (cfg.pathway_configs, 2) for r in pathway_roles},
              "val": (cfg.val_configs, 2), "eval": (cfg.eval_configs, 1), "wrong": (cfg.eval_configs, 1)}
-
-    def demos(d: Path) -> dict[str, Any]:
-        return {role: collect_role_demos(role, tasks, n, per, d / role, noise=cfg.demo_noise,
-                                         max_steps=cfg.max_steps, seed=cfg.seed)
-                for role, (n, per) in roles.items()}
-
-    runner.run("demos", {**base, "roles": roles}, demos)
+    runner.run("demos", {**base, "roles": {"policy": roles["policy"]}},
+               functools.partial(_demos_job, cfg, {"policy": roles["policy"]}))
+    other = {r: v for r, v in roles.items() if r != "policy"}
+    runner.submit("role_demos", {**base, "roles": other}, functools.partial(_demos_job, cfg, other), executor=side)
 
     def role_eps(role: str) -> list[Any]:
-        return list(read_episodes(runner.dir("demos") / role))
+        return list(read_episodes(role_demo_dir(run_dir, role)))
 
     # 2. the goal-blind policy ----------------------------------------------------------------------------
     def policy_stage(d: Path) -> dict[str, Any]:
@@ -474,6 +477,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     from echo_vla.policies.tiny_pi0 import TinyPi0
 
     policy = TinyPi0.load(runner.dir("policy") / "policy").eval()
+    runner.wait("role_demos")
     hidden = {role: with_policy_hidden(policy, role_eps(role)) for role in ("pathway", "val", "eval", "wrong")}
     # the HAE fits on the first pathway draw and the val configurations; the pathway trains on every draw
     extra_pathway = [ep for r in pathway_roles[1:] for ep in with_policy_hidden(policy, role_eps(r))]
@@ -481,7 +485,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     # 3. the information gap: held-out BC loss and success of goal-blind vs goal-seeing cloning -------------
     #    (the goal-blind policy's success is the vanilla arm's first noise draw: the same episodes)
     runner.submit("gap", {"steps": cfg.gap_bc_steps, "batch": cfg.bc_batch, "hidden_success": "eval vanilla draw 0"},
-                  functools.partial(_gap_job, cfg, str(run_dir)), after=("policy",), executor=side)
+                  functools.partial(_gap_job, cfg, str(run_dir)), after=("policy", "role_demos"), executor=side)
 
     # 4. HAE: "first_frame" (after: scene parents, every lookup state a child, the contrastive term) and
     #    "instruction" (before: the paper's objective with instruction parents) for the precision comparison
@@ -505,7 +509,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
         return out
 
     runner.run("hae", {"steps": cfg.hae_steps, "before_steps": cfg.hae_before_steps, "latent": cfg.latent_dim,
-                       "hidden": cfg.hae_hidden, "contrast": cfg.hae_contrast}, hae_stage, after=("policy",))
+                       "hidden": cfg.hae_hidden, "contrast": cfg.hae_contrast}, hae_stage, after=("policy", "role_demos"))
     from echo_vla.hae import load_hae
 
     haes = {p: load_hae(runner.dir("hae") / p) for p in ("first_frame", "instruction")}
@@ -619,11 +623,14 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     def load_echo(name: str, memory: Any) -> Any:
         return _load_echo(run_dir, hae, name, memory)
 
-    # 9. lifelong (memory grows while the robot works), beside the paired evaluation --------------------------
-    runner.submit("lifelong", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen,
-                               "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0,
-                               "corrections": cfg.lifelong_corrections},
-                  functools.partial(_lifelong_job, cfg, str(run_dir), chosen), after=("pathway",), executor=side)
+    # 9. lifelong (memory grows while the robot works): the memory arms and short_term beside the paired
+    #    evaluation, vanilla after it in this process (the two halves take about as long) ------------------
+    life_key = {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen, "query": cfg.query,
+                "lookahead": cfg.lookahead, "dedup": 0.0, "corrections": cfg.lifelong_corrections, "part": 1}
+    side_arms = [a for a in lifelong_arms(cfg) if a != "vanilla"]
+    runner.submit("lifelong", {**life_key, "arms": side_arms},
+                  functools.partial(_lifelong_job, cfg, str(run_dir), chosen, side_arms), after=("pathway",),
+                  executor=side)
 
     # 8. the paired evaluation -------------------------------------------------------------------------------
     def eval_stage(d: Path) -> dict[str, Any]:
@@ -677,12 +684,15 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                         "summary": 2}, eval_stage,
                after=("pathway",))
 
+    runner.run("lifelong_vanilla", {**life_key, "arms": ["vanilla"]},
+               functools.partial(_lifelong_job, cfg, str(run_dir), chosen, ["vanilla"]), after=("pathway",))
     ev = {**runner.records["eval"].summary, "per_task": per_task_rates(runner.dir("eval") / "outcomes.json")}
     gap = {**runner.wait("gap").summary, "hidden_success": ev["vanilla_first_draw"]}
     sweep = runner.records["pathway"].summary["sweep"]
     return {
         "memory_matters": {**{k: v for k, v in ev.items() if k != "vanilla_first_draw"}, "information_gap": gap},
-        "lifelong": runner.wait("lifelong").summary,
+        "lifelong": lifelong_summary([runner.records["lifelong_vanilla"].summary, runner.wait("lifelong").summary],
+                                     cfg),
         "retrieval_precision": runner.records["precision"].summary,
         "alpha_sweep": {"alphas": [sweep[k]["alpha_0"] for k in sweep],
                         "arms": {"echo": {"success_rate": [sweep[k]["success_rate"] for k in sweep],
@@ -747,7 +757,7 @@ def _pathway_alpha_job(cfg: MemoryMattersConfig, run_dir: str, alpha: float, d: 
     hae = load_hae(root / "hae" / "first_frame")
 
     def hidden(role: str) -> list[Any]:
-        return with_policy_hidden(policy, list(read_episodes(root / "demos" / role)))
+        return with_policy_hidden(policy, list(read_episodes(role_demo_dir(root, role))))
 
     train_eps = [ep for role in pathway_role_names(cfg.pathway_draws) for ep in hidden(role)]
     copy = d / f"_bank_alpha{alpha:g}"
@@ -760,6 +770,13 @@ def _pathway_alpha_job(cfg: MemoryMattersConfig, run_dir: str, alpha: float, d: 
         shutil.rmtree(copy, ignore_errors=True)
 
 
+def _demos_job(cfg: MemoryMattersConfig, roles: dict[str, tuple[int, int]], d: Path) -> dict[str, Any]:
+    """Expert demos of ``roles`` (``{role: (configurations per task, demos per configuration)}``) under ``d``."""
+    return {role: collect_role_demos(role, list(cfg.tasks), n, per, d / role, noise=cfg.demo_noise,
+                                     max_steps=cfg.max_steps, seed=cfg.seed)
+            for role, (n, per) in roles.items()}
+
+
 def _gap_job(cfg: MemoryMattersConfig, run_dir: str, d: Path) -> dict[str, Any]:
     """The ``gap`` stage from the run folder alone (it may run in another process)."""
     from echo_vla.envs import read_episodes
@@ -767,17 +784,17 @@ def _gap_job(cfg: MemoryMattersConfig, run_dir: str, d: Path) -> dict[str, Any]:
     torch.set_num_threads(1)
     root = Path(run_dir)
     return information_gap(_load_policy(root), list(read_episodes(root / "demos" / "policy")),
-                           list(read_episodes(root / "demos" / "val")), cfg, d, hidden_success=False)
+                           list(read_episodes(role_demo_dir(root, "val"))), cfg, d, hidden_success=False)
 
 
-def _lifelong_job(cfg: MemoryMattersConfig, run_dir: str, alpha: float, d: Path) -> dict[str, Any]:
-    """The ``lifelong`` stage from the run folder alone (it may run in another process)."""
+def _lifelong_job(cfg: MemoryMattersConfig, run_dir: str, alpha: float, arms: Sequence[str], d: Path) -> dict[str, Any]:
+    """A ``lifelong`` stage's :func:`lifelong_part` from the run folder alone (it may run in another process)."""
     from echo_vla.hae import load_hae
 
     torch.set_num_threads(1)
     root = Path(run_dir)
     hae = load_hae(root / "hae" / "first_frame")
-    return run_lifelong(_load_policy(root), hae, functools.partial(_load_echo, root, hae), d, cfg, alpha)
+    return lifelong_part(_load_policy(root), hae, functools.partial(_load_echo, root, hae), d, cfg, alpha, arms)
 
 
 def per_task_rates(outcomes_path: Path) -> dict[str, dict[str, Any]]:
@@ -909,30 +926,54 @@ def _goal_of(ep: Any) -> np.ndarray:
     return np.asarray(goal, dtype=np.float32)
 
 
+LIFELONG_FLAT_ARMS = ("vanilla", "short_term")  # no long-term memory: the flat lines
+LIFELONG_MEMORY_ARMS = ("echo", "echo_corrections")
+
+
 def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], out: Path,
                  cfg: MemoryMattersConfig, alpha: float) -> dict[str, Any]:
-    """The lifelong protocol: the robot attempts each configuration ``lifelong_trials`` times; after each
-    round, its verified successes are committed to the bank and consolidated (the robot's idle time), so
-    trial k can use the memories of trials 1..k-1. The bank starts empty: on trial 1 ECHO finds nothing and
-    injects nothing. Vanilla and the short-term control run the same episodes: the flat lines.
+    """The lifelong protocol (:func:`lifelong_part` of every arm, then :func:`lifelong_summary`)."""
+    return lifelong_summary([lifelong_part(policy, hae, load_echo, out, cfg, alpha)], cfg)
+
+
+def lifelong_arms(cfg: MemoryMattersConfig) -> tuple[str, ...]:
+    return LIFELONG_FLAT_ARMS + LIFELONG_MEMORY_ARMS[: 2 if cfg.lifelong_corrections else 1]
+
+
+def lifelong_part(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], out: Path,
+                  cfg: MemoryMattersConfig, alpha: float, arms: Sequence[str] | None = None) -> dict[str, Any]:
+    """The lifelong protocol's episodes for ``arms`` (default: every arm of :func:`lifelong_arms`).
+
+    The robot attempts each configuration ``lifelong_trials`` times; after each round, its verified successes
+    are committed to the bank and consolidated (the robot's idle time), so trial k can use the memories of
+    trials 1..k-1. The bank starts empty: on trial 1 ECHO finds nothing and injects nothing. Vanilla and the
+    short-term control run the same episodes: the flat lines.
 
     With ``cfg.lifelong_corrections`` a second ECHO arm, ``echo_corrections`` (its own bank, same weights),
     also gets an operator's correction after each failed attempt: one scripted-expert demonstration of that
     configuration (the benchmark's demo noise, seeded by trial and configuration), committed when verified,
-    as a person would teleoperate the robot through a task it got wrong."""
+    as a person would teleoperate the robot through a task it got wrong.
+
+    Every episode is seeded by (trial, configuration) alone and the flat arms share nothing with the banks,
+    so the arms can run in separate processes (the demo runs the flat ones beside the memory ones) with the
+    same outcomes. Returns the raw part (outcomes per arm and trial, bank sizes) that
+    :func:`lifelong_summary` combines; ``out/outcomes.json`` holds the outcomes."""
     from echo_vla.memory.store import MemoryBank
 
     from .pipeline import memory_entries, usable
 
-    corrections = bool(cfg.lifelong_corrections)
-    banks = {"echo": MemoryBank.create(out / "bank", int(cfg.latent_dim) + 1, config=tree_config(cfg))}
-    if corrections:
-        banks["echo_corrections"] = MemoryBank.create(out / "bank_corrections", int(cfg.latent_dim) + 1,
-                                                      config=tree_config(cfg))
-    start_entries = len(banks["echo"].tree)
-    arms: dict[str, Callable[[], Any]] = {"vanilla": lambda: None, "short_term": lambda: load_echo("short_term", None)}
+    every = lifelong_arms(cfg)
+    arms = tuple(every if arms is None else arms)
+    unknown = [a for a in arms if a not in every]
+    if unknown or not arms:
+        raise ValueError(f"lifelong arms must be a non-empty subset of {', '.join(every)}, got {list(arms)}")
+    names = {"echo": "bank", "echo_corrections": "bank_corrections"}
+    banks = {a: MemoryBank.create(out / names[a], int(cfg.latent_dim) + 1, config=tree_config(cfg))
+             for a in arms if a in LIFELONG_MEMORY_ARMS}
+    start_entries = {name: len(b.tree) for name, b in banks.items()}
+    makers: dict[str, Callable[[], Any]] = {"vanilla": lambda: None, "short_term": lambda: load_echo("short_term", None)}
     for name, b in banks.items():
-        arms[name] = functools.partial(load_echo, f"echo_alpha{alpha:g}", b)
+        makers[name] = functools.partial(load_echo, f"echo_alpha{alpha:g}", b)
     outcomes: dict[str, list[list[bool]]] = {a: [[] for _ in range(cfg.lifelong_trials)] for a in arms}
     committed: dict[str, list[int]] = {name: [] for name in banks}
     corrected: list[int] = []
@@ -956,9 +997,9 @@ def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], ou
                 for task, envs in envs_by_task.items():
                     if trial == 0:
                         configs += [config_id("lifelong", task, v) for v in variants]
-                    for arm, make in arms.items():
-                        eps, _ = _run_arm(policy, make(), "lifelong", task, variants, envs, draw=trial, cfg=cfg,
-                                          record=arm in banks, suffix="trial")
+                    for arm in arms:
+                        eps, _ = _run_arm(policy, makers[arm](), "lifelong", task, variants, envs, draw=trial,
+                                          cfg=cfg, record=arm in banks, suffix="trial")
                         outcomes[arm][trial] += [bool(e.success) for e in eps]
                         if arm in banks:
                             added[arm] += commit(banks[arm], eps)
@@ -970,7 +1011,8 @@ def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], ou
                 for name, b in banks.items():
                     b.consolidate()  # idle time between rounds
                     committed[name].append(added[name])
-                corrected.append(fixes)
+                if "echo_corrections" in banks:
+                    corrected.append(fixes)
         finally:
             for envs in envs_by_task.values():
                 for env in envs:
@@ -979,27 +1021,49 @@ def run_lifelong(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], ou
     finally:
         for b in banks.values():
             b.close()
+    write_json(out / "outcomes.json", {"configs": configs, "arms": outcomes})
+    return {"arms": list(arms), "configs": configs, "outcomes": outcomes, "committed_per_trial": committed,
+            "corrections_per_trial": corrected, "start_entries": start_entries, "final_entries": final_entries}
+
+
+def lifelong_summary(parts: Sequence[dict[str, Any]], cfg: MemoryMattersConfig) -> dict[str, Any]:
+    """The ``lifelong`` summary from the parts of :func:`lifelong_part` that together ran every arm: success
+    by trial with Wilson intervals, each memory arm's last-minus-first rise and its paired comparison with
+    the flat arms over trials 2 on (McNemar on the same configurations and noise)."""
+    outcomes: dict[str, list[list[bool]]] = {}
+    merged: dict[str, dict[str, Any]] = {"committed_per_trial": {}, "start_entries": {}, "final_entries": {}}
+    configs = parts[0]["configs"]
+    for part in parts:
+        if part["configs"] != configs:
+            raise ValueError("lifelong parts ran different configurations: they cannot be paired")
+        outcomes.update(part["outcomes"])
+        for key in merged:
+            merged[key].update(part[key])
+    missing = [a for a in lifelong_arms(cfg) if a not in outcomes]
+    if missing:
+        raise ValueError(f"lifelong parts lack the arms {missing}")
+    outcomes = {a: outcomes[a] for a in lifelong_arms(cfg)}
     summary: dict[str, Any] = {"arms": {}, "trials": cfg.lifelong_trials, "configs": len(configs),
-                               "start_entries": start_entries, "final_entries": final_entries["echo"],
-                               "committed_per_trial": committed["echo"]}
-    if corrections:
-        summary["corrections"] = {"verified_demos_per_trial": corrected,
-                                  "committed_per_trial": committed["echo_corrections"],
-                                  "final_entries": final_entries["echo_corrections"]}
+                               "start_entries": merged["start_entries"]["echo"],
+                               "final_entries": merged["final_entries"]["echo"],
+                               "committed_per_trial": merged["committed_per_trial"]["echo"]}
+    if "echo_corrections" in outcomes:
+        fixes = next(p["corrections_per_trial"] for p in parts if "echo_corrections" in p["outcomes"])
+        summary["corrections"] = {"verified_demos_per_trial": fixes,
+                                  "committed_per_trial": merged["committed_per_trial"]["echo_corrections"],
+                                  "final_entries": merged["final_entries"]["echo_corrections"]}
     for arm, rows in outcomes.items():
         rates = [rate_summary(r) for r in rows]
         summary["arms"][arm] = {"success_by_trial": [r["success_rate"] for r in rates],
                                 "ci95_by_trial": [r["ci95"] for r in rates], "episodes": sum(len(r) for r in rows),
                                 "episodes_per_trial": len(rows[0])}
     pooled = {a: [x for r in rows[1:] for x in r] for a, rows in outcomes.items()}
-    for name in banks:
+    for name in (a for a in outcomes if a in LIFELONG_MEMORY_ARMS):
         rise = paired_summary(outcomes[name][-1], outcomes[name][0], configs)
         summary[f"{name}_last_minus_first"] = {"diff": rise["diff"], "ci95": rise["diff_ci95"],
                                                **{k: rise[k] for k in ("wins", "losses", "p_value")}}
         key = "paired_trials_2_on" if name == "echo" else f"paired_trials_2_on_{name}"
-        summary[key] = {f"{name}_vs_{a}": paired_summary(pooled[name], pooled[a])
-                        for a in ("vanilla", "short_term")}
-    write_json(out / "outcomes.json", {"configs": configs, "arms": outcomes})
+        summary[key] = {f"{name}_vs_{a}": paired_summary(pooled[name], pooled[a]) for a in LIFELONG_FLAT_ARMS}
     return summary
 
 
@@ -1061,4 +1125,5 @@ def load_outcomes(path: str | Path) -> dict[str, Any]:
 
 
 __all__ = ["MemoryMattersConfig", "run_memory_matters", "retrieval_precision", "information_gap", "run_lifelong",
-           "summary_markdown", "NoisyExpert", "config_id", "config_of_episode", "MM_TASKS", "ARMS", "ROLE_SEEDS"]
+           "summary_markdown", "NoisyExpert", "lifelong_part", "lifelong_summary", "config_id", "config_of_episode",
+           "MM_TASKS", "ARMS", "ROLE_SEEDS"]
