@@ -113,3 +113,33 @@ def test_module_lr_zero_trains_proj_only_and_val_episodes_are_the_validation_set
         PathwayTrainConfig(module_lr=-1.0)
     with pytest.raises(ValueError, match="val_episodes is empty"):
         train_memory_pathway(echo, policy, [episode(0)], PathwayTrainConfig(steps=1), val_episodes=[])
+
+
+def test_cached_prefix_trains_bit_for_bit_like_a_prefix_pass_per_step():
+    """``cache_prefix`` (the default) reads the frozen policy's prefix from one pass over the data instead of
+    running the prefix encoder at every step: the loss history and the trained weights are identical."""
+    episode, _ = _task_world(12, seed=2)
+    cfg = TinyPi0Config(state_dim=8, action_dim=2, chunk_size=4, width=32, depth=1, heads=4, expert_width=16,
+                        expert_depth=1, expert_heads=2)
+    torch.manual_seed(0)
+    policy = TinyPi0(cfg, text_encoder=ConstantText())
+    hae = HyperbolicAutoencoder(cfg.width, latent_dim=64, hidden_dim=32, dropout=0.0).eval()
+    with torch.no_grad():
+        z = hae.encode(torch.randn(24, cfg.width))
+    tree = ConeTree.build(EntryTable.from_entries(
+        [MemoryEntry(z=z[i], instruction="reach the goal", subgoal="g", episode_id=f"m{i}") for i in range(24)]))
+    train, val = [episode(k) for k in range(8)], [episode(k) for k in range(8, 12)]
+    runs = {}
+    for cache in (False, True):
+        torch.manual_seed(1)
+        echo = EchoMemory(hae, cfg.expert_width, memory=tree,
+                          config=EchoConfig(variant="hyperbolic_knn", k_ret=2, latent_dim=64))
+        hist = train_memory_pathway(echo, policy, train, PathwayTrainConfig(steps=30, batch_size=16, eval_every=10,
+                                                                           cache_prefix=cache), val_episodes=val)
+        runs[cache] = hist, {n: p.detach().clone() for n, p in echo.named_parameters()}
+    (ref, ref_w), (got, got_w) = runs[False], runs[True]
+    assert got["train_loss"] == ref["train_loss"] and got["val_loss"] == ref["val_loss"]
+    assert got["base_val_loss"] == ref["base_val_loss"]
+    assert got["val_loss"][-1] != got["val_loss"][0]  # it trained
+    assert all(torch.equal(ref_w[n], got_w[n]) for n in ref_w)
+    assert "embed_prefix" not in policy.__dict__ and "embed_suffix" not in policy.__dict__

@@ -34,6 +34,10 @@ class PathwayTrainConfig:
     val_fraction: float = 0.2  # of episodes, held out
     eval_every: int = 100
     stride: int | None = None  # steps between lookups for z_short; None: the policy's chunk size
+    # the frozen policy's prefix hidden states computed once for every sample and read at each step, instead
+    # of a prefix pass per step: the same numbers bit for bit (tests/test_echo_memory_training.py), ~25% of a
+    # step saved; False runs the prefix encoder every step (the reference)
+    cache_prefix: bool = True
     seed: int = 0
     progress: bool = False
 
@@ -49,14 +53,20 @@ class PathwayTrainConfig:
 
 
 @torch.no_grad()
-def _latents(policy: TinyPi0, echo: EchoMemory, data: ChunkDataset, table: InstructionTable, batch: int = 512):
-    out = []
+def _latents(policy: TinyPi0, echo: EchoMemory, data: ChunkDataset, table: InstructionTable, batch: int = 512
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every sample's latent z, and its prefix hidden states and mask: the frozen policy's prefix is the same
+    at every step, so training reads it from here instead of running the prefix encoder again (the rows of
+    a batch come out bit for bit as a fresh pass gives them: tests/test_echo_memory_training.py)."""
+    z, hs, ms = [], [], []
     for s in range(0, len(data), batch):
         r = torch.arange(s, min(s + batch, len(data)))
         tokens, mask = table(data.instr_index[r])
         h, hm = TinyPi0.embed_prefix(policy, data.states[r], tokens, mask)  # class method: no adapter hooks
-        out.append(echo.encode_state(h, hm)[1])
-    return torch.cat(out)
+        z.append(echo.encode_state(h, hm)[1])
+        hs.append(h)
+        ms.append(hm)
+    return torch.cat(z), torch.cat(hs), torch.cat(ms)
 
 
 def train_memory_pathway(
@@ -100,7 +110,7 @@ def train_memory_pathway(
             p.requires_grad_(False)
     echo.hae.eval()
 
-    z = _latents(policy, echo, data, table)
+    z, prefix_h, prefix_mask = _latents(policy, echo, data, table)
     stride = int(cfg.stride or policy.config.chunk_size)
     context = sample_context(echo, z, data.episode_index, data.step, stride, episode_ids)
     params = echo.pathway_parameters() + (list(echo.hae.parameters()) if cfg.train_hae else [])
@@ -121,7 +131,12 @@ def train_memory_pathway(
 
     def loss_of(r: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         tokens, mask = table(data.instr_index[r])
-        return policy.compute_loss(data.states[r], tokens, mask, data.actions[r], data.is_pad[r], generator=gen)
+        prefix = None
+        if cfg.cache_prefix:
+            prefix = (prefix_h[r], prefix_mask[r])
+            adapter.capture(*prefix)  # what the prefix hook records
+        return policy.compute_loss(data.states[r], tokens, mask, data.actions[r], data.is_pad[r], generator=gen,
+                                   prefix=prefix)
 
     @torch.no_grad()
     def validate(with_echo: bool) -> float:
@@ -135,8 +150,7 @@ def train_memory_pathway(
             if with_echo:
                 total += float(loss_of(r, gen).sum())
             else:
-                tokens, mask = table(data.instr_index[r])
-                total += float(_base_loss(policy, adapter, r, tokens, mask, data, gen).sum())
+                total += float(_base_loss(adapter, r, loss_of, gen).sum())
         return total / val_rows.numel()
 
     history: dict[str, Any] = {"step": [], "train_loss": [], "val_loss": [], "base_val_loss": None,
@@ -166,12 +180,11 @@ def train_memory_pathway(
     return history
 
 
-def _base_loss(policy: TinyPi0, adapter: TinyPi0Adapter, r: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor,
-               data: ChunkDataset, gen: torch.Generator) -> torch.Tensor:
+def _base_loss(adapter: TinyPi0Adapter, r: torch.Tensor, loss_of: Any, gen: torch.Generator) -> torch.Tensor:
     """The frozen policy's loss without ECHO: the adapter's source answers zeros for this call."""
     real = adapter.source
     adapter.source = ZeroResidual()
     try:
-        return policy.compute_loss(data.states[r], tokens, mask, data.actions[r], data.is_pad[r], generator=gen)
+        return loss_of(r, gen)
     finally:
         adapter.source = real

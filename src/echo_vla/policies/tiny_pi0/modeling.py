@@ -271,8 +271,12 @@ class TinyPi0(nn.Module):
         noise: torch.Tensor | None = None,
         time: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        prefix: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """Per-sample flow-matching loss ``[B]``: mean over valid chunk steps of ``|v - (noise - actions)|^2``."""
+        """Per-sample flow-matching loss ``[B]``: mean over valid chunk steps of ``|v - (noise - actions)|^2``.
+
+        ``prefix``: these samples' ``embed_prefix`` output, computed by the caller (a frozen policy's prefix
+        cached across training steps); ``embed_prefix`` and its hooks are then not called."""
         B = state.shape[0]
         target = self.normalize_actions(actions)
         if noise is None:
@@ -280,7 +284,13 @@ class TinyPi0(nn.Module):
         if time is None:
             time = sample_flow_time(B, generator)
         x_t, u_t = flow_matching_target(target, noise, time)
-        h, mask = self.embed_prefix(state, lang_tokens, lang_masks, image_features, image_masks)
+        if prefix is None:
+            h, mask = self.embed_prefix(state, lang_tokens, lang_masks, image_features, image_masks)
+        else:
+            h, mask = prefix
+            if h.dim() != 3 or h.shape[0] != B or mask.shape != h.shape[:2]:
+                raise ValueError(f"prefix must be (h [{B}, L, D], mask [{B}, L]), got {tuple(h.shape)} and "
+                                 f"{tuple(mask.shape)}")
         v_t = self.denoise_step(state, h, mask, x_t, time)
         err = (v_t - u_t).pow(2).mean(dim=-1)  # [B, H]
         if action_is_pad is None:
