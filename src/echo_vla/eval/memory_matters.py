@@ -579,6 +579,13 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                precision_stage,
                after=("memory",))
 
+    # 9a. lifelong, vanilla arm: it needs no pathway, so the side process runs it while this one trains the
+    #     pathways (the other arms follow the pathway stage, below) ---------------------------------------
+    runner.submit("lifelong_vanilla", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials,
+                                       "arms": ["vanilla"], "part": 1},
+                  functools.partial(_lifelong_job, cfg, str(run_dir), None, ["vanilla"]), after=("policy",),
+                  executor=side)
+
     # 7. pathway: one ECHO per alpha_0 (retrained), the equal-capacity short-term control at the chosen one ---
     def pathway_stage(d: Path) -> dict[str, Any]:
         from echo_vla.training import train_memory_pathway
@@ -623,12 +630,12 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     def load_echo(name: str, memory: Any) -> Any:
         return _load_echo(run_dir, hae, name, memory)
 
-    # 9. lifelong (memory grows while the robot works): the memory arms and short_term beside the paired
-    #    evaluation, vanilla after it in this process (the two halves take about as long) ------------------
-    life_key = {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen, "query": cfg.query,
-                "lookahead": cfg.lookahead, "dedup": 0.0, "corrections": cfg.lifelong_corrections, "part": 1}
+    # 9b. lifelong (memory grows while the robot works): the memory arms and short_term, beside the paired
+    #     evaluation ------------------------------------------------------------------------------------------
     side_arms = [a for a in lifelong_arms(cfg) if a != "vanilla"]
-    runner.submit("lifelong", {**life_key, "arms": side_arms},
+    runner.submit("lifelong", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen,
+                               "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0,
+                               "corrections": cfg.lifelong_corrections, "arms": side_arms, "part": 1},
                   functools.partial(_lifelong_job, cfg, str(run_dir), chosen, side_arms), after=("pathway",),
                   executor=side)
 
@@ -684,14 +691,12 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                         "summary": 2}, eval_stage,
                after=("pathway",))
 
-    runner.run("lifelong_vanilla", {**life_key, "arms": ["vanilla"]},
-               functools.partial(_lifelong_job, cfg, str(run_dir), chosen, ["vanilla"]), after=("pathway",))
     ev = {**runner.records["eval"].summary, "per_task": per_task_rates(runner.dir("eval") / "outcomes.json")}
     gap = {**runner.wait("gap").summary, "hidden_success": ev["vanilla_first_draw"]}
     sweep = runner.records["pathway"].summary["sweep"]
     return {
         "memory_matters": {**{k: v for k, v in ev.items() if k != "vanilla_first_draw"}, "information_gap": gap},
-        "lifelong": lifelong_summary([runner.records["lifelong_vanilla"].summary, runner.wait("lifelong").summary],
+        "lifelong": lifelong_summary([runner.wait("lifelong_vanilla").summary, runner.wait("lifelong").summary],
                                      cfg),
         "retrieval_precision": runner.records["precision"].summary,
         "alpha_sweep": {"alphas": [sweep[k]["alpha_0"] for k in sweep],
@@ -787,7 +792,8 @@ def _gap_job(cfg: MemoryMattersConfig, run_dir: str, d: Path) -> dict[str, Any]:
                            list(read_episodes(role_demo_dir(root, "val"))), cfg, d, hidden_success=False)
 
 
-def _lifelong_job(cfg: MemoryMattersConfig, run_dir: str, alpha: float, arms: Sequence[str], d: Path) -> dict[str, Any]:
+def _lifelong_job(cfg: MemoryMattersConfig, run_dir: str, alpha: float | None, arms: Sequence[str],
+                  d: Path) -> dict[str, Any]:
     """A ``lifelong`` stage's :func:`lifelong_part` from the run folder alone (it may run in another process)."""
     from echo_vla.hae import load_hae
 
@@ -941,7 +947,7 @@ def lifelong_arms(cfg: MemoryMattersConfig) -> tuple[str, ...]:
 
 
 def lifelong_part(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], out: Path,
-                  cfg: MemoryMattersConfig, alpha: float, arms: Sequence[str] | None = None) -> dict[str, Any]:
+                  cfg: MemoryMattersConfig, alpha: float | None, arms: Sequence[str] | None = None) -> dict[str, Any]:
     """The lifelong protocol's episodes for ``arms`` (default: every arm of :func:`lifelong_arms`).
 
     The robot attempts each configuration ``lifelong_trials`` times; after each round, its verified successes
@@ -955,8 +961,8 @@ def lifelong_part(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], o
     as a person would teleoperate the robot through a task it got wrong.
 
     Every episode is seeded by (trial, configuration) alone and the flat arms share nothing with the banks,
-    so the arms can run in separate processes (the demo runs the flat ones beside the memory ones) with the
-    same outcomes. Returns the raw part (outcomes per arm and trial, bank sizes) that
+    so the arms can run in separate processes (the demo runs vanilla while the pathways train, the other
+    arms after) with the same outcomes. Returns the raw part (outcomes per arm and trial, bank sizes) that
     :func:`lifelong_summary` combines; ``out/outcomes.json`` holds the outcomes."""
     from echo_vla.memory.store import MemoryBank
 
@@ -967,6 +973,8 @@ def lifelong_part(policy: Any, hae: Any, load_echo: Callable[[str, Any], Any], o
     unknown = [a for a in arms if a not in every]
     if unknown or not arms:
         raise ValueError(f"lifelong arms must be a non-empty subset of {', '.join(every)}, got {list(arms)}")
+    if alpha is None and any(a in LIFELONG_MEMORY_ARMS for a in arms):
+        raise ValueError("the ECHO arms of the lifelong protocol need alpha (the pathway they load)")
     names = {"echo": "bank", "echo_corrections": "bank_corrections"}
     banks = {a: MemoryBank.create(out / names[a], int(cfg.latent_dim) + 1, config=tree_config(cfg))
              for a in arms if a in LIFELONG_MEMORY_ARMS}
