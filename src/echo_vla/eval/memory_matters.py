@@ -580,11 +580,16 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                after=("memory",))
 
     # 9a. lifelong, vanilla arm: it needs no pathway, so the side process runs it while this one trains the
-    #     pathways (the other arms follow the pathway stage, below) ---------------------------------------
-    runner.submit("lifelong_vanilla", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials,
-                                       "arms": ["vanilla"], "part": 1},
-                  functools.partial(_lifelong_job, cfg, str(run_dir), None, ["vanilla"]), after=("policy",),
-                  executor=side)
+    #     pathways, queued behind the sweep's side training (the other arms follow the pathway stage) -------
+    queued: list[str] = []
+
+    def lifelong_vanilla() -> None:
+        if not queued:
+            queued.append("lifelong_vanilla")
+            runner.submit("lifelong_vanilla", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials,
+                                               "arms": ["vanilla"], "part": 1},
+                          functools.partial(_lifelong_job, cfg, str(run_dir), None, ["vanilla"]), after=("policy",),
+                          executor=side)
 
     # 7. pathway: one ECHO per alpha_0 (retrained), the equal-capacity short-term control at the chosen one ---
     def pathway_stage(d: Path) -> dict[str, Any]:
@@ -595,6 +600,8 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
         # of the bank: one process at a time may open it); each starts from the same seeded initialisation
         away = {a: side.submit(_pathway_alpha_job, cfg, str(run_dir), a, d)
                 for a in cfg.alphas[1::2]} if side is not None else {}
+        if side is not None:
+            lifelong_vanilla()
         rows: dict[float, dict[str, Any]] = {}
         bank = open_bank("train")
         try:
@@ -624,6 +631,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                            "k": cfg.k_ret, "rank": "distance", "lookahead": cfg.lookahead, "query": cfg.query,
                            "match_tau": cfg.match_tau, "select": "val_success", "vanilla_val": True, "seeded_init": 1},
                pathway_stage, after=("memory",))
+    lifelong_vanilla()  # inline, or when the pathway stage was cached
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
     paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
 
