@@ -46,6 +46,19 @@ def _task_world(n_tasks: int, seed: int):
     return episode, memory_state
 
 
+def _small_setup():
+    """A small policy, a random HAE and a 24-memory tree of random latents (the pathway's plumbing, no task)."""
+    cfg = TinyPi0Config(state_dim=8, action_dim=2, chunk_size=4, width=32, depth=1, heads=4, expert_width=16,
+                        expert_depth=1, expert_heads=2)
+    policy = TinyPi0(cfg, text_encoder=ConstantText())
+    hae = HyperbolicAutoencoder(cfg.width, latent_dim=64, hidden_dim=32, dropout=0.0).eval()
+    with torch.no_grad():
+        z = hae.encode(torch.randn(24, cfg.width))
+    tree = ConeTree.build(EntryTable.from_entries(
+        [MemoryEntry(z=z[i], instruction="reach the goal", subgoal="g", episode_id=f"m{i}") for i in range(24)]))
+    return cfg, policy, hae, tree
+
+
 @pytest.mark.slow
 def test_memory_pathway_lowers_validation_loss_below_frozen_base():
     torch.manual_seed(0)
@@ -92,14 +105,7 @@ def test_module_lr_zero_trains_proj_only_and_val_episodes_are_the_validation_set
     ``val_episodes`` the validation set is exactly those episodes (configurations the pathway never saw)."""
     torch.manual_seed(0)
     episode, memory_state = _task_world(12, seed=1)
-    cfg = TinyPi0Config(state_dim=8, action_dim=2, chunk_size=4, width=32, depth=1, heads=4, expert_width=16,
-                        expert_depth=1, expert_heads=2)
-    policy = TinyPi0(cfg, text_encoder=ConstantText())
-    hae = HyperbolicAutoencoder(cfg.width, latent_dim=64, hidden_dim=32, dropout=0.0).eval()
-    with torch.no_grad():
-        z = hae.encode(torch.randn(24, cfg.width))
-    tree = ConeTree.build(EntryTable.from_entries(
-        [MemoryEntry(z=z[i], instruction="reach the goal", subgoal="g", episode_id=f"m{i}") for i in range(24)]))
+    cfg, policy, hae, tree = _small_setup()
     echo = EchoMemory(hae, cfg.expert_width, memory=tree,
                       config=EchoConfig(variant="hyperbolic_knn", k_ret=2, latent_dim=64))
     frozen = {n: p.detach().clone() for n, p in echo.named_parameters() if not n.startswith(("hae.", "injector."))}
@@ -119,15 +125,8 @@ def test_cached_prefix_trains_bit_for_bit_like_a_prefix_pass_per_step():
     """``cache_prefix`` (the default) reads the frozen policy's prefix from one pass over the data instead of
     running the prefix encoder at every step: the loss history and the trained weights are identical."""
     episode, _ = _task_world(12, seed=2)
-    cfg = TinyPi0Config(state_dim=8, action_dim=2, chunk_size=4, width=32, depth=1, heads=4, expert_width=16,
-                        expert_depth=1, expert_heads=2)
     torch.manual_seed(0)
-    policy = TinyPi0(cfg, text_encoder=ConstantText())
-    hae = HyperbolicAutoencoder(cfg.width, latent_dim=64, hidden_dim=32, dropout=0.0).eval()
-    with torch.no_grad():
-        z = hae.encode(torch.randn(24, cfg.width))
-    tree = ConeTree.build(EntryTable.from_entries(
-        [MemoryEntry(z=z[i], instruction="reach the goal", subgoal="g", episode_id=f"m{i}") for i in range(24)]))
+    cfg, policy, hae, tree = _small_setup()
     train, val = [episode(k) for k in range(8)], [episode(k) for k in range(8, 12)]
     runs = {}
     for cache in (False, True):
