@@ -10,6 +10,10 @@ Where the tree carries int8 leaf codes (:class:`.beam.LeafCodes`, a frozen ``Con
 scanned on the codes -- a quarter of the bytes of ``z``, which is what a cold-cache search pays for -- and only
 the rows whose error bound (:func:`.beam.leaf_codes`) does not rule them out of the top ``k`` are scored on
 ``z``: the hits are the exact top ``k`` of the collected leaves, as the plain scan's.
+
+Both kernels release the GIL (``nogil``): a search in one thread no longer keeps a
+:class:`~.live.LiveConeTree` writer in another from running (the tree's read-copy-update design already lets
+the writer's own kernels run beside a search; ``live.py``).
 """
 
 from __future__ import annotations
@@ -60,7 +64,7 @@ def _dots(a, lo, hi, x, out):
         r += 1
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, nogil=True, fastmath=_FM)
 def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_count, is_leaf, entry_start, entry_count,
                 z, qf, q0, c, bw, k, max_children, max_depth, mode, codes, scale, slack, x0, leaf_mu, qs, qn,
                 use_codes):
@@ -225,7 +229,7 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
             t_sel[:tpos], depth_end[:nd], total, fallback)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma):
     """numba form of :func:`.beam.leaf_codes` (same arithmetic, one pass per leaf): ``(codes, scale, slack,
     leaf_mu)``; see there and :func:`.beam.code_error_slack` for the formulas."""
