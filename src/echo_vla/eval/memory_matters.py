@@ -425,9 +425,10 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     """Run (or resume) the benchmark under ``run_dir`` (stages cached like the demo's); returns the
     ``memory_matters``, ``lifelong``, ``retrieval_precision`` and ``alpha_sweep`` summaries.
 
-    ``side_process``: the two stages nothing else waits for run in a second process while this one goes on
-    (``gap`` beside the HAE, banks and pathway; ``lifelong`` beside the paired evaluation): on two cores
-    that keeps both busy. Every stage seeds its own rollouts, so the results are the same either way."""
+    ``side_process``: the work nothing else waits for runs in a second process while this one goes on (the
+    non-policy roles' demos beside the policy's training, ``gap``, every second alpha_0 of the sweep, the
+    lifelong vanilla arm beside the pathways, the other lifelong arms beside the paired evaluation): on two
+    cores that keeps both busy. Every stage seeds its own rollouts, so the results are the same either way."""
     if not side_process:
         return _run_memory_matters(cfg, Path(run_dir), force, progress, log, None)
     import multiprocessing as mp
@@ -474,9 +475,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
         return {"episodes": len(eps), "final_val_loss": hist["val_loss"][-1] if hist["val_loss"] else None}
 
     runner.run("policy", {"steps": cfg.bc_steps, "batch": cfg.bc_batch}, policy_stage, after=("demos",))
-    from echo_vla.policies.tiny_pi0 import TinyPi0
-
-    policy = TinyPi0.load(runner.dir("policy") / "policy").eval()
+    policy = _load_policy(run_dir)
     runner.wait("role_demos")
     hidden = {role: with_policy_hidden(policy, role_eps(role)) for role in ("pathway", "val", "eval", "wrong")}
     # the HAE fits on the first pathway draw and the val configurations; the pathway trains on every draw
