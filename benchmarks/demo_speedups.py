@@ -1,12 +1,14 @@
 """Side-by-side timings of the two bit-identical speed-ups of the demo (BENCHMARKS.md "The demo pipeline"):
 
-* Meta-World steps with ``MetaWorldEnv(fast_contacts=False / True)`` (eight tasks x 3 variants x 150 noisy
-  expert steps each, the same actions for both), and whether the trajectories are identical;
+* Meta-World steps with ``MetaWorldEnv(fast_contacts=False / True)`` and, with the fast contact test on,
+  ``fast_obs=False / True`` (eight tasks x 3 variants x 150 noisy expert steps each, the same actions for
+  both), and whether the trajectories are identical;
 * memory-pathway training with ``PathwayTrainConfig(cache_prefix=False / True)`` on a memory-matters run
   folder (its policy, HAE and training bank; 150 steps on 200 pathway demos), alternating the two twice, and
   whether the validation losses are identical.
 
     python benchmarks/demo_speedups.py --run runs/demo/memory_matters
+    python benchmarks/demo_speedups.py --env-only     # the two Meta-World flags alone (no run folder needed)
 """
 
 from __future__ import annotations
@@ -25,21 +27,22 @@ TASKS = ["reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v
          "window-open-v3", "drawer-open-v3"]
 
 
-def time_contacts(steps: int = 150, variants: int = 3) -> dict:
+def time_env_flag(flag: str, steps: int = 150, variants: int = 3, **fixed: bool) -> dict:
+    """Meta-World steps with ``MetaWorldEnv(**{flag: False / True}, **fixed)``, the same actions for both."""
     from echo_vla.envs.metaworld import MetaWorldEnv, MetaWorldExpert
 
     seconds, identical = {False: 0.0, True: 0.0}, True
     for task in TASKS:
         runs = {}
         for fast in (False, True):
-            env, expert, rng, states = MetaWorldEnv(task, max_steps=steps, fast_contacts=fast), MetaWorldExpert(task), \
-                np.random.default_rng(0), []
+            env, expert, rng, states = MetaWorldEnv(task, max_steps=steps, **{flag: fast}, **fixed), \
+                MetaWorldExpert(task), np.random.default_rng(0), []
             t0 = time.perf_counter()
             for v in range(variants):
                 obs = env.reset(seed=v, init_state=v)
                 for _ in range(steps):
                     obs, reward, _, _ = env.step(expert(obs) + rng.normal(0.0, 0.3, 4))
-                    states.append((obs["privileged_state"], reward))
+                    states.append((env._last_raw.copy(), reward))
             seconds[fast] += time.perf_counter() - t0
             env.close()
             runs[fast] = states
@@ -92,12 +95,21 @@ def main() -> None:
     ap.add_argument("--run", type=Path, default=Path("runs/demo/memory_matters"),
                     help="a memory-matters run folder (make demo)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/demo_speedups.json"))
+    ap.add_argument("--env-only", action="store_true", help="time the Meta-World flags only")
     args = ap.parse_args()
+    if args.env_only:
+        torch.set_num_threads(1)
+        out = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+               "contacts": time_env_flag("fast_contacts", fast_obs=False),
+               "obs": time_env_flag("fast_obs", fast_contacts=True)}
+        print(json.dumps(out, indent=1))
+        return
     for stage in ("policy", "hae", "memory", "role_demos"):
         if not (args.run / stage / "stage.json").is_file():
             raise SystemExit(f"{args.run} has no finished {stage!r} stage: run the benchmark (make demo) first")
     torch.set_num_threads(1)
-    out = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "contacts": time_contacts(),
+    out = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "contacts": time_env_flag("fast_contacts", fast_obs=False),
+           "obs": time_env_flag("fast_obs", fast_contacts=True),
            "pathway": time_pathway(args.run)}
     print(json.dumps(out, indent=1))
     args.out.parent.mkdir(parents=True, exist_ok=True)

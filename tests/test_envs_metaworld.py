@@ -144,3 +144,52 @@ def test_fast_contact_test_is_bit_identical_to_metaworlds(task):
     assert touching > 0  # the test saw the pads on the object, not only the trivial "no contact" case
     for slow, fast in zip(runs[False], runs[True], strict=True):
         assert np.array_equal(slow[0], fast[0]) and slow[1:] == fast[1:]
+
+
+def test_quat_from_matrix_is_scipys_bit_for_bit():
+    """The observation's object quaternion without scipy's Rotation object: equal to
+    ``Rotation.from_matrix(m).as_quat()`` on random rotations, every branch of Shepperd's method (the trace and
+    each diagonal entry largest, ties at the identity and at 180-degree turns), and the inputs scipy
+    orthogonalises or rejects, which go to scipy itself."""
+    from scipy.spatial.transform import Rotation
+
+    from echo_vla.envs.metaworld import quat_from_matrix
+
+    mats = list(Rotation.random(20000, random_state=3).as_matrix())
+    mats += [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    mats += [Rotation.from_euler(ax, a).as_matrix() for ax in "xyz" for a in np.linspace(-np.pi, np.pi, 181)]
+    cases = {int(np.argmax([m[0, 0], m[1, 1], m[2, 2], np.trace(m)])) for m in mats}
+    assert cases == {0, 1, 2, 3}
+    for m in mats:
+        assert np.array_equal(quat_from_matrix(m), Rotation.from_matrix(m).as_quat())
+    skewed = Rotation.from_euler("xyz", [0.3, -0.2, 1.1]).as_matrix() * 1.01  # not orthogonal: scipy's SVD path
+    assert np.array_equal(quat_from_matrix(skewed), Rotation.from_matrix(skewed).as_quat())
+    with pytest.raises(ValueError, match="determinant"):
+        quat_from_matrix(np.diag([1.0, 1.0, -1.0]))  # a reflection: scipy's own error
+
+
+@pytest.mark.parametrize("task", ["reach-v3", "push-v3", "pick-place-v3", "door-open-v3"])
+def test_fast_observation_is_bit_identical_to_metaworlds(task):
+    """``fast_obs`` (the quaternion without scipy's object, no split / hstack chain) leaves the float64
+    observation, the reward and the flags of every step of noisy expert rollouts exactly as Meta-World
+    computes them."""
+    from echo_vla.envs.metaworld import MetaWorldEnv
+
+    runs = {}
+    for fast in (False, True):
+        env = MetaWorldEnv(task, max_steps=80, fast_obs=fast)
+        expert, rng, rows = expert_for(env), np.random.default_rng(1), []
+        try:
+            assert (env.raw.__dict__.get("_get_curr_obs_combined_no_goal") is not None) == fast
+            for v in range(2):
+                obs = env.reset(seed=v, init_state=v)
+                rows.append((env._last_raw.copy(), 0.0, None, None))
+                for _ in range(80):
+                    obs, reward, _, info = env.step(expert(obs) + rng.normal(0.0, 0.3, 4))
+                    rows.append((env._last_raw.copy(), reward, info["grasp_success"], info["success"]))
+        finally:
+            env.close()
+        runs[fast] = rows
+    for slow, fast in zip(runs[False], runs[True], strict=True):
+        assert slow[0].dtype == fast[0].dtype == np.float64
+        assert np.array_equal(slow[0], fast[0]) and slow[1:] == fast[1:]

@@ -16,11 +16,15 @@ scripted experts and judges. ``variant_seed`` picks another set of 50 goal/objec
 ``fast_contacts=True`` (the default) replaces Meta-World's per-contact Python loop in ``touching_object`` (the
 grasp test every pick / push reward runs each step) by array masks with the same sums in the same order: the
 same answer bit for bit (``tests/test_envs_metaworld.py``), a step ~1.2x faster on the demo's tasks.
+``fast_obs=True`` (the default) builds the observation without scipy's ``Rotation`` object per step (the object
+quaternion by :func:`quat_from_matrix`, scipy's own arithmetic on a plain 3x3) and without ``np.split`` /
+``np.hstack`` chains: the same observation bit for bit.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 import os
 import types
 from typing import Any
@@ -87,6 +91,106 @@ def _touching_object(env: Any, object_geom_id: int) -> bool:
     return True
 
 
+def quat_from_matrix(matrix: Any) -> np.ndarray:
+    """``scipy.spatial.transform.Rotation.from_matrix(matrix).as_quat()`` (scalar last) for one 3x3 rotation,
+    bit for bit, in ~2 us instead of ~95 us: Shepperd's method as scipy computes it (the largest of the
+    diagonal and the trace picks the case, first maximum on ties), then the quaternion divided by its norm.
+
+    Only a matrix that scipy would take as it is (orthogonal to far inside scipy's ``atol=1e-12`` test,
+    positive determinant) takes this path; any other input goes to scipy itself, which orthogonalises it by SVD
+    or raises, so the answer is always scipy's (``tests/test_envs_metaworld.py`` compares them on 200,000 random
+    rotations and the degenerate cases)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape == (3, 3):
+        m00, m01, m02, m10, m11, m12, m20, m21, m22 = m.ravel().tolist()
+        r0, r1, r2 = (m00, m01, m02), (m10, m11, m12), (m20, m21, m22)
+
+        def dot(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+            return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+        off = max(abs(dot(r0, r1)), abs(dot(r0, r2)), abs(dot(r1, r2)))
+        diag = max(abs(dot(r0, r0) - 1.0), abs(dot(r1, r1) - 1.0), abs(dot(r2, r2) - 1.0))
+        det = m00 * (m11 * m22 - m12 * m21) - m01 * (m10 * m22 - m12 * m20) + m02 * (m10 * m21 - m11 * m20)
+        if off <= 1e-13 and diag <= 1e-9 and det > 0.5 and all(map(math.isfinite, (off, diag, det))):
+            tr = m00 + m11 + m22
+            decision = (m00, m11, m22, tr)
+            case = max(range(4), key=decision.__getitem__)
+            if case == 0:
+                q = (1 - tr + 2 * m00, m10 + m01, m20 + m02, m21 - m12)
+            elif case == 1:
+                q = (m10 + m01, 1 - tr + 2 * m11, m21 + m12, m02 - m20)
+            elif case == 2:
+                q = (m20 + m02, m21 + m12, 1 - tr + 2 * m22, m10 - m01)
+            else:
+                q = (m21 - m12, m02 - m20, m10 - m01, 1 + tr)
+            n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+            return np.array([q[0] / n, q[1] / n, q[2] / n, q[3] / n])
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(matrix).as_quat()
+
+
+class _QuatOnly:
+    """What Meta-World's ``_get_quat_objects`` reads of ``Rotation.from_matrix(m)``: ``as_quat()``."""
+
+    __slots__ = ("_matrix",)
+
+    def __init__(self, matrix: Any) -> None:
+        self._matrix = matrix
+
+    def as_quat(self) -> np.ndarray:
+        return quat_from_matrix(self._matrix)
+
+
+class _FastRotation:
+    """Stands in for scipy's ``Rotation`` inside one environment's ``_get_quat_objects``: ``from_matrix`` of
+    one 3x3 defers to :func:`quat_from_matrix`; every other use is scipy's."""
+
+    @staticmethod
+    def from_matrix(matrix: Any, **kwargs: Any) -> Any:
+        from scipy.spatial.transform import Rotation
+
+        if kwargs or np.shape(matrix) != (3, 3):
+            return Rotation.from_matrix(matrix, **kwargs)
+        return _QuatOnly(matrix)
+
+    def __getattr__(self, name: str) -> Any:  # pragma: no cover - Meta-World v3 uses from_matrix only
+        from scipy.spatial.transform import Rotation
+
+        return getattr(Rotation, name)
+
+
+def _fast_quat_method(env: Any) -> Any:
+    """The environment class's own ``_get_quat_objects``, its global ``Rotation`` bound to
+    :class:`_FastRotation` (a copy of the function: Meta-World's module is not touched)."""
+    orig = type(env)._get_quat_objects
+    fn = getattr(orig, "__func__", orig)
+    if "Rotation" not in fn.__code__.co_names:
+        return None  # this task reads its quaternion another way: leave it alone
+    patched = types.FunctionType(fn.__code__, {**fn.__globals__, "Rotation": _FastRotation()}, fn.__name__,
+                                 fn.__defaults__, fn.__closure__)
+    return types.MethodType(patched, env)
+
+
+def _curr_obs_no_goal(env: Any) -> np.ndarray:
+    """Meta-World's ``SawyerXYZEnv._get_curr_obs_combined_no_goal`` (hand xyz, gripper opening, then each
+    object's position and quaternion, zero-padded to 14) with slice assignments in place of its
+    ``np.split`` / ``np.hstack`` chain: the same float64 values bit for bit."""
+    pos_hand = env.get_endeff_pos()
+    finger_right, finger_left = env.data.body("rightclaw"), env.data.body("leftclaw")
+    gripper = np.clip(np.linalg.norm(finger_right.xpos - finger_left.xpos) / 0.1, 0.0, 1.0)
+    obj_pos, obj_quat = env._get_pos_objects(), env._get_quat_objects()
+    if len(obj_pos) % 3 or len(obj_quat) % 4 or len(obj_pos) // 3 != len(obj_quat) // 4:
+        return type(env)._get_curr_obs_combined_no_goal(env)  # Meta-World's own code (and its assertions)
+    out = np.zeros(4 + env._obs_obj_max_len)
+    out[:3] = pos_hand
+    out[3] = gripper
+    for k in range(len(obj_pos) // 3):
+        out[4 + 7 * k: 7 + 7 * k] = obj_pos[3 * k: 3 * k + 3]
+        out[7 + 7 * k: 11 + 7 * k] = obj_quat[4 * k: 4 * k + 4]
+    return out
+
+
 def instruction_for(task: str) -> str:
     """The instruction for a Meta-World task name (a generic phrase for tasks without a curated one)."""
     return INSTRUCTIONS.get(task, task.removesuffix("-v3").replace("-", " "))
@@ -116,7 +220,7 @@ class MetaWorldEnv:
 
     def __init__(self, task: str, *, render: bool = False, camera: str = "corner2", image_size: int = 224,
                  max_steps: int | None = None, hide_goal: bool = False, initial_obs: bool = False,
-                 variant_seed: int = 0, fast_contacts: bool = True) -> None:
+                 variant_seed: int = 0, fast_contacts: bool = True, fast_obs: bool = True) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
         import metaworld
 
@@ -136,6 +240,11 @@ class MetaWorldEnv:
         self._env = self._bench.train_classes[task](**kwargs)
         if fast_contacts:
             self._env.touching_object = types.MethodType(_touching_object, self._env)
+        if fast_obs:
+            quat = _fast_quat_method(self._env)
+            if quat is not None:
+                self._env._get_quat_objects = quat
+            self._env._get_curr_obs_combined_no_goal = types.MethodType(_curr_obs_no_goal, self._env)
         self.max_steps = int(max_steps or self._env.max_path_length)  # 500
         self.action_dim = int(self._env.action_space.shape[0])
         self._last_raw: np.ndarray | None = None
