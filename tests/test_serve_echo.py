@@ -188,8 +188,10 @@ def echo_parts(tmp_path, variant: str = "echo", proj_scale: float = 0.0, seed: i
 
         with torch.no_grad():
             z = hae.encode(torch.randn(prefill, 32))
+        # fixed ids: the tree breaks exact ties by entry order, and random ids would make the lookups vary
         bank.append_many([MemoryEntry(z=z[i], instruction="earlier task", subgoal=f"sg{i % 3}", actions=torch.zeros(10, 7),
-                                      episode_id=f"old{i // 4}", step=i % 4) for i in range(prefill)])
+                                      episode_id=f"old{i // 4}", step=i % 4, id=f"m{seed}-{i:04d}")
+                          for i in range(prefill)])
         for e in {f"old{i // 4}" for i in range(prefill)}:
             bank.commit(e)
         bank.consolidate()
@@ -244,6 +246,9 @@ def test_each_robot_gets_its_own_memory_state_in_a_batch(tmp_path, variant):
     service = EchoPolicyService(policy, echo=echo, bank=bank, seed=0, judge="client")
     got: dict = {}
     barrier = threading.Barrier(len(prompts))
+    opened = []  # every robot's session (the router only holds the last batch's)
+    open_session = service.open_session
+    service.open_session = lambda: opened.append(open_session()) or opened[-1]
     with BackgroundServer(service, ServerConfig(port=0)) as srv:
         def robot(p):
             with PolicyClient(srv.url) as c:
@@ -259,8 +264,8 @@ def test_each_robot_gets_its_own_memory_state_in_a_batch(tmp_path, variant):
         for t in threads:
             t.join(60)
     assert service.batcher.rows > service.batcher.batches  # some batches held several robots
-    sessions_traces = [t for t in service.router.sessions if getattr(t, "echo", None) is not None]
-    assert sessions_traces and all(len(s.echo.traces) == 4 for s in sessions_traces)
+    sessions_traces = [t for t in opened if getattr(t, "echo", None) is not None]
+    assert len(sessions_traces) == len(prompts) and all(len(s.echo.traces) == 4 for s in sessions_traces)
     if variant != "short_term":
         assert all(len(s.echo.traces[-1]["ids"]) == 2 for s in sessions_traces)  # k_ret memories retrieved
     if start:  # one answer per episode, the first frame's; the robots' first frames differ, and so do theirs
