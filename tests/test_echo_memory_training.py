@@ -142,3 +142,39 @@ def test_cached_prefix_trains_bit_for_bit_like_a_prefix_pass_per_step():
     assert got["val_loss"][-1] != got["val_loss"][0]  # it trained
     assert all(torch.equal(ref_w[n], got_w[n]) for n in ref_w)
     assert "embed_prefix" not in policy.__dict__ and "embed_suffix" not in policy.__dict__
+
+
+def test_latent_cache_reuses_one_prefix_pass_and_trains_bit_for_bit(monkeypatch):
+    """A :class:`LatentCache` shared by two trainings on the same policy, HAE and episodes makes the prefix pass
+    once and changes nothing else: each training's history and weights equal an uncached run's; other
+    episodes (or another HAE) compute afresh."""
+    from echo_vla.training import LatentCache
+    from echo_vla.training import pathway as pathway_mod
+
+    episode, _ = _task_world(12, seed=3)
+    torch.manual_seed(0)
+    cfg, policy, hae, tree = _small_setup()
+    train, val = [episode(k) for k in range(8)], [episode(k) for k in range(8, 12)]
+    passes = []
+    real = pathway_mod._latents
+    monkeypatch.setattr(pathway_mod, "_latents", lambda *a, **k: passes.append(1) or real(*a, **k))
+
+    def run(alpha: float, cache: LatentCache | None, eps: list = train) -> tuple[dict, dict]:
+        torch.manual_seed(1)
+        echo = EchoMemory(hae, cfg.expert_width, memory=tree,
+                          config=EchoConfig(variant="hyperbolic_knn", k_ret=2, latent_dim=64, alpha_0=alpha))
+        hist = train_memory_pathway(echo, policy, eps, PathwayTrainConfig(steps=20, batch_size=16, eval_every=10),
+                                    val_episodes=val, latent_cache=cache)
+        return hist, {n: p.detach().clone() for n, p in echo.named_parameters()}
+
+    ref = [run(a, None) for a in (0.1, 1.0)]
+    assert len(passes) == 2
+    cache = LatentCache()
+    got = [run(a, cache) for a in (0.1, 1.0)]
+    assert len(passes) == 3  # one pass for both cached trainings
+    for (h_ref, w_ref), (h_got, w_got) in zip(ref, got, strict=True):
+        assert h_got["train_loss"] == h_ref["train_loss"] and h_got["val_loss"] == h_ref["val_loss"]
+        assert all(torch.equal(w_ref[n], w_got[n]) for n in w_ref)
+    assert ref[0][0]["val_loss"] != ref[1][0]["val_loss"]  # the two alphas trained differently
+    run(1.0, cache, eps=train[:6])  # other episodes: a fresh pass
+    assert len(passes) == 4

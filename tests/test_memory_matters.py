@@ -137,7 +137,9 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     # ECHO arms start from an empty bank and run exactly the vanilla episodes
     runs = json.loads((tmp_path / "mm" / "lifelong" / "outcomes.json").read_text())["arms"]
     vanilla = json.loads((tmp_path / "mm" / "lifelong_vanilla" / "outcomes.json").read_text())["arms"]["vanilla"]
-    assert set(runs) == {"short_term", "echo", "echo_corrections"}  # vanilla ran in its own stage
+    flat = json.loads((tmp_path / "mm" / "lifelong_short_term" / "outcomes.json").read_text())["arms"]
+    # vanilla and short_term (after the paired evaluation, in this process) ran in stages of their own
+    assert set(runs) == {"echo", "echo_corrections"} and set(flat) == {"short_term"}
     assert runs["echo_corrections"][0] == runs["echo"][0] == vanilla[0]
     corr = life["corrections"]
     per_trial = len(cfg.tasks) * cfg.lifelong_configs
@@ -179,7 +181,7 @@ def test_memory_matters_end_to_end_at_reduced_size(tmp_path):
     # the gap, lifelong and half of the alpha_0 sweep in a side process give the same results as in this one
     import shutil
 
-    redo = ("role_demos", "gap", "pathway", "eval", "lifelong", "lifelong_vanilla")
+    redo = ("role_demos", "gap", "pathway", "eval", "lifelong", "lifelong_vanilla", "lifelong_short_term")
     for stage in redo:  # a stage's key is its settings: remove them all
         shutil.rmtree(tmp_path / "mm" / stage)
     side = run_memory_matters(cfg, tmp_path / "mm", progress=False, log=lines.append, side_process=True)

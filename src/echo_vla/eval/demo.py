@@ -97,8 +97,11 @@ ENV_PROFILES: dict[str, EnvProfile] = {
 
 # Fields whose default depends on the environment (None in the signature = "this environment's default").
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
+    # the fully observed negative control beside the memory-matters benchmark: sized so both finish in < 15 min
+    # on 2 cores (it was 2,000 BC / 400 pathway steps and 3 seeds until 2026-12-22: 86.7% vanilla success, no
+    # variant beyond noise; BENCHMARKS.md "The demo pipeline")
     "metaworld": {"source_tasks": SOURCE_TASKS, "target_tasks": TARGET_TASKS, "demos_per_task": 25,
-                  "bc_steps": 2000, "rollouts_per_task": 10, "pathway_steps": 400, "eval_seeds": (0, 1, 2),
+                  "bc_steps": 1000, "rollouts_per_task": 10, "pathway_steps": 200, "eval_seeds": (0, 1),
                   "eval_episodes": 5, "cross_episodes": 5, "max_steps": 150, "memory_source": "rollouts",
                   "demo_noise": 0.0},
     # sized for < 30 min on 2 shared cores: LIBERO physics runs ~40-50 steps/s, a solved Object task takes

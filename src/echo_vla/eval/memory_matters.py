@@ -89,9 +89,15 @@ class MemoryMattersConfig:
     pathway_draws: int = 4
     val_configs: int = 15
     eval_configs: int = 50
-    eval_draws: int = 2  # noise draws per evaluated configuration
-    lifelong_configs: int = 50  # per task: 150 configurations per trial
-    lifelong_trials: int = 4
+    # noise draws per evaluated configuration: one, so every paired episode is a distinct configuration (150 per
+    # arm); the 2026-12-22 runs at 2 draws measured ECHO - vanilla +16.3 points on 62 / 13 discordant pairs of 300,
+    # so half of them still decides far below p = 0.01 (docs/eval.md), and the demo needed the time
+    eval_draws: int = 1
+    val_draws: int = 2  # noise draws per validation configuration (the alpha_0 sweep's success: 90 episodes)
+    # 40 per task (120 configurations per trial) and 3 trials since 2026-12-22 (were 50 and 4: the demo needed the
+    # time; the corrected arm's rise by trial 3 was +18.0 points on 150 configurations, docs/eval.md)
+    lifelong_configs: int = 40
+    lifelong_trials: int = 3
     # a second ECHO arm in the lifelong protocol that also commits an operator's correction (one expert demo)
     # after each failed attempt: the robot's own successes come only from configurations it can already solve
     lifelong_corrections: bool = True
@@ -143,8 +149,9 @@ class MemoryMattersConfig:
                 raise ValueError(f"{name} must be in [1, 50] (one Meta-World draw has 50 variations), got {v}")
         if not 1 <= self.pathway_draws <= MAX_PATHWAY_DRAWS:
             raise ValueError(f"pathway_draws must be in [1, {MAX_PATHWAY_DRAWS}], got {self.pathway_draws}")
-        if self.eval_draws < 1 or self.lifelong_trials < 2:
-            raise ValueError("eval_draws must be >= 1 and lifelong_trials >= 2 (a curve needs two points)")
+        if self.eval_draws < 1 or self.val_draws < 1 or self.lifelong_trials < 2:
+            raise ValueError("eval_draws and val_draws must be >= 1 and lifelong_trials >= 2 (a curve needs two "
+                             "points)")
         if not self.alphas or any(not 0 < a <= 1 for a in self.alphas):
             raise ValueError(f"alphas must be non-empty values in (0, 1], got {self.alphas}")
         _check_retrieval_modes(self.lookahead, self.query)
@@ -185,7 +192,7 @@ class MemoryMattersConfig:
     def small(cls) -> MemoryMattersConfig:
         """A reduced size for the end-to-end test."""
         return cls(tasks=("reach-v3",), policy_configs=6, pathway_configs=4, val_configs=2, eval_configs=4,
-                   eval_draws=1, lifelong_configs=3, lifelong_trials=2, bc_steps=60, gap_bc_steps=30,
+                   eval_draws=1, val_draws=1, lifelong_configs=3, lifelong_trials=2, bc_steps=60, gap_bc_steps=30,
                    pathway_draws=2, hae_steps=40,
                    hae_before_steps=20, latent_dim=32,
                    hae_hidden=32, pathway_steps=20, alphas=(0.1, 1.0), max_steps=80)
@@ -481,10 +488,14 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     # the HAE fits on the first pathway draw and the val configurations; the pathway trains on every draw
     extra_pathway = [ep for r in pathway_roles[1:] for ep in with_policy_hidden(policy, role_eps(r))]
 
-    # 3. the information gap: held-out BC loss and success of goal-blind vs goal-seeing cloning -------------
-    #    (the goal-blind policy's success is the vanilla arm's first noise draw: the same episodes)
-    runner.submit("gap", {"steps": cfg.gap_bc_steps, "batch": cfg.bc_batch, "hidden_success": "eval vanilla draw 0"},
-                  functools.partial(_gap_job, cfg, str(run_dir)), after=("policy", "role_demos"), executor=side)
+    # 3. the information gap: held-out BC loss and success of goal-blind vs goal-seeing cloning (the goal-blind
+    #    policy's success is the vanilla arm's first noise draw: the same episodes); only the summary reads it,
+    #    so the side process runs it after its share of the pathway stage (queued by lifelong_vanilla below),
+    #    leaving this process's HAE training the second core ------------------------------------------------
+    def submit_gap() -> None:
+        runner.submit("gap", {"steps": cfg.gap_bc_steps, "batch": cfg.bc_batch,
+                              "hidden_success": "eval vanilla draw 0"},
+                      functools.partial(_gap_job, cfg, str(run_dir)), after=("policy", "role_demos"), executor=side)
 
     # 4. HAE: "first_frame" (after: scene parents, every lookup state a child, the contrastive term) and
     #    "instruction" (before: the paper's objective with instruction parents) for the precision comparison
@@ -579,7 +590,8 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                after=("memory",))
 
     # 9a. lifelong, vanilla arm: it needs no pathway, so the side process runs it while this one trains the
-    #     pathways, queued behind the sweep's side training (the other arms follow the pathway stage) -------
+    #     pathways, queued behind the sweep's side training, then the gap (the other arms follow the pathway
+    #     stage) -------------------------------------------------------------------------------------------------
     queued: list[str] = []
 
     def lifelong_vanilla() -> None:
@@ -589,10 +601,11 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                                                "arms": ["vanilla"], "part": 1},
                           functools.partial(_lifelong_job, cfg, str(run_dir), None, ["vanilla"]), after=("policy",),
                           executor=side)
+            submit_gap()
 
     # 7. pathway: one ECHO per alpha_0 (retrained), the equal-capacity short-term control at the chosen one ---
     def pathway_stage(d: Path) -> dict[str, Any]:
-        from echo_vla.training import train_memory_pathway
+        from echo_vla.training import LatentCache, train_memory_pathway
 
         train_eps, val_eps = hidden["pathway"] + extra_pathway, hidden["val"]
         # the sweep's trainings are independent: every second alpha_0 trains in the side process (on a copy
@@ -602,11 +615,12 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
         if side is not None:
             lifelong_vanilla()
         rows: dict[float, dict[str, Any]] = {}
+        latents = LatentCache()  # this process's trainings share the frozen prefix of every sample
         bank = open_bank("train")
         try:
             for a in cfg.alphas:
                 if a not in away:
-                    rows[a] = train_echo_alpha(policy, hae, bank, train_eps, val_eps, a, cfg, d)
+                    rows[a] = train_echo_alpha(policy, hae, bank, train_eps, val_eps, a, cfg, d, latents)
         finally:
             bank.close()
         rows.update({a: f.result() for a, f in away.items()})
@@ -619,7 +633,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
         base = rate_summary(_rollout_successes(policy, None, "val", cfg))  # alpha_0 = 0: the frozen policy
         torch.manual_seed(cfg.seed)  # the same initialisation as every ECHO of the sweep
         echo = _echo(hae, policy, None, "short_term", chosen, cfg)
-        hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
+        hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps, latent_cache=latents)
         echo.save(d / "short_term")
         write_json(d / "short_term" / "history.json", hist)
         log(f"  short_term alpha_0={chosen:g}: pathway val loss {hist['val_loss'][-1]:.4f}")
@@ -637,12 +651,16 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     def load_echo(name: str, memory: Any) -> Any:
         return _load_echo(run_dir, hae, name, memory)
 
-    # 9b. lifelong (memory grows while the robot works): the memory arms and short_term, beside the paired
-    #     evaluation ------------------------------------------------------------------------------------------
-    side_arms = [a for a in lifelong_arms(cfg) if a != "vanilla"]
-    runner.submit("lifelong", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen,
-                               "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0,
-                               "corrections": cfg.lifelong_corrections, "arms": side_arms, "part": 1},
+    # 9b. lifelong (memory grows while the robot works): ECHO and the operator-corrected ECHO beside the paired
+    #     evaluation, short_term in this process after it (each arm's episodes are seeded by trial and
+    #     configuration alone, so where an arm runs changes nothing) -------------------------------------------
+    memory_arms = [a for a in lifelong_arms(cfg) if a != "vanilla"]
+    after_eval = [a for a in memory_arms if a == "short_term"]
+    side_arms = [a for a in memory_arms if a not in after_eval]
+    lifelong_key = {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen,
+                    "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0,
+                    "corrections": cfg.lifelong_corrections, "part": 1}
+    runner.submit("lifelong", {**lifelong_key, "arms": side_arms},
                   functools.partial(_lifelong_job, cfg, str(run_dir), chosen, side_arms), after=("pathway",),
                   executor=side)
 
@@ -698,13 +716,19 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                         "summary": 2}, eval_stage,
                after=("pathway",))
 
+    lifelong_parts = [runner.wait("lifelong_vanilla").summary]
+    if after_eval:
+        runner.run("lifelong_short_term", {**lifelong_key, "arms": after_eval},
+                   functools.partial(_lifelong_job, cfg, str(run_dir), chosen, after_eval), after=("pathway",))
+        lifelong_parts.append(runner.records["lifelong_short_term"].summary)
+    lifelong_parts.append(runner.wait("lifelong").summary)
+
     ev = {**runner.records["eval"].summary, "per_task": per_task_rates(runner.dir("eval") / "outcomes.json")}
     gap = {**runner.wait("gap").summary, "hidden_success": ev["vanilla_first_draw"]}
     sweep = runner.records["pathway"].summary["sweep"]
     return {
         "memory_matters": {**{k: v for k, v in ev.items() if k != "vanilla_first_draw"}, "information_gap": gap},
-        "lifelong": lifelong_summary([runner.wait("lifelong_vanilla").summary, runner.wait("lifelong").summary],
-                                     cfg),
+        "lifelong": lifelong_summary(lifelong_parts, cfg),
         "retrieval_precision": runner.records["precision"].summary,
         "alpha_sweep": {"alphas": [sweep[k]["alpha_0"] for k in sweep],
                         "arms": {"echo": {"success_rate": [sweep[k]["success_rate"] for k in sweep],
@@ -738,14 +762,16 @@ def _load_echo(run_dir: Path, hae: Any, name: str, memory: Any) -> Any:
 
 
 def train_echo_alpha(policy: Any, hae: Any, bank: Any, train_eps: Sequence[Any], val_eps: Sequence[Any], alpha: float,
-                     cfg: MemoryMattersConfig, d: Path) -> dict[str, Any]:
+                     cfg: MemoryMattersConfig, d: Path, latent_cache: Any = None) -> dict[str, Any]:
     """One point of the alpha_0 sweep: ECHO trained at ``alpha`` from the seeded initialisation, saved as
-    ``d/echo_alpha<alpha>``, with its validation loss and its success on the validation configurations."""
+    ``d/echo_alpha<alpha>``, with its validation loss and its success on the validation configurations.
+    ``latent_cache``: a :class:`~echo_vla.training.LatentCache` shared by the sweep's trainings in one process."""
     from echo_vla.training import train_memory_pathway
 
     torch.manual_seed(cfg.seed)  # the alignment, gate and null slot start alike at every alpha_0
     echo = _echo(hae, policy, bank, "echo", alpha, cfg)
-    hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps)
+    hist = train_memory_pathway(echo, policy, list(train_eps), _ptc(cfg), val_episodes=list(val_eps),
+                                latent_cache=latent_cache)
     echo.save(d / f"echo_alpha{alpha:g}")
     write_json(d / f"echo_alpha{alpha:g}" / "history.json", hist)
     echo.eval()
@@ -825,13 +851,14 @@ def _protocol(cfg: MemoryMattersConfig) -> str:
 
 
 def _rollout_successes(policy: Any, echo: Any, role: str, cfg: MemoryMattersConfig) -> list[bool]:
-    """One rollout per configuration of ``role`` per noise draw (``eval_draws``), every task."""
+    """One rollout per configuration of ``role`` per noise draw (``val_draws`` / ``eval_draws``), every task."""
     n = {"val": cfg.val_configs, "eval": cfg.eval_configs}[role]
+    draws = {"val": cfg.val_draws, "eval": cfg.eval_draws}[role]
     wins: list[bool] = []
     for task in cfg.tasks:
         envs = _make_envs(role, task, n)
         try:
-            for draw in range(cfg.eval_draws):
+            for draw in range(draws):
                 eps, _ = _run_arm(policy, echo, role, task, list(range(n)), envs, draw=draw, cfg=cfg)
                 wins += [bool(e.success) for e in eps]
         finally:

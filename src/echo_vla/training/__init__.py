@@ -3,9 +3,10 @@
 Sits above ``policies``: both trainers drive a policy through its adapter. See docs/fusion.md."""
 
 from echo_vla.training.lerobot import LeRobotPathwayConfig, open_lerobot_dataset, train_lerobot_pathway
-from echo_vla.training.pathway import PathwayTrainConfig, train_memory_pathway
+from echo_vla.training.pathway import LatentCache, PathwayTrainConfig, train_memory_pathway
 
 __all__ = [
+    "LatentCache",
     "LeRobotPathwayConfig",
     "PathwayTrainConfig",
     "open_lerobot_dataset",

@@ -69,9 +69,31 @@ def _latents(policy: TinyPi0, echo: EchoMemory, data: ChunkDataset, table: Instr
     return torch.cat(z), torch.cat(hs), torch.cat(ms)
 
 
+class LatentCache:
+    """What :func:`_latents` computed for one training set, kept for the next training on the same frozen
+    policy, HAE and episodes (the points of an alpha_0 sweep and their short-term control): the prefix pass
+    over every sample is then made once. It holds the policy, the HAE and the episodes it was computed from
+    and answers only when all three are the same objects again; a training that fine-tunes the HAE
+    (``train_hae``) neither reads nor fills it. The caller must not change their weights in between."""
+
+    def __init__(self) -> None:
+        self._owners: tuple[Any, ...] = ()
+        self._value: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+    def lookup(self, policy: TinyPi0, hae: Any, episodes: list[Any], compute: Any
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        same = (self._value is not None and len(self._owners) == 2 + len(episodes)
+                and all(a is b for a, b in zip(self._owners, (policy, hae, *episodes), strict=True)))
+        if not same:
+            self._value = compute()
+            self._owners = (policy, hae, *episodes)
+        assert self._value is not None
+        return self._value
+
+
 def train_memory_pathway(
     echo: EchoMemory, policy: TinyPi0, episodes: list[Any], config: PathwayTrainConfig | None = None,
-    val_episodes: list[Any] | None = None,
+    val_episodes: list[Any] | None = None, latent_cache: LatentCache | None = None,
 ) -> dict[str, Any]:
     """Train ECHO's pathway on ``episodes`` (BC targets) with ``policy`` frozen; memories come from
     ``echo.memory`` (build the bank first).
@@ -80,6 +102,7 @@ def train_memory_pathway(
     pathway trained on); None holds out ``config.val_fraction`` of ``episodes``.
     Returns ``{"step", "train_loss", "val_loss", "base_val_loss", ...}``: ``base_val_loss`` is the frozen
     policy without ECHO on the same held-out samples, noise and flow times as ``val_loss``.
+    ``latent_cache``: a :class:`LatentCache` shared by trainings on the same policy, HAE and episodes.
     """
     cfg = config or PathwayTrainConfig()
     episodes = list(episodes)
@@ -110,7 +133,11 @@ def train_memory_pathway(
             p.requires_grad_(False)
     echo.hae.eval()
 
-    z, prefix_h, prefix_mask = _latents(policy, echo, data, table)
+    if latent_cache is not None and not cfg.train_hae:
+        z, prefix_h, prefix_mask = latent_cache.lookup(policy, echo.hae, episodes,
+                                                       lambda: _latents(policy, echo, data, table))
+    else:
+        z, prefix_h, prefix_mask = _latents(policy, echo, data, table)
     stride = int(cfg.stride or policy.config.chunk_size)
     context = sample_context(echo, z, data.episode_index, data.step, stride, episode_ids)
     params = echo.pathway_parameters() + (list(echo.hae.parameters()) if cfg.train_hae else [])
