@@ -97,24 +97,21 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/demo_speedups.json"))
     ap.add_argument("--env-only", action="store_true", help="time the Meta-World flags only")
     args = ap.parse_args()
-    if args.env_only:
-        torch.set_num_threads(1)
-        out = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-               "contacts": time_env_flag("fast_contacts", fast_obs=False),
-               "obs": time_env_flag("fast_obs", fast_contacts=True)}
+    if not args.env_only:
+        for stage in ("policy", "hae", "memory", "role_demos"):
+            if not (args.run / stage / "stage.json").is_file():
+                raise SystemExit(f"{args.run} has no finished {stage!r} stage: run the benchmark (make demo) first")
+    torch.set_num_threads(1)
+    out = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+           "contacts": time_env_flag("fast_contacts", fast_obs=False),
+           "obs": time_env_flag("fast_obs", fast_contacts=True)}
+    if args.env_only:  # printed only: the results file keeps the run with the pathway rows
         print(json.dumps(out, indent=1))
         return
-    for stage in ("policy", "hae", "memory", "role_demos"):
-        if not (args.run / stage / "stage.json").is_file():
-            raise SystemExit(f"{args.run} has no finished {stage!r} stage: run the benchmark (make demo) first")
-    torch.set_num_threads(1)
-    out = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "contacts": time_env_flag("fast_contacts", fast_obs=False),
-           "obs": time_env_flag("fast_obs", fast_contacts=True),
-           "pathway": time_pathway(args.run)}
+    out["pathway"] = time_pathway(args.run)
     print(json.dumps(out, indent=1))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))
-
 
 if __name__ == "__main__":
     main()

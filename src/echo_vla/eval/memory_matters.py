@@ -433,9 +433,9 @@ def run_memory_matters(cfg: MemoryMattersConfig, run_dir: str | Path, *, force: 
     ``memory_matters``, ``lifelong``, ``retrieval_precision`` and ``alpha_sweep`` summaries.
 
     ``side_process``: the work nothing else waits for runs in a second process while this one goes on (the
-    non-policy roles' demos beside the policy's training, ``gap``, every second alpha_0 of the sweep, the
-    lifelong vanilla arm beside the pathways, the other lifelong arms beside the paired evaluation): on two
-    cores that keeps both busy. Every stage seeds its own rollouts, so the results are the same either way."""
+    non-policy roles' demos beside the policy's training; every second alpha_0 of the sweep, the lifelong
+    vanilla arm and ``gap`` beside the pathways; the lifelong ECHO arms beside the paired evaluation, after
+    which this process runs the lifelong short-term arm): on two cores that keeps both busy. Every stage seeds its own rollouts, so the results are the same either way."""
     if not side_process:
         return _run_memory_matters(cfg, Path(run_dir), force, progress, log, None)
     import multiprocessing as mp
@@ -488,14 +488,8 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     # the HAE fits on the first pathway draw and the val configurations; the pathway trains on every draw
     extra_pathway = [ep for r in pathway_roles[1:] for ep in with_policy_hidden(policy, role_eps(r))]
 
-    # 3. the information gap: held-out BC loss and success of goal-blind vs goal-seeing cloning (the goal-blind
-    #    policy's success is the vanilla arm's first noise draw: the same episodes); only the summary reads it,
-    #    so the side process runs it after its share of the pathway stage (queued by lifelong_vanilla below),
-    #    leaving this process's HAE training the second core ------------------------------------------------
-    def submit_gap() -> None:
-        runner.submit("gap", {"steps": cfg.gap_bc_steps, "batch": cfg.bc_batch,
-                              "hidden_success": "eval vanilla draw 0"},
-                      functools.partial(_gap_job, cfg, str(run_dir)), after=("policy", "role_demos"), executor=side)
+    # 3. the information gap (held-out BC loss and success of goal-blind vs goal-seeing cloning) is queued in
+    #    the side process with the lifelong vanilla arm: 9a below
 
     # 4. HAE: "first_frame" (after: scene parents, every lookup state a child, the contrastive term) and
     #    "instruction" (before: the paper's objective with instruction parents) for the precision comparison
@@ -589,19 +583,23 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                precision_stage,
                after=("memory",))
 
-    # 9a. lifelong, vanilla arm: it needs no pathway, so the side process runs it while this one trains the
-    #     pathways, queued behind the sweep's side training, then the gap (the other arms follow the pathway
-    #     stage) -------------------------------------------------------------------------------------------------
-    queued: list[str] = []
+    # 9a. the side process's share of the pathway stage, queued behind the sweep's side training: the lifelong
+    #     vanilla arm (it needs no pathway) and the information gap (the goal-blind policy's success is the
+    #     vanilla arm's first noise draw: the same episodes); only the summary reads either, and this process's
+    #     HAE training keeps the second core meanwhile (the other lifelong arms follow the pathway stage) -----
+    queued: list[bool] = []
 
-    def lifelong_vanilla() -> None:
-        if not queued:
-            queued.append("lifelong_vanilla")
-            runner.submit("lifelong_vanilla", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials,
-                                               "arms": ["vanilla"], "part": 1},
-                          functools.partial(_lifelong_job, cfg, str(run_dir), None, ["vanilla"]), after=("policy",),
-                          executor=side)
-            submit_gap()
+    def queue_side_tail() -> None:
+        if queued:
+            return
+        queued.append(True)
+        runner.submit("lifelong_vanilla", {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials,
+                                           "arms": ["vanilla"], "part": 1},
+                      functools.partial(_lifelong_job, cfg, str(run_dir), None, ["vanilla"]), after=("policy",),
+                      executor=side)
+        runner.submit("gap", {"steps": cfg.gap_bc_steps, "batch": cfg.bc_batch,
+                              "hidden_success": "eval vanilla draw 0"},
+                      functools.partial(_gap_job, cfg, str(run_dir)), after=("policy", "role_demos"), executor=side)
 
     # 7. pathway: one ECHO per alpha_0 (retrained), the equal-capacity short-term control at the chosen one ---
     def pathway_stage(d: Path) -> dict[str, Any]:
@@ -613,7 +611,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
         away = {a: side.submit(_pathway_alpha_job, cfg, str(run_dir), a, d)
                 for a in cfg.alphas[1::2]} if side is not None else {}
         if side is not None:
-            lifelong_vanilla()
+            queue_side_tail()
         rows: dict[float, dict[str, Any]] = {}
         latents = LatentCache()  # this process's trainings share the frozen prefix of every sample
         bank = open_bank("train")
@@ -644,7 +642,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                            "k": cfg.k_ret, "rank": "distance", "lookahead": cfg.lookahead, "query": cfg.query,
                            "match_tau": cfg.match_tau, "select": "val_success", "vanilla_val": True, "seeded_init": 1},
                pathway_stage, after=("memory",))
-    lifelong_vanilla()  # inline, or when the pathway stage was cached
+    queue_side_tail()  # inline, or when the pathway stage was cached
     chosen = float(runner.records["pathway"].summary["chosen_alpha"])
     paper_alpha = min(cfg.alphas, key=lambda a: abs(a - PAPER_ALPHA))
 
@@ -654,9 +652,7 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
     # 9b. lifelong (memory grows while the robot works): ECHO and the operator-corrected ECHO beside the paired
     #     evaluation, short_term in this process after it (each arm's episodes are seeded by trial and
     #     configuration alone, so where an arm runs changes nothing) -------------------------------------------
-    memory_arms = [a for a in lifelong_arms(cfg) if a != "vanilla"]
-    after_eval = [a for a in memory_arms if a == "short_term"]
-    side_arms = [a for a in memory_arms if a not in after_eval]
+    side_arms = [a for a in lifelong_arms(cfg) if a in LIFELONG_MEMORY_ARMS]
     lifelong_key = {"configs": cfg.lifelong_configs, "trials": cfg.lifelong_trials, "alpha": chosen,
                     "query": cfg.query, "lookahead": cfg.lookahead, "dedup": 0.0,
                     "corrections": cfg.lifelong_corrections, "part": 1}
@@ -716,12 +712,10 @@ def _run_memory_matters(cfg: MemoryMattersConfig, run_dir: Path, force: bool, pr
                         "summary": 2}, eval_stage,
                after=("pathway",))
 
-    lifelong_parts = [runner.wait("lifelong_vanilla").summary]
-    if after_eval:
-        runner.run("lifelong_short_term", {**lifelong_key, "arms": after_eval},
-                   functools.partial(_lifelong_job, cfg, str(run_dir), chosen, after_eval), after=("pathway",))
-        lifelong_parts.append(runner.records["lifelong_short_term"].summary)
-    lifelong_parts.append(runner.wait("lifelong").summary)
+    runner.run("lifelong_short_term", {**lifelong_key, "arms": ["short_term"]},
+               functools.partial(_lifelong_job, cfg, str(run_dir), chosen, ["short_term"]), after=("pathway",))
+    lifelong_parts = [runner.wait("lifelong_vanilla").summary, runner.records["lifelong_short_term"].summary,
+                      runner.wait("lifelong").summary]
 
     ev = {**runner.records["eval"].summary, "per_task": per_task_rates(runner.dir("eval") / "outcomes.json")}
     gap = {**runner.wait("gap").summary, "hidden_success": ev["vanilla_first_draw"]}
@@ -770,8 +764,7 @@ def train_echo_alpha(policy: Any, hae: Any, bank: Any, train_eps: Sequence[Any],
 
     torch.manual_seed(cfg.seed)  # the alignment, gate and null slot start alike at every alpha_0
     echo = _echo(hae, policy, bank, "echo", alpha, cfg)
-    hist = train_memory_pathway(echo, policy, list(train_eps), _ptc(cfg), val_episodes=list(val_eps),
-                                latent_cache=latent_cache)
+    hist = train_memory_pathway(echo, policy, train_eps, _ptc(cfg), val_episodes=val_eps, latent_cache=latent_cache)
     echo.save(d / f"echo_alpha{alpha:g}")
     write_json(d / f"echo_alpha{alpha:g}" / "history.json", hist)
     echo.eval()
