@@ -35,33 +35,17 @@ _FM = {"reassoc", "contract", "nsz", "arcp"}
 
 @njit(inline="always", fastmath=_FM)
 def _dots(a, lo, hi, x, out):
-    """``out[i - lo] = a[i] . x`` for rows ``lo..hi`` in float32 (float32 rows, or int8 codes widened), four
-    rows per pass over ``x``: four independent vector accumulators instead of one (a single one is bound by
-    the FMA latency). numba compiles one version per row dtype."""
+    """``out[i - lo] = a[i] . x`` for rows ``lo..hi`` in float32 (float32 rows, or int8 codes widened), one
+    row at a time. A leaf is a contiguous slice and a single sequential stream is what the hardware
+    prefetcher follows: on leaves not in cache it is ~1.8x faster than four interleaved rows (which keep four
+    vector accumulators busy but four streams in flight), the kernel 80 vs 142 us at 1e5 memories, beam 4
+    (BENCHMARKS.md "Retrieval"). numba compiles one version per row dtype."""
     dim = x.shape[0]
-    r = lo
-    while r + 4 <= hi:
-        s0 = np.float32(0.0)
-        s1 = np.float32(0.0)
-        s2 = np.float32(0.0)
-        s3 = np.float32(0.0)
-        for t in range(dim):
-            xt = x[t]
-            s0 += np.float32(a[r, t]) * xt
-            s1 += np.float32(a[r + 1, t]) * xt
-            s2 += np.float32(a[r + 2, t]) * xt
-            s3 += np.float32(a[r + 3, t]) * xt
-        out[r - lo] = s0
-        out[r - lo + 1] = s1
-        out[r - lo + 2] = s2
-        out[r - lo + 3] = s3
-        r += 4
-    while r < hi:
+    for r in range(lo, hi):
         s = np.float32(0.0)
         for t in range(dim):
             s += np.float32(a[r, t]) * x[t]
         out[r - lo] = s
-        r += 1
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
