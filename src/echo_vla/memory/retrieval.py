@@ -14,6 +14,7 @@ query ``[n+1]`` is a batch of one, ``[B, n+1]`` a batch of ``B``. The beam searc
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -57,7 +58,9 @@ def _as_query(query: Tensor | np.ndarray, dim: int) -> np.ndarray:
         q = np.asarray(query, dtype=np.float32)
     if q.ndim not in (1, 2) or q.shape[-1] != dim:
         raise ValueError(f"query must be [{dim}] or [B, {dim}], got shape {tuple(q.shape)}")
-    if not np.isfinite(q).all():
+    # one query (the control loop): q . q is finite iff every entry is, unless it overflows, which the full
+    # check then settles; ~0.5 us where np.isfinite(q).all() costs ~5
+    if not (q.ndim == 1 and math.isfinite(float(q @ q))) and not np.isfinite(q).all():
         raise ValueError("query contains NaN or Inf")
     return q[None] if q.ndim == 1 else q
 
@@ -86,6 +89,9 @@ def _finish(table: EntryTable, rows_list: list[np.ndarray], scores_list: list[np
     if count_hits:
         for rows in rows_list:
             table.hits[rows] += 1
+    if len(rows_list) == 1:  # the control-loop case
+        rows = rows_list[0]
+        return SearchResult.stack([EntryList(table, rows)], scores_list, traces, [table.z[rows]], table.dim)
     return SearchResult.stack([EntryList(table, rows) for rows in rows_list], scores_list, traces,
                               [table.z[rows] for rows in rows_list], table.dim)
 
@@ -189,12 +195,16 @@ class ConeTreeRetriever:
         tree = self.tree  # one read: the whole search sees one version
         k = _check_k(k)
         qs = _as_query(query, tree.dim)
-        rows_list, scores_list, traces = [], [], []
-        for q in qs:
-            rows, scores, tr = self._search_one(tree, q, k)
-            rows_list.append(rows)
-            scores_list.append(scores)
-            traces.append(tr)
+        if len(qs) == 1:  # the control-loop case, without the per-query lists
+            rows, scores, tr = self._search_one(tree, qs[0], k)
+            rows_list, scores_list, traces = [rows], [scores], [tr]
+        else:
+            rows_list, scores_list, traces = [], [], []
+            for q in qs:
+                rows, scores, tr = self._search_one(tree, q, k)
+                rows_list.append(rows)
+                scores_list.append(scores)
+                traces.append(tr)
         if isinstance(tree, LiveView):  # rows are slots of the view: the live tree maps them to entries
             return tree.owner.finish_search(tree, rows_list, scores_list, traces, self.count_hits)
         return _finish(tree.table, rows_list, scores_list, traces, self.count_hits)

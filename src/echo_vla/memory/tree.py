@@ -55,7 +55,8 @@ class ConeTree:
     (children ``child_start[i] + range(child_count[i])``), ``entry_start``/``entry_count`` (a leaf's rows of
     ``table.z``), ``sub_lo``/``sub_hi`` (the subtree's rows), ``weight``, ``is_leaf``, and per-node cone
     quantities in float64: ``snorm`` (``||z_mu,s||``), ``c0``, ``c_c0`` (``c * z_mu,0``), ``omega`` (App.
-    B.2) and ``cos_omega``; ``max_fanout`` is the largest ``child_count``. Treat them as read-only.
+    B.2) and ``cos_omega``; ``max_fanout`` is the largest ``child_count``, ``max_depth`` the largest
+    ``depth``. Treat them as read-only.
     """
 
     ARRAY_KEYS = ("centroid", "parent", "depth", "child_start", "child_count", "entry_start", "entry_count",
@@ -95,6 +96,7 @@ class ConeTree:
         self.c_c0 = self.c * self.c0  # search hot path: cos(phi) needs c * apex_0 and cos(omega)
         self.cos_omega = np.cos(self.omega)
         self.max_fanout = int(self.child_count.max()) if m else 0
+        self.max_depth = int(self.depth.max())  # read by every search: not recomputed per call
         self.is_leaf = self.child_count == 0
         self.is_leaf[0] = m == 1 and len(table) > 0  # the root is a leaf only in a one-node tree
         self._codes: LeafCodes | None = None
@@ -125,10 +127,6 @@ class ConeTree:
     def z(self) -> np.ndarray:
         """All entry vectors ``[N, n+1]`` float32, in leaf order."""
         return self.table.z
-
-    @property
-    def max_depth(self) -> int:
-        return int(self.depth.max()) if self.num_nodes else 0
 
     def children(self, i: int) -> range:
         a = int(self.child_start[i])
