@@ -146,6 +146,23 @@ def test_bad_queries_are_rejected(tree):
         r.search(torch.zeros(5), 3)
     with pytest.raises(ValueError, match="NaN"):
         r.search(torch.full((tree.dim,), float("nan")), 3)
+    # one bad coordinate, in a single query (checked through q . q) and in a batch (the full check)
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        q = np.zeros(tree.dim, np.float32)
+        q[7] = bad
+        with pytest.raises(ValueError, match="NaN or Inf"):
+            r.search(q, 3)
+        with pytest.raises(ValueError, match="NaN or Inf"):
+            r.search(np.stack([np.zeros(tree.dim, np.float32), q]), 3)
+    # finite, but |q|^2 overflows float32 (the search's time coordinate would be inf): named, not "NaN"
+    big = np.zeros(tree.dim, np.float32)
+    big[1] = 1e20
+    with pytest.raises(ValueError, match="too large for float32"):
+        r.search(big, 3)
+    with pytest.raises(ValueError, match="too large for float32"):
+        r.search(np.stack([np.zeros(tree.dim, np.float32), big]), 3)
+    big[1] = 1e18  # |q|^2 = 1e36 is still a float32: searched
+    assert len(r.search(big, 3).entries[0]) == 3
     with pytest.raises(ValueError, match="k must be"):
         r.search(torch.zeros(tree.dim), 0)
     with pytest.raises(ValueError, match="beam_width"):

@@ -50,6 +50,9 @@ class Retriever(Protocol):
     def search(self, query: Tensor | np.ndarray, k: int = 10) -> SearchResult: ...
 
 
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
 def _as_query(query: Tensor | np.ndarray, dim: int) -> np.ndarray:
     """The queries as a float32 batch ``[B, dim]``."""
     if isinstance(query, Tensor):
@@ -58,10 +61,14 @@ def _as_query(query: Tensor | np.ndarray, dim: int) -> np.ndarray:
         q = np.asarray(query, dtype=np.float32)
     if q.ndim not in (1, 2) or q.shape[-1] != dim:
         raise ValueError(f"query must be [{dim}] or [B, {dim}], got shape {tuple(q.shape)}")
-    # one query (the control loop): q . q is finite iff every entry is, unless it overflows, which the full
-    # check then settles; ~0.5 us where np.isfinite(q).all() costs ~5
-    if not (q.ndim == 1 and math.isfinite(float(q @ q))) and not np.isfinite(q).all():
+    # q . q in float64 (it cannot overflow there) is finite iff every coordinate is: for one query ~2 us where
+    # np.isfinite(q).all() costs ~5; above float32's range the search's own |q_s|^2 would be inf
+    q64 = q.astype(np.float64)
+    n2 = float(q64 @ q64) if q.ndim == 1 else float(np.einsum("ij,ij->i", q64, q64).max(initial=0.0))
+    if not math.isfinite(n2):
         raise ValueError("query contains NaN or Inf")
+    if n2 > _F32_MAX:
+        raise ValueError(f"query is too large for float32 Lorentz arithmetic: |q|^2 = {n2:.3g} > {_F32_MAX:.3g}")
     return q[None] if q.ndim == 1 else q
 
 
