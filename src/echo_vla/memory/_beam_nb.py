@@ -37,9 +37,10 @@ _FM = {"reassoc", "contract", "nsz", "arcp"}
 def _dots(a, lo, hi, x, out):
     """``out[i - lo] = a[i] . x`` for rows ``lo..hi`` in float32 (float32 rows, or int8 codes widened), one
     row at a time. A leaf is a contiguous slice and a single sequential stream is what the hardware
-    prefetcher follows: on leaves not in cache it is ~1.8x faster than four interleaved rows (which keep four
-    vector accumulators busy but four streams in flight), the kernel 80 vs 142 us at 1e5 memories, beam 4
-    (BENCHMARKS.md "Retrieval"). numba compiles one version per row dtype."""
+    prefetcher follows: on 1,300 int8 rows not in cache it takes 46 us where four interleaved rows (four
+    vector accumulators, four streams in flight) took 83, and the whole kernel 89 vs 121 us at 1e5 memories,
+    beam 4 (118 vs 163 at beam 6; blocks of 200 queries interleaved, this project's 2-core EPYC). numba
+    compiles one version per row dtype."""
     dim = x.shape[0]
     for r in range(lo, hi):
         s = np.float32(0.0)
