@@ -269,3 +269,67 @@ def test_batched_search_of_a_live_tree_matches_single_searches(data):
         one = r.search(q[i], 5)
         assert batch.entries[i].ids == one.entries[0].ids
         torch.testing.assert_close(batch.vectors[i], one.vectors[0])
+
+
+@pytest.mark.parametrize("new_branches", [False, True])
+def test_one_call_insertion_writes_what_the_step_by_step_path_writes(data, new_branches, monkeypatch):
+    """place_and_write (descent, slot, path centroids in one kernel call) against the descent kernel followed
+    by the Python commit: the same slots, rows, counts, sums and centroids, bit for bit, through splits,
+    region moves, new branches and near-duplicates, by insert and by insert_arrays."""
+    pytest.importorskip("numba")
+    z, _ = data
+    dups = z[:40].copy()  # within dedup_dist (1e-4) of stored entries: the duplicate path
+    dups[:, 1] += np.float32(1e-6)
+    views, fast_calls = [], []
+    for fast in (True, False):
+        live = LiveConeTree(z.shape[1], SMALL, new_branches=new_branches)
+        if fast:
+            orig = live._write_fast
+
+            def counting(*a, orig=orig):
+                out = orig(*a)
+                fast_calls.append(out[0] >= 0)
+                return out
+
+            monkeypatch.setattr(live, "_write_fast", counting)
+        else:
+            monkeypatch.setattr(live, "_write_fast", lambda *a: (-1, None))
+        for i in range(600):
+            live.insert(MemoryEntry(z=torch.from_numpy(z[i]), id=f"e{i}"))
+        live.insert_arrays(z[600:1400], ids=[f"e{i}" for i in range(600, 1400)])
+        for i, d in enumerate(dups):
+            live.insert(MemoryEntry(z=torch.from_numpy(d), id=f"d{i}"))
+        live.check()
+        v = live.live_view()
+        views.append((v, live.table.count[: len(live.table)].copy()))
+    (a, ca), (b, cb) = views
+    assert sum(fast_calls) > 1000 and not all(fast_calls)  # most went through the one call, some could not
+    assert a.num_nodes == b.num_nodes and a.slot_end == b.slot_end
+    np.testing.assert_array_equal(ca, cb)
+    assert ca.max() > 1  # the near-duplicates were merged into stored entries
+    for name in ("entry_start", "entry_count", "entry_cap", "child_start", "child_count", "depth"):
+        np.testing.assert_array_equal(getattr(a, name)[: a.num_nodes], getattr(b, name)[: b.num_nodes], err_msg=name)
+    for name in ("centroid", "sums", "snorm", "omega"):
+        np.testing.assert_array_equal(getattr(a, name)[: a.num_nodes], getattr(b, name)[: b.num_nodes], err_msg=name)
+    np.testing.assert_array_equal(a.zbuf[: a.slot_end], b.zbuf[: b.slot_end])
+    np.testing.assert_array_equal(a.slot_row[: a.slot_end], b.slot_row[: b.slot_end])
+
+
+def test_bad_vectors_are_refused_and_leave_the_tree_as_it_was(data):
+    z, _ = data
+    live = LiveConeTree(z.shape[1], SMALL)
+    live.insert_arrays(z[:300])
+    before = live.live_view().centroid.copy()
+    for t in (0, 1, 40):
+        for bad in (float("nan"), float("inf")):
+            x = z[300].copy()
+            x[t] = bad
+            with pytest.raises(ValueError, match=r"finite \[65\] Lorentz vector"):
+                live.insert(MemoryEntry(z=torch.from_numpy(x), id="bad"))
+            with pytest.raises(ValueError, match=r"finite \[65\] Lorentz vector"):
+                live.insert_arrays(np.stack([z[301], x]))
+    with pytest.raises(ValueError, match=r"\[B, 65\]"):
+        live.insert_arrays(z[300:302, :64])
+    assert len(live) == 300
+    live.check()
+    np.testing.assert_array_equal(live.live_view().centroid, before)

@@ -4,8 +4,9 @@ checks that both build the same tree): the Eq. 4 descent (``eq4_choose_child`` a
 ``cos_exterior_angle``), the near-duplicate screen of the leaf, and the centroid refresh of the path
 (``centroid_from_sum``, ``half_aperture_np``). Import fails cleanly without numba.
 
-Both release the GIL (``nogil``), so that a search in another thread runs while the writer descends; neither
-changes the tree's structure (``add_to_path`` rewrites float rows in place, which a concurrent search may see
+They release the GIL (``nogil``), so that a search in another thread runs while the writer descends;
+:func:`place_and_write` does a whole common-case insertion in one call (each return to Python must take the
+GIL back, which a busy reader's Python holds); none changes the tree's structure (``add_to_path`` rewrites float rows in place, which a concurrent search may see
 half-written: a ranking drift of one insert, never an invalid node; see ``live.py``).
 """
 
@@ -116,3 +117,31 @@ def add_to_path(sums, centroid, snorm, c_c0, omega, cos_omega, path, ln, z, coun
         om = math.asin(ratio)
         omega[i] = om
         cos_omega[i] = math.cos(om)
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+def place_and_write(centroid, c_c0, snorm, omega, cos_omega, sums, child_start, child_count, is_leaf, depth,
+                    entry_start, entry_count, entry_cap, zbuf, slot_row, zf, z, c, K, W, max_depth, path, scan_leaf,
+                    dup_screen, row, count):
+    """:func:`descend` and, when the insertion needs nothing of Python, its write, in one GIL-free call.
+
+    Returns ``(length, branch_at, dup_slot, dup_ip, leaf)``: the first four as :func:`descend` returns them;
+    ``leaf >= 0`` when ``z`` (float64, ``z[0]`` on the hyperboloid) went into the leaf's next free slot
+    (``zbuf``, ``slot_row = row``) and the path's sums and centroids took ``count * z`` (:func:`add_to_path`);
+    the caller then publishes the slot by raising ``entry_count[leaf]``. ``leaf = -1`` (nothing written) where
+    Eq. 4 opens a branch, the leaf's best match passes the near-duplicate screen (``-c <x, z>_L <
+    dup_screen``, confirmed in float64 by the caller), or the leaf's region is full."""
+    ln, branch_at, dslot, dip = descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf, depth,
+                                        entry_start, entry_count, zbuf, zf, z[0], c, W, max_depth, path, scan_leaf)
+    if branch_at >= 0 or (scan_leaf and dslot >= 0 and -dip * c < dup_screen):
+        return ln, branch_at, dslot, dip, -1
+    leaf = path[ln - 1]
+    n = entry_count[leaf]
+    if n >= entry_cap[leaf]:
+        return ln, branch_at, dslot, dip, -1
+    s = entry_start[leaf] + n
+    for t in range(z.shape[0]):
+        zbuf[s, t] = np.float32(z[t])
+    slot_row[s] = row
+    add_to_path(sums, centroid, snorm, c_c0, omega, cos_omega, path, ln, z, count, c, K)
+    return ln, branch_at, dslot, dip, leaf

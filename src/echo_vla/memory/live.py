@@ -42,12 +42,13 @@ _KERNELS: list = []
 
 
 def _live_kernels() -> tuple | None:
-    """``(descend, add_to_path)`` of :mod:`._live_nb`, or None without numba (or when they cannot build)."""
+    """``(descend, add_to_path, place_and_write)`` of :mod:`._live_nb`, or None without numba (or when they
+    cannot build)."""
     if not _KERNELS:
         try:
-            from ._live_nb import add_to_path, descend
+            from ._live_nb import add_to_path, descend, place_and_write
 
-            _KERNELS.append((descend, add_to_path))
+            _KERNELS.append((descend, add_to_path, place_and_write))
         except ImportError:
             _KERNELS.append(None)
     return _KERNELS[0]
@@ -524,7 +525,13 @@ class LiveConeTree:
             raise ValueError(f"insert expects a MemoryEntry, got {type(entry).__name__}")
         z = self._check_z(entry.z.detach().cpu().numpy())
         with self._write:
-            dup = self._place(z, None)
+            row, pre = self._write_fast(z, len(self.table), float(entry.count))
+            if row >= 0:  # written by the kernel: the table gets the entry before the slot is published
+                first = self.table.append(entry)
+                assert first == row, "live table row out of step with the slot written"
+                self._publish(self._leaf)
+                return row
+            dup = self._place(z, None, pre)
             if dup >= 0:
                 self._merge_duplicate(dup, int(entry.count))
                 return dup
@@ -534,17 +541,24 @@ class LiveConeTree:
 
     def insert_arrays(self, z: np.ndarray, *, ids: Sequence[str] | None = None, **columns: Any) -> np.ndarray:
         """Insert rows of ``z [B, n+1]`` one at a time (each by Eq. 4, exactly as :meth:`insert`); extra
-        columns as for ``EntryTable.from_arrays``. Returns each input's row (a duplicate's: the stored one)."""
+        columns as for ``EntryTable.from_arrays``. Returns each input's row (a duplicate's: the stored one).
+        A row that is not a finite vector refuses the whole batch before any row is inserted."""
         z = np.ascontiguousarray(z, dtype=np.float32)
         if z.ndim != 2 or z.shape[1] != self.dim:
             raise ValueError(f"z must be [B, {self.dim}], got shape {z.shape}")
+        checked = [self._check_z(row) for row in z]  # every row before anything is written: all or none
         chunk = EntryTable.from_arrays(z, ids=ids, **columns)
         out = np.empty(len(z), np.int64)
         with self._write:
             first = self.table.append(chunk)
             for i in range(len(z)):
-                zi = self._check_z(z[i])
-                dup = self._place(zi, None)
+                zi = checked[i]
+                row, pre = self._write_fast(zi, first + i, float(chunk.count[i]))
+                if row >= 0:
+                    self._publish(self._leaf)
+                    out[i] = row
+                    continue
+                dup = self._place(zi, None, pre)
                 if dup >= 0:  # the chunk's row stays (unreachable); its count moves to the stored entry
                     self._merge_duplicate(dup, int(chunk.count[i]))
                     self.table._count[first + i] = 0
@@ -555,16 +569,45 @@ class LiveConeTree:
         return out
 
     def _check_z(self, z: np.ndarray) -> np.ndarray:
-        z = np.asarray(z, dtype=np.float64).reshape(-1)
-        if z.shape != (self.dim,) or not np.isfinite(z).all():
+        """``z`` as a new float64 vector with ``z_0`` recomputed on the hyperboloid; refuses a wrong shape or
+        a coordinate that is not finite (``|z_s|^2`` is finite iff every space coordinate is)."""
+        z = np.array(z, dtype=np.float64).reshape(-1)
+        n2 = float(z[1:] @ z[1:]) if z.shape == (self.dim,) else math.nan
+        if not (math.isfinite(n2) and math.isfinite(z[0])):
             raise ValueError(f"z must be a finite [{self.dim}] Lorentz vector")
-        z = z.copy()
-        z[0] = math.sqrt(1.0 / self.c + float(z[1:] @ z[1:]))
+        z[0] = math.sqrt(1.0 / self.c + n2)
         return z
 
-    def _place(self, z: np.ndarray, _unused: Any) -> int:
+    def _write_fast(self, z: np.ndarray, row: int, count: float) -> tuple[int, tuple | None]:
+        """The common insertion in one kernel call (numba backend): Eq. 4's descent, the slot's write and the
+        path's centroids (:func:`._live_nb.place_and_write`). Returns ``(row, None)`` with :attr:`_leaf` set
+        when it wrote the slot (the caller publishes it), else ``(-1, descent)`` for :meth:`_place` to finish
+        (new branch, near-duplicate candidate, full region); ``(-1, None)`` without the kernel."""
+        kern = _live_kernels() if self.backend == "numba" else None
+        if kern is None:
+            return -1, None
+        v = self._view
+        c = self.c
+        buf = self._path_buf
+        if buf.size < v.max_depth + 2:
+            buf = self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
+        zf = z.astype(np.float32)
+        zf[0] = -zf[0]
+        tol = self.config.dedup_dist
+        screen = math.cosh(4.0 * tol * math.sqrt(c)) + 1e-4 if tol > 0 else 0.0
+        ln, branch_at, dslot, dip, leaf = kern[2](
+            v.centroid, v.c_c0, v.snorm, v.omega, v.cos_omega, v.sums, v.child_start, v.child_count, v.is_leaf,
+            v.depth, v.entry_start, v.entry_count, v.entry_cap, v.zbuf, v.slot_row, zf, z, c, float(v.K),
+            int(v.W) if self.new_branches else 1, int(self.config.max_depth), buf, tol > 0, screen, row, count)
+        if leaf < 0:
+            return -1, (ln, branch_at, dslot, dip)
+        self._leaf = int(leaf)
+        return row, None
+
+    def _place(self, z: np.ndarray, _unused: Any, pre: tuple | None = None) -> int:
         """Descend by Eq. 4 (opening a branch where it says so); remember the path and leaf for
-        :meth:`_commit`. Returns the row of a near-duplicate in the leaf, or -1."""
+        :meth:`_commit`. Returns the row of a near-duplicate in the leaf, or -1. ``pre``: the kernel's
+        descent already made by :meth:`_write_fast` (the path is in ``_path_buf``)."""
         v = self._view
         c = self.c
         zf = z.copy()
@@ -572,12 +615,15 @@ class LiveConeTree:
         kern = _live_kernels() if self.backend == "numba" else None
         if kern is not None:
             buf = self._path_buf
-            if buf.size < v.max_depth + 2:
-                buf = self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
-            ln, branch_at, dslot, dip = kern[0](
-                v.centroid, v.c_c0, v.snorm, v.cos_omega, v.child_start, v.child_count, v.is_leaf, v.depth,
-                v.entry_start, v.entry_count, v.zbuf, zf.astype(np.float32), float(z[0]), c, int(v.W) if self.new_branches else 1, int(self.config.max_depth), buf,
-                self.config.dedup_dist > 0)
+            if pre is not None:
+                ln, branch_at, dslot, dip = pre
+            else:
+                if buf.size < v.max_depth + 2:
+                    buf = self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
+                ln, branch_at, dslot, dip = kern[0](
+                    v.centroid, v.c_c0, v.snorm, v.cos_omega, v.child_start, v.child_count, v.is_leaf, v.depth,
+                    v.entry_start, v.entry_count, v.zbuf, zf.astype(np.float32), float(z[0]), c,
+                    int(v.W) if self.new_branches else 1, int(self.config.max_depth), buf, self.config.dedup_dist > 0)
             path = buf[:ln].tolist()
             if branch_at >= 0:
                 path.append(self._open_branch(branch_at, z))
@@ -686,10 +732,24 @@ class LiveConeTree:
         v.entry_count[leaf] = n + 1  # publication: the slot is written
         v.n_entries += 1
         self._add_to_path(v, path, z, count)
+        self._check_split(leaf, n + 1)
+
+    def _publish(self, leaf: int) -> None:
+        """Publish the slot :meth:`_write_fast` wrote into ``leaf`` (one store, after the slot and the table
+        row exist), then the split check of :meth:`_commit`."""
+        v = self._view
+        n = int(v.entry_count[leaf])
+        v.entry_count[leaf] = n + 1
+        v.n_entries += 1
+        self._check_split(leaf, n + 1)
+
+    def _check_split(self, leaf: int, n: int) -> None:
+        """Eq. 5 on ``leaf`` (now ``n`` entries) when it is over capacity or every ``split_check_every``
+        insertions into it."""
         k = self._since_check.get(leaf, 0) + 1
         self._since_check[leaf] = k
         cfg = self.config
-        if n + 1 > cfg.leaf_capacity or (n + 1 >= cfg.min_split_size and k >= self.split_check_every):
+        if n > cfg.leaf_capacity or (n >= cfg.min_split_size and k >= self.split_check_every):
             self._since_check[leaf] = 0
             self._maybe_split(leaf)
 
