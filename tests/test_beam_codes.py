@@ -137,3 +137,29 @@ def test_numba_codes_equal_the_numpy_codes(case):
     for name in ("codes", "scale", "x0", "leaf_mu"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     np.testing.assert_allclose(a.slack, b.slack, rtol=1e-6)  # norms summed in another order
+
+
+def test_prefetching_code_scan_gives_the_plain_scans_dot_products():
+    """_dots_ahead (the leaf scan that prefetches the next rows, across into the next leaf) returns the same
+    float32 dot products as _dots for every leaf length and look-ahead, at the end of the array too; and on
+    this install the prefetch is the LLVM hint, not the no-op fallback."""
+    nb = pytest.importorskip("echo_vla.memory._beam_nb")
+    from numba import njit
+
+    assert nb.HAVE_PREFETCH
+
+    @njit
+    def both(a, lo, hi, x, nlo, nhi, ahead):
+        out1 = np.empty(max(hi - lo, 1), np.float32)
+        out2 = np.empty(max(hi - lo, 1), np.float32)
+        nb._dots(a, lo, hi, x, out1)
+        nb._dots_ahead(a, lo, hi, x, out2, nlo, nhi, ahead)
+        return out1[: hi - lo], out2[: hi - lo]
+
+    rng = np.random.default_rng(3)
+    codes = rng.integers(-127, 128, (300, 512)).astype(np.int8)
+    x = rng.standard_normal(512).astype(np.float32)
+    for lo, hi, nlo, nhi in ((0, 40, 200, 260), (260, 300, 0, 0), (10, 11, 299, 300), (0, 0, 5, 9), (120, 300, 0, 30)):
+        for ahead in (0, 1, 8, 64):
+            a, b = both(codes, lo, hi, x, nlo, nhi, ahead)
+            np.testing.assert_array_equal(a, b)

@@ -21,7 +21,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from echo_vla.geometry.kernels import np_dist_from_norms
 
@@ -31,6 +33,74 @@ _dist_from_norms = njit(inline="always")(np_dist_from_norms)
 
 # reassociation lets LLVM vectorise the dot products; no "nnan"/"ninf" (the code compares with sentinels)
 _FM = {"reassoc", "contract", "nsz", "arcp"}
+
+
+def _llvm_prefetch():
+    """``prefetch(a, i, j)``: the LLVM prefetch hint (read, keep in all cache levels) for ``&a[i, j]``."""
+    from llvmlite import binding as llvm
+    from llvmlite import ir
+
+    # opaque pointers (LLVM >= 15) name the intrinsic by address space; typed pointers by pointee
+    name = "llvm.prefetch.p0" if llvm.llvm_version_info[0] >= 15 else "llvm.prefetch.p0i8"
+
+    @intrinsic
+    def prefetch(typingctx, a, i, j):
+        def codegen(context, builder, signature, args):
+            aty = signature.args[0]
+            ary = context.make_array(aty)(context, builder, args[0])
+            ptr = cgutils.get_item_pointer(context, builder, aty, ary, [args[1], args[2]], wraparound=False)
+            i8p = ir.IntType(8).as_pointer()
+            i32 = ir.IntType(32)
+            fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
+                                                name)
+            builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+            return context.get_dummy_value()
+
+        return types.void(a, i, j), codegen
+
+    return prefetch
+
+
+def _no_prefetch(a, i, j):
+    pass
+
+
+try:  # a hint only: where this numba/LLVM cannot compile it, the scans run without
+    _prefetch = _llvm_prefetch()
+
+    @njit(cache=True)
+    def _probe(a):
+        _prefetch(a, 0, 0)
+
+    _probe(np.zeros((1, 1), np.float32))
+    HAVE_PREFETCH = True
+except Exception:  # pragma: no cover - depends on the installed numba / llvmlite
+    _prefetch = njit(inline="always")(_no_prefetch)
+    HAVE_PREFETCH = False
+
+
+@njit(inline="always", fastmath=_FM)
+def _dots_ahead(a, lo, hi, x, out, nlo, nhi, ahead):
+    """:func:`_dots` over int8 code rows that also prefetches the row ``ahead`` rows on (every 64-byte line),
+    running on from ``hi`` into the next range ``nlo..nhi`` (the next leaf): the hardware prefetcher follows
+    a stream but not the jump to the next leaf, whose first rows would otherwise arrive cold. 1,300 int8
+    rows in 10 leaves not in cache, 8 rows ahead: 41 vs 51 us; the kernel at beam 4: 93 vs 100 us at 1e5,
+    108 vs 117 at 1e6 (interleaved blocks of 200 queries, this project's 2-core EPYC). On float32 rows of ``z`` (33 lines each) it was slower, so
+    the live tree's scan does without."""
+    dim = x.shape[0]
+    for r in range(lo, hi):
+        p = r + ahead
+        if p >= hi:
+            p = nlo + (p - hi)
+            if p >= nhi:
+                p = -1
+        if p >= 0:
+            for t in range(0, dim, 64):
+                _prefetch(a, p, t)
+        s = np.float32(0.0)
+        for t in range(dim):
+            s += np.float32(a[r, t]) * x[t]
+        out[r - lo] = s
 
 
 @njit(inline="always", fastmath=_FM)
@@ -161,7 +231,10 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
             n_leaf = entry_count[leaf]
             _dots(leaf_mu, leaf, leaf + 1, qs, mu1)
             muq = np.float64(mu1[0])
-            _dots(codes, a, a + n_leaf, qs, buf)
+            nxt = leaves[i + 1] if i + 1 < nl else leaves[i]
+            nlo = entry_start[nxt] if i + 1 < nl else 0
+            nhi = nlo + entry_count[nxt] if i + 1 < nl else 0
+            _dots_ahead(codes, a, a + n_leaf, qs, buf, nlo, nhi, 8)
             for r in range(a, a + n_leaf):
                 xq = np.float64(x0[r]) * q0
                 e = muq + np.float64(scale[r]) * np.float64(buf[r - a]) - xq
