@@ -200,17 +200,22 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
             t0 = time.perf_counter()
             MemoryBank.from_tree(d / "bank", tree).close()
             save_s = time.perf_counter() - t0
-            times = []
+            times, first = [], []
             for _ in range(2):
                 t0 = time.perf_counter()
                 b = MemoryBank.open(d / "bank")
                 times.append(time.perf_counter() - t0)
                 assert len(b) == len(tree)
+                t0 = time.perf_counter()  # the first search of the opened tree (its leaf codes come with it)
+                ConeTreeRetriever(b, beam_width=4, count_hits=False).search(q[0], K)
+                first.append(time.perf_counter() - t0)
                 b.close()
             rows.append({"method": "bank_open", "n": n, "param": "MemoryBank.open, sha256 verified",
                          "recall_at_10": None, "p50_ms": round(min(times) * 1e3, 1), "p99_ms": None,
-                         "open_s": round(min(times), 2), "save_s": round(save_s, 2)})
-            log(f"  bank save {save_s:.1f} s, open {min(times):.2f} s")
+                         "open_s": round(min(times), 2), "save_s": round(save_s, 2),
+                         "first_search_s": round(min(first), 3),
+                         "bank_bytes": sum(f.stat().st_size for f in (d / "bank").rglob("*") if f.is_file())})
+            log(f"  bank save {save_s:.1f} s, open {min(times):.2f} s, first search {min(first):.3f} s")
         finally:
             shutil.rmtree(d, ignore_errors=True)
     del tree

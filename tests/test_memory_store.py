@@ -299,3 +299,43 @@ def test_memory_cli_reports_bank_problems_in_one_line(tmp_path):
     assert res.exit_code == 0 and "new empty pool; tree version 1 with 40 entries kept" in res.output
     res = runner.invoke(app, ["memory", "new-pool", str(q)])
     assert res.exit_code == 1 and "only replaces a missing pool" in words(res.output)
+
+
+def test_leaf_codes_are_stored_with_the_tree_and_read_back(tmp_path):
+    """A bank keeps the tree's int8 leaf codes (codes.*): a tree read back searches on exactly those codes
+    without making them again; a file without them (older banks) or with another codes.format makes them on
+    first search; codes that do not fit the tree are refused by name."""
+    from safetensors.numpy import load_file
+
+    from echo_vla.memory import ConeTree, ConeTreeRetriever, EntryTable
+    from echo_vla.memory.beam import leaf_codes
+
+    pytest.importorskip("numba")
+    tree = ConeTree.build(EntryTable.from_arrays(Z, ids=[f"id{i}" for i in range(len(Z))]), CFG)
+    made = tree.search_codes()
+    bank = MemoryBank.from_tree(tmp_path / "b", tree)
+    bank.close()
+    arr = tmp_path / "b" / "tree-000001" / "tree.safetensors"
+    stored = load_file(str(arr))
+    assert int(stored["codes.format"][0]) == ConeTree.CODES_FORMAT
+    with MemoryBank.open(tmp_path / "b") as b:
+        back = b.tree
+        assert back._codes is not None  # read, not made
+        for k in ("codes", "scale", "slack", "x0", "leaf_mu"):
+            np.testing.assert_array_equal(getattr(back._codes, k), getattr(made, k))
+        fresh = leaf_codes(back.table.z, back.is_leaf, back.entry_start, back.entry_count)
+        np.testing.assert_array_equal(fresh.codes, back._codes.codes)
+        q = Z[:20]
+        r0, r1 = ConeTreeRetriever(tree, beam_width=3, count_hits=False), ConeTreeRetriever(back, beam_width=3, count_hits=False)
+        for x in q:
+            np.testing.assert_array_equal(r0.search(x, 5).entries[0].rows, r1.search(x, 5).entries[0].rows)
+    config = ConeTreeConfig(**json.loads((tmp_path / "b" / "tree-000001" / "tree.json").read_text())["config"])
+    old = {k: v for k, v in stored.items() if not k.startswith("codes.")}  # a file from before the codes
+    t_old = ConeTree.from_arrays(old, config)
+    assert t_old._codes is None
+    np.testing.assert_array_equal(t_old.search_codes().codes, made.codes)
+    other = dict(stored, **{"codes.format": np.array([ConeTree.CODES_FORMAT + 1], np.int64)})
+    assert ConeTree.from_arrays(other, config)._codes is None
+    bad = dict(stored, **{"codes.scale": stored["codes.scale"][:-1]})
+    with pytest.raises(ValueError, match=r"leaf codes do not match its tree: codes.scale is float32\[399\]"):
+        ConeTree.from_arrays(bad, config)

@@ -103,8 +103,9 @@ class ConeTree:
 
     def search_codes(self) -> LeafCodes | None:
         """The int8 leaf codes the numba search scans (:func:`~echo_vla.memory.beam.leaf_codes`), kept once made:
-        by :meth:`build` / :meth:`consolidated` where numba is installed, else (a tree read from disk) by the
-        first search or ``ConeTreeRetriever.warmup``; None for a tree with no entries.
+        by :meth:`build` / :meth:`consolidated` where numba is installed, read back by :meth:`from_arrays`
+        where the file has them, else by the first search or ``ConeTreeRetriever.warmup``; None for a tree
+        with no entries.
 
         The tree is immutable, so two threads racing here compute the same codes and either result serves."""
         if self._codes is None and len(self.table):
@@ -225,21 +226,53 @@ class ConeTree:
             raise ValueError("some entries are not held by exactly one leaf")
 
     # ------------------------------------------------------------------ persistence
+    # the stored int8 leaf codes: their arrays and the version of their arithmetic (beam.leaf_codes and
+    # beam.code_error_slack); codes of another version are not read (they are made again on first search)
+    CODE_KEYS = ("codes", "scale", "slack", "leaf_mu")
+    CODES_FORMAT = 1
+
     def to_arrays(self) -> dict[str, np.ndarray]:
+        """The tree as named arrays (``node.*``, ``entry.*``; ``codes.*`` when its leaf codes are made)."""
         out = {f"node.{k}": getattr(self, k) for k in self.ARRAY_KEYS}
         out["node.labels.bytes"] = self.labels.blob
         out["node.labels.offsets"] = self.labels.offsets
         out.update(self.table.to_arrays("entry."))
+        if self._codes is not None:
+            for k in self.CODE_KEYS:
+                out[f"codes.{k}"] = getattr(self._codes, k)
+            out["codes.format"] = np.array([self.CODES_FORMAT], np.int64)
         return out
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], config: ConeTreeConfig) -> ConeTree:
+        """The tree of :meth:`to_arrays`; stored leaf codes are taken as they are (they were made from the
+        same ``entry.z``, and a bank checks the file's SHA-256 before this), so the first search does not
+        make them again."""
         missing = [k for k in cls.ARRAY_KEYS if f"node.{k}" not in arrays]
         if missing:
             raise ValueError(f"tree file is missing arrays: {missing}")
         table = EntryTable.from_arrays_dict(arrays, "entry.")
         labels = StringColumn(arrays["node.labels.bytes"], arrays["node.labels.offsets"])
-        return cls(table, {k: arrays[f"node.{k}"] for k in cls.ARRAY_KEYS}, labels, config)
+        tree = cls(table, {k: arrays[f"node.{k}"] for k in cls.ARRAY_KEYS}, labels, config)
+        fmt = arrays.get("codes.format")
+        if fmt is not None and fmt.shape == (1,) and int(fmt[0]) == cls.CODES_FORMAT:
+            tree._codes = tree._stored_codes(arrays)
+        return tree
+
+    def _stored_codes(self, arrays: dict[str, np.ndarray]) -> LeafCodes:
+        n, ns = len(self.table), self.dim - 1
+        want = {"codes": ((n, ns), np.int8), "scale": ((n,), np.float32), "slack": ((n,), np.float32),
+                "leaf_mu": ((self.num_nodes, ns), np.float32)}
+        got = {}
+        for k, (shape, dtype) in want.items():
+            a = arrays.get(f"codes.{k}")
+            if a is None or a.shape != shape or a.dtype != dtype:
+                have = "missing" if a is None else f"{a.dtype}{list(a.shape)}"
+                raise ValueError(f"tree file's leaf codes do not match its tree: codes.{k} is {have}, expected "
+                                 f"{np.dtype(dtype)}{list(shape)}")
+            got[k] = np.ascontiguousarray(a)
+        return LeafCodes(got["codes"], got["scale"], got["slack"], np.ascontiguousarray(self.table.z[:, 0]),
+                         got["leaf_mu"])
 
     # ------------------------------------------------------------------ construction
     @classmethod
