@@ -339,3 +339,44 @@ def test_leaf_codes_are_stored_with_the_tree_and_read_back(tmp_path):
     bad = dict(stored, **{"codes.scale": stored["codes.scale"][:-1]})
     with pytest.raises(ValueError, match=r"leaf codes do not match its tree: codes.scale is float32\[399\]"):
         ConeTree.from_arrays(bad, config)
+
+
+def test_tree_file_is_memory_mapped_copy_on_write_and_a_bad_header_is_refused(tmp_path):
+    """The opened tree's z and int8 codes are copy-on-write maps of tree.safetensors (no copy at open; a
+    write stays in the process); every array equals safetensors' own reader's; a header that does not
+    describe the file is refused by name even without the SHA-256 check."""
+    from safetensors.numpy import load_file
+
+    from echo_vla.memory.store import _read_safetensors
+
+    p = _bank_with_tree(tmp_path / "b")
+    arr = p / "tree-000001" / "tree.safetensors"
+    ref = load_file(str(arr))
+    got = _read_safetensors(arr)
+    assert sorted(got) == sorted(ref)
+    for k, v in ref.items():
+        assert got[k].dtype == v.dtype and got[k].shape == v.shape, k
+        np.testing.assert_array_equal(got[k], v, err_msg=k)
+    assert isinstance(got["entry.z"], np.memmap) and got["entry.z"].mode == "c"
+    raw = arr.read_bytes()
+    with MemoryBank.open(p) as b:
+        z = b.tree.table.z
+        base = z
+        while not isinstance(base, np.memmap) and getattr(base, "base", None) is not None:
+            base = base.base
+        assert isinstance(base, np.memmap)  # the table's z is the map, not a copy
+        z[0, 1] += 1.0  # copy-on-write: this process only
+    assert arr.read_bytes() == raw
+    n = int.from_bytes(raw[:8], "little")
+    for bad in (raw[:8] + b"{" * n + raw[8 + n:], (10 ** 12).to_bytes(8, "little") + raw[8:]):
+        arr.write_bytes(bad)
+        with pytest.raises(ValueError, match=r"tree.safetensors (has an unreadable safetensors header|is not a "
+                                             r"safetensors file)"):
+            MemoryBank.open(p, verify=False)
+    header = json.loads(raw[8: 8 + n])
+    header["entry.z"]["data_offsets"][1] += 4  # a tensor that claims more bytes than its shape
+    text = json.dumps(header, separators=(",", ":")).encode()
+    assert len(text) <= n
+    arr.write_bytes(raw[:8] + text + b" " * (n - len(text)) + raw[8 + n:])  # same size: only the header lies
+    with pytest.raises(ValueError, match=r"tensor 'entry.z' does not fit the file"):
+        MemoryBank.open(p, verify=False)

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import save_file
 
 from .entry import EntryTable, MemoryEntry, StringColumn
 from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, Retriever
@@ -125,6 +125,52 @@ def _read_json(path: Path, what: str) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ValueError(f"{what} is not a JSON object: {path}")
     return data
+
+
+# safetensors dtype names (https://github.com/huggingface/safetensors, the file format's README)
+_ST_DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64, "I32": np.int32,
+              "I16": np.int16, "I8": np.int8, "U64": np.uint64, "U32": np.uint32, "U16": np.uint16, "U8": np.uint8,
+              "BOOL": np.bool_}
+# the tree file's big arrays: mapped from the file instead of read into memory
+_MAPPED = frozenset({"entry.z", "codes.codes"})
+
+
+def _read_safetensors(path: Path, mapped: frozenset[str] = _MAPPED) -> dict[str, np.ndarray]:
+    """The arrays of a safetensors file (8-byte little-endian header length, JSON header of ``dtype``,
+    ``shape``, ``data_offsets``, then the data). Those named in ``mapped`` are copy-on-write memory maps of
+    the file (``np.memmap(mode="c")``: pages are read when a search touches them and shared through the page
+    cache, and a write changes only this process's copy, never the file); the rest are read into memory.
+    A header that does not describe the file raises ``ValueError``."""
+    size = path.stat().st_size
+    out: dict[str, np.ndarray] = {}
+    with open(path, "rb") as f:
+        head = f.read(8)
+        n = int.from_bytes(head, "little") if len(head) == 8 else -1
+        if not 0 < n <= size - 8:
+            raise ValueError(f"{path} is not a safetensors file (header length {n}, file {size} bytes)")
+        try:
+            header = json.loads(f.read(n))
+        except ValueError:
+            raise ValueError(f"{path} has an unreadable safetensors header") from None
+        base = 8 + n
+        for name, info in header.items():
+            if name == "__metadata__":
+                continue
+            try:
+                dtype = np.dtype(_ST_DTYPES[info["dtype"]])
+                shape = tuple(int(d) for d in info["shape"])
+                a, b = (int(x) for x in info["data_offsets"])
+            except (KeyError, TypeError, ValueError):
+                raise ValueError(f"{path}: tensor {name!r} has an invalid header entry") from None
+            count = math.prod(shape)
+            if b - a != count * dtype.itemsize or a < 0 or base + b > size:
+                raise ValueError(f"{path}: tensor {name!r} does not fit the file (offsets {a}..{b})")
+            if name in mapped and count:
+                out[name] = np.memmap(path, dtype=dtype, mode="c", offset=base + a, shape=shape)
+            else:
+                f.seek(base + a)
+                out[name] = np.fromfile(f, dtype=dtype, count=count).reshape(shape)
+    return out
 
 
 def _crc(z: bytes, a: bytes) -> int:
@@ -366,10 +412,7 @@ class MemoryBank:
             raise ValueError(f"{arr_path} has the wrong size (truncated or replaced)")
         if verify and _sha256_file(arr_path) != info.get("sha256"):
             raise ValueError(f"{arr_path} is corrupt: its SHA-256 does not match tree.json")
-        try:
-            arrays = load_file(str(arr_path))
-        except Exception as exc:  # safetensors raises its own error types
-            raise ValueError(f"cannot read {arr_path}: {exc}") from None
+        arrays = _read_safetensors(arr_path)
         config = ConeTreeConfig(**info["config"])
         tree = ConeTree.from_arrays(arrays, config)
         self._drained_ids = StringColumn(arrays["drained.ids.bytes"], arrays["drained.ids.offsets"]) \
