@@ -80,13 +80,22 @@ except Exception:  # pragma: no cover - depends on the installed numba / llvmlit
 
 
 @njit(inline="always", fastmath=_FM)
+def _dot_row(a, r, x):
+    """``a[r] . x`` in float32 (a float32 row, or an int8 code row widened)."""
+    s = np.float32(0.0)
+    for t in range(x.shape[0]):
+        s += np.float32(a[r, t]) * x[t]
+    return s
+
+
+@njit(inline="always", fastmath=_FM)
 def _dots_ahead(a, lo, hi, x, out, nlo, nhi, ahead):
     """:func:`_dots` over int8 code rows that also prefetches the row ``ahead`` rows on (every 64-byte line),
     running on from ``hi`` into the next range ``nlo..nhi`` (the next leaf): the hardware prefetcher follows
     a stream but not the jump to the next leaf, whose first rows would otherwise arrive cold. 1,300 int8
     rows in 10 leaves not in cache, 8 rows ahead: 41 vs 51 us; the kernel at beam 4: 93 vs 100 us at 1e5,
-    108 vs 117 at 1e6 (interleaved blocks of 200 queries, this project's 2-core EPYC). On float32 rows of ``z`` (33 lines each) it was slower, so
-    the live tree's scan does without."""
+    108 vs 117 at 1e6 (interleaved blocks of 200 queries, this project's 2-core EPYC). On float32 rows of
+    ``z`` (33 lines each) it was slower, so the live tree's scan does without."""
     dim = x.shape[0]
     for r in range(lo, hi):
         p = r + ahead
@@ -97,10 +106,7 @@ def _dots_ahead(a, lo, hi, x, out, nlo, nhi, ahead):
         if p >= 0:
             for t in range(0, dim, 64):
                 _prefetch(a, p, t)
-        s = np.float32(0.0)
-        for t in range(dim):
-            s += np.float32(a[r, t]) * x[t]
-        out[r - lo] = s
+        out[r - lo] = _dot_row(a, r, x)
 
 
 @njit(inline="always", fastmath=_FM)
@@ -111,12 +117,8 @@ def _dots(a, lo, hi, x, out):
     vector accumulators, four streams in flight) took 83, and the whole kernel 89 vs 121 us at 1e5 memories,
     beam 4 (118 vs 163 at beam 6; blocks of 200 queries interleaved, this project's 2-core EPYC). numba
     compiles one version per row dtype."""
-    dim = x.shape[0]
     for r in range(lo, hi):
-        s = np.float32(0.0)
-        for t in range(dim):
-            s += np.float32(a[r, t]) * x[t]
-        out[r - lo] = s
+        out[r - lo] = _dot_row(a, r, x)
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)

@@ -588,21 +588,29 @@ class LiveConeTree:
             return -1, None
         v = self._view
         c = self.c
-        buf = self._path_buf
-        if buf.size < v.max_depth + 2:
-            buf = self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
         zf = z.astype(np.float32)
         zf[0] = -zf[0]
         tol = self.config.dedup_dist
-        screen = math.cosh(4.0 * tol * math.sqrt(c)) + 1e-4 if tol > 0 else 0.0
         ln, branch_at, dslot, dip, leaf = kern[2](
             v.centroid, v.c_c0, v.snorm, v.omega, v.cos_omega, v.sums, v.child_start, v.child_count, v.is_leaf,
             v.depth, v.entry_start, v.entry_count, v.entry_cap, v.zbuf, v.slot_row, zf, z, c, float(v.K),
-            int(v.W) if self.new_branches else 1, int(self.config.max_depth), buf, tol > 0, screen, row, count)
+            int(v.W) if self.new_branches else 1, int(self.config.max_depth), self._path_buffer(v), tol > 0,
+            self._dup_screen() if tol > 0 else 0.0, row, count)
         if leaf < 0:
             return -1, (ln, branch_at, dslot, dip)
         self._leaf = int(leaf)
         return row, None
+
+    def _path_buffer(self, v: LiveView) -> np.ndarray:
+        """The buffer the descent kernels write the path into, long enough for ``v``'s depth."""
+        if self._path_buf.size < v.max_depth + 2:
+            self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
+        return self._path_buf
+
+    def _dup_screen(self) -> float:
+        """The near-duplicate screen on ``-c <x, z>_L`` of the leaf's best match: ``d_L < tol`` iff ``-c <x,
+        z>_L < cosh(sqrt(c) tol)``, widened (``4 tol`` and ``+1e-4``) for the float32 inner product."""
+        return math.cosh(4.0 * self.config.dedup_dist * math.sqrt(self.c)) + 1e-4
 
     def _place(self, z: np.ndarray, _unused: Any, pre: tuple | None = None) -> int:
         """Descend by Eq. 4 (opening a branch where it says so); remember the path and leaf for
@@ -614,17 +622,15 @@ class LiveConeTree:
         zf[0] = -zf[0]
         kern = _live_kernels() if self.backend == "numba" else None
         if kern is not None:
-            buf = self._path_buf
             if pre is not None:
                 ln, branch_at, dslot, dip = pre
             else:
-                if buf.size < v.max_depth + 2:
-                    buf = self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
                 ln, branch_at, dslot, dip = kern[0](
                     v.centroid, v.c_c0, v.snorm, v.cos_omega, v.child_start, v.child_count, v.is_leaf, v.depth,
                     v.entry_start, v.entry_count, v.zbuf, zf.astype(np.float32), float(z[0]), c,
-                    int(v.W) if self.new_branches else 1, int(self.config.max_depth), buf, self.config.dedup_dist > 0)
-            path = buf[:ln].tolist()
+                    int(v.W) if self.new_branches else 1, int(self.config.max_depth), self._path_buffer(v),
+                    self.config.dedup_dist > 0)
+            path = self._path_buf[:ln].tolist()
             if branch_at >= 0:
                 path.append(self._open_branch(branch_at, z))
                 dslot = -1
@@ -650,9 +656,8 @@ class LiveConeTree:
             dslot, dip = self._nearest_in_leaf(v, node, zf)
         self._path, self._leaf = path, node
         tol = self.config.dedup_dist
-        # near-duplicate: screen by the float32 inner product (d < tol iff -c<x, z>_L < cosh(sqrt(c) tol)),
-        # with a margin for its rounding, then confirm in float64
-        if tol > 0 and dslot >= 0 and -dip * c < math.cosh(4.0 * tol * math.sqrt(c)) + 1e-4:
+        # near-duplicate: screen by the float32 inner product (_dup_screen), then confirm in float64
+        if tol > 0 and dslot >= 0 and -dip * c < self._dup_screen():
             v = self._view
             if dist_rows(v.zbuf[dslot], z, c) < tol:
                 self._dup_slot = int(dslot)
@@ -729,14 +734,12 @@ class LiveConeTree:
         s = int(v.entry_start[leaf]) + n
         v.zbuf[s] = z.astype(np.float32)
         v.slot_row[s] = row
-        v.entry_count[leaf] = n + 1  # publication: the slot is written
-        v.n_entries += 1
         self._add_to_path(v, path, z, count)
-        self._check_split(leaf, n + 1)
+        self._publish(leaf)
 
     def _publish(self, leaf: int) -> None:
-        """Publish the slot :meth:`_write_fast` wrote into ``leaf`` (one store, after the slot and the table
-        row exist), then the split check of :meth:`_commit`."""
+        """Publish the slot just written into ``leaf`` (one store, after the slot, the table row and the
+        path's centroids), then the split check."""
         v = self._view
         n = int(v.entry_count[leaf])
         v.entry_count[leaf] = n + 1

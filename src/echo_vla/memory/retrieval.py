@@ -96,9 +96,6 @@ def _finish(table: EntryTable, rows_list: list[np.ndarray], scores_list: list[np
     if count_hits:
         for rows in rows_list:
             table.hits[rows] += 1
-    if len(rows_list) == 1:  # the control-loop case
-        rows = rows_list[0]
-        return SearchResult.stack([EntryList(table, rows)], scores_list, traces, [table.z[rows]], table.dim)
     return SearchResult.stack([EntryList(table, rows) for rows in rows_list], scores_list, traces,
                               [table.z[rows] for rows in rows_list], table.dim)
 
@@ -202,16 +199,12 @@ class ConeTreeRetriever:
         tree = self.tree  # one read: the whole search sees one version
         k = _check_k(k)
         qs = _as_query(query, tree.dim)
-        if len(qs) == 1:  # the control-loop case, without the per-query lists
-            rows, scores, tr = self._search_one(tree, qs[0], k)
-            rows_list, scores_list, traces = [rows], [scores], [tr]
-        else:
-            rows_list, scores_list, traces = [], [], []
-            for q in qs:
-                rows, scores, tr = self._search_one(tree, q, k)
-                rows_list.append(rows)
-                scores_list.append(scores)
-                traces.append(tr)
+        rows_list, scores_list, traces = [], [], []
+        for q in qs:
+            rows, scores, tr = self._search_one(tree, q, k)
+            rows_list.append(rows)
+            scores_list.append(scores)
+            traces.append(tr)
         if isinstance(tree, LiveView):  # rows are slots of the view: the live tree maps them to entries
             return tree.owner.finish_search(tree, rows_list, scores_list, traces, self.count_hits)
         return _finish(tree.table, rows_list, scores_list, traces, self.count_hits)
