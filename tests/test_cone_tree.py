@@ -178,3 +178,79 @@ def test_segment_sums_match_float64_sums():
     starts, counts = np.array([0, 10, 10, 300]), np.array([10, 0, 290, 200])
     ref = np.stack([(w[a:a + n, None] * z[a:a + n].astype(np.float64)).sum(0) for a, n in zip(starts, counts, strict=True)])
     np.testing.assert_allclose(segment_sums(z, starts, counts, w), ref, rtol=1e-5, atol=1e-4)
+
+
+def _lift(space: np.ndarray, c: float = 1.0) -> np.ndarray:
+    x0 = np.sqrt(1.0 / c + (space.astype(np.float64) ** 2).sum(1, keepdims=True))
+    return np.concatenate([x0, space], 1).astype(np.float32)
+
+
+@pytest.mark.parametrize("c", [1.0, 0.3])
+@pytest.mark.parametrize("crowded", [False, True])
+def test_near_duplicate_candidates_hold_every_pair_closer_than_tol(c, crowded):
+    from echo_vla.memory.builder import near_duplicate_candidates
+    from echo_vla.memory.lorentz_np import dist_rows
+
+    rng = np.random.default_rng(7)
+    tol = 1e-4
+    for trial in range(12):
+        n, d = int(rng.integers(2, 300)), int(rng.choice([3, 16, 256]))
+        # crowded: all rows within ~1e-4 of each other (the Gram fallback); else spread, with planted near-copies
+        space = rng.standard_normal((n, d)) * (1e-5 if crowded else rng.choice([0.05, 0.5, 3.0]))
+        if not crowded:
+            k = max(1, n // 4)
+            space[rng.integers(0, n, k)] = space[rng.integers(0, n, k)] + rng.standard_normal((k, d)) * 10 ** rng.uniform(
+                -7, -3.3, (k, 1)) / np.sqrt(d)
+        z = _lift(space, c)
+        ci, cj = near_duplicate_candidates(z[:, 1:], tol, c)
+        pairs = list(zip(ci.tolist(), cj.tolist(), strict=True))
+        assert pairs == sorted(set(pairs)) and all(i < j for i, j in pairs)
+        d_all = np.stack([dist_rows(z, z[i], c) for i in range(n)])
+        close = {(i, j) for i, j in zip(*np.nonzero(np.triu(d_all < tol, 1)), strict=True)}
+        assert close <= set(pairs), f"trial {trial}: missed {sorted(close - set(pairs))[:3]}"
+        if not crowded:  # and the screen is tight: few pairs beyond those that are close
+            assert len(pairs) <= 2 * len(close) + 5
+
+
+def _digest(tree) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for key in ConeTree.ARRAY_KEYS:
+        h.update(np.ascontiguousarray(getattr(tree, key)).tobytes())
+    h.update("\n".join(tree.table.ids).encode())
+    h.update(tree.table.z.tobytes() + tree.table.count.tobytes())
+    return h.hexdigest()
+
+
+def test_build_without_the_compiled_row_moves_gives_the_same_tree(monkeypatch):
+    pytest.importorskip("numba")
+    from echo_vla.memory import builder, entry
+
+    z, _ = synthetic_memories(4000, SyntheticConfig(dim=65), seed=3)
+    z = np.concatenate([z, z[:300]])  # exact duplicates: de-duplication runs and drops rows
+    ids = [str(i) for i in range(len(z))]
+    cfg = ConeTreeConfig(leaf_capacity=128, min_split_size=32)
+    fast = ConeTree.build(EntryTable.from_arrays(z, ids=ids), cfg)
+    monkeypatch.setattr(builder, "_partition_into_nb", None)
+    monkeypatch.setattr(entry, "_gather_rows_nb", None)
+    slow = ConeTree.build(EntryTable.from_arrays(z, ids=ids), cfg)
+    fast.check()
+    assert len(fast) == 4000 and int(fast.table.count.sum()) == 4300
+    assert _digest(fast) == _digest(slow)
+
+
+def test_take_into_a_spare_buffer_checks_it():
+    from echo_vla.memory.entry import take_rows
+
+    t = EntryTable.from_arrays(_cluster(_e(0), 1.0, 6, 0))
+    idx = np.array([4, 0, 2])
+    out = np.empty((3, DIM), np.float32)
+    sub = t.take(idx, z_out=out)
+    assert sub.z is out and np.array_equal(out, t.z[idx]) and sub.ids.to_list() == [t.ids[i] for i in idx]
+    with pytest.raises(ValueError, match="shape"):
+        t.take(idx, z_out=np.empty((2, DIM), np.float32))
+    with pytest.raises(ValueError, match="share memory"):
+        t.take(np.array([0, 1]), z_out=t.z[3:5])
+    with pytest.raises(IndexError, match="row indices"):
+        take_rows(t.z, np.array([0, 6]), np.empty((2, DIM), np.float32))

@@ -63,3 +63,22 @@ def test_two_means_finds_the_same_partition_as_geometry_kmeans():
         assert (lab == truth).all() or (lab == 1 - truth).all()
     order = [0, 1] if lab_np[0] == lab_t.numpy()[0] else [1, 0]
     np.testing.assert_allclose(cent_np[order], cent_t.numpy(), rtol=1e-4, atol=1e-4)
+
+
+def test_two_means_settled_labels_are_the_assignment_to_the_returned_centroids():
+    from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+
+    z, _ = synthetic_memories(600, SyntheticConfig(dim=33), seed=4)
+    seen = set()
+    for seed in range(20):
+        for iters in (1, 3, 30):
+            lab, cents, settled = L.two_means_np(z, iters=iters, seed=seed, return_settled=True)
+            lab2, cents2 = L.two_means_np(z, iters=iters, seed=seed)
+            assert np.array_equal(lab, lab2) and np.array_equal(cents, cents2)
+            flip = cents.copy()
+            flip[:, 0] = -flip[:, 0]
+            ip = z @ flip.T
+            if settled:
+                assert np.array_equal(lab.astype(bool), ip[:, 1] > ip[:, 0])
+            seen.add(settled)
+    assert seen == {True, False}

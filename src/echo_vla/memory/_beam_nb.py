@@ -289,7 +289,7 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
             t_sel[:tpos], depth_end[:nd], total, fallback)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")  # no zero-division checks (scale is never 0): ~10% faster, same bits
 def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma):
     """numba form of :func:`.beam.leaf_codes` (same arithmetic, one pass per leaf): ``(codes, scale, slack,
     leaf_mu)``; see there and :func:`.beam.code_error_slack` for the formulas."""

@@ -26,8 +26,24 @@ from .lorentz_np import (
     two_means_np,
 )
 
+try:  # row moves of the bulk build without temporaries; the numpy fallback builds the same tree
+    from ._build_nb import partition_into as _partition_into_nb
+except ImportError:  # pragma: no cover - numba is an optional extra
+    _partition_into_nb = None
+
+
+def _partition_into(src: np.ndarray, mask: np.ndarray, dst: np.ndarray) -> int:
+    """``dst[:] = concatenate([src[~mask], src[mask]])``; returns ``(~mask).sum()``."""
+    if _partition_into_nb is not None:
+        return int(_partition_into_nb(src, mask, dst))
+    na = int(src.shape[0] - np.count_nonzero(mask))
+    dst[:na] = src[~mask]
+    dst[na:] = src[mask]
+    return na
+
+
 __all__ = ["ConeTreeConfig", "TreeBuilder", "BuildNode", "TreeLayout", "build_layout", "consolidate_layout",
-           "violation_ratio", "opens_new_branch", "segment_sums"]
+           "violation_ratio", "opens_new_branch", "segment_sums", "near_duplicate_candidates"]
 
 
 @dataclass
@@ -179,6 +195,7 @@ class TreeBuilder:
         self.count = table.count.astype(np.float64).copy()  # dedup adds into the kept row
         self.alive = np.ones(len(table), dtype=bool)
         self.rng = np.random.default_rng(config.seed)
+        self._spare: np.ndarray | None = None  # a work buffer of split_recursive shaped like table.z
 
     # ------------------------------------------------------------------ helpers
     def weighted_sum(self, rows: np.ndarray) -> np.ndarray:
@@ -287,15 +304,21 @@ class TreeBuilder:
         the rows cannot be separated. Fitted on a sample for big nodes, then every row is assigned to the
         nearer centroid (largest Minkowski inner product = smallest geodesic distance)."""
         x = self.table.z[rows] if block is None else block
-        fit = np.arange(rows.size)
         if rows.size > self.cfg.kmeans_sample:
             fit = np.sort(self.rng.choice(rows.size, self.cfg.kmeans_sample, replace=False))
-        _, cents = two_means_np(x[fit], self.count[rows[fit]], iters=self.cfg.kmeans_iters,
-                                seed=int(self.rng.integers(1 << 31)), c=self.cfg.c)
-        flip = cents.copy()
-        flip[:, 0] = -flip[:, 0]
-        ip = x @ flip.T
-        mask = ip[:, 1] > ip[:, 0]
+            sample, weights = x[fit], self.count[rows[fit]]
+        else:  # every row: the block itself, not a gathered copy of it
+            sample, weights = x, self.count[rows]
+        labels, cents, settled = two_means_np(sample, weights, iters=self.cfg.kmeans_iters,
+                                              seed=int(self.rng.integers(1 << 31)), c=self.cfg.c,
+                                              return_settled=True)
+        if settled and sample is x:  # the last step's labels are the assignment to these centroids
+            mask = labels.astype(bool)
+        else:
+            flip = cents.copy()
+            flip[:, 0] = -flip[:, 0]
+            ip = x @ np.ascontiguousarray(flip.T)  # the same product as the steps' (same bits), a little faster
+            mask = ip[:, 1] > ip[:, 0]
         k = int(mask.sum())
         if k == 0 or k == rows.size:
             return None
@@ -304,33 +327,45 @@ class TreeBuilder:
     def split_recursive(self, leaf: BuildNode, first_new: int = 0, block: np.ndarray | None = None) -> None:
         """Split ``leaf`` and then its children while :meth:`should_split` says so (Eq. 5, App. B.1);
         the leaves that stay are de-duplicated (rows ``>= first_new`` may be dropped). ``block`` may pass
-        ``z[leaf.rows]`` when the caller has it (avoids one copy of the whole matrix in a bulk build)."""
-        stack = [(leaf, self.depth_of(leaf), block)]
+        ``z[leaf.rows]`` when the caller has it (a bulk build passes the table's ``z``: read, never written).
+
+        Every node's rows are one contiguous segment ``[lo, hi)`` of a work buffer, so each block is a view:
+        a split writes its two children's rows (stably partitioned: the first cluster's, then the second's,
+        each in row order) into the same segment of the other of two buffers, which held the node's parent
+        and is free. No level allocates; each row is moved once per level."""
+        owned = block is None  # the caller's array is read, never written
+        if owned:
+            block = self.table.z[leaf.rows]
+        bufs: list[np.ndarray | None] = [block, None]  # the buffer of the nodes at even / odd depth below leaf
+        stack = [(leaf, self.depth_of(leaf), 0, leaf.rows.size, 0)]
         while stack:
-            node, depth, block = stack.pop()
-            if not self.should_split(node, depth, block):
-                self.dedup_leaf(node, first_new, block)
+            node, depth, lo, hi, k = stack.pop()
+            seg = bufs[k][lo:hi]
+            if not self.should_split(node, depth, seg):
+                self.dedup_leaf(node, first_new, seg)
                 continue
-            if block is None:
-                block = self.table.z[node.rows]
-            mask = self.two_means(node.rows, block)
+            mask = self.two_means(node.rows, seg)
             if mask is None:
                 continue
+            nxt = 1 - k
+            if bufs[nxt] is None or (nxt == 0 and not owned):  # only the top node reads the caller's array
+                bufs[nxt] = np.empty_like(block)
+                owned = owned or nxt == 0
+                if bufs[nxt].shape == self.table.z.shape:
+                    self._spare = bufs[nxt]  # freeze lays the entries out in it: its pages are faulted in
+            na = _partition_into(seg, mask, bufs[nxt][lo:hi])
+            child = bufs[nxt][lo:hi]
             rows = node.rows
             node.rows = None
             # children sums from one product; the other is the parent's minus it
-            # each child's block is copied once (it is the next split's input) and reused for the sum
-            block_b = block[mask]
             wb = self.count[rows[mask]]
-            sum_b = (wb.astype(np.float32) @ block_b).astype(np.float64)
+            sum_b = (wb.astype(np.float32) @ child[na:]).astype(np.float64)
             a = BuildNode(node, rows[~mask], self.dim)
             b = BuildNode(node, rows[mask], self.dim)
             a.sum, b.sum = node.sum - sum_b, sum_b
             node.children.extend([a, b])
-            block_a = block[~mask]
-            del block  # the parent's block is not needed any more: free it before the children split
-            stack.append((a, depth + 1, block_a))
-            stack.append((b, depth + 1, block_b))
+            stack.append((a, depth + 1, lo, lo + na, nxt))
+            stack.append((b, depth + 1, lo + na, hi, nxt))
 
     # ------------------------------------------------------------------ near-duplicates
     def dedup_leaf(self, leaf: BuildNode, first_new: int = 0, block: np.ndarray | None = None) -> None:
@@ -340,14 +375,8 @@ class TreeBuilder:
         rows = leaf.rows
         if tol <= 0 or rows.size < 2 or not (rows >= first_new).any():
             return
-        zs = (self.table.z[rows] if block is None else block)[:, 1:]
-        sq = (zs * zs).sum(1)
-        # screen in float32 with the space-coordinate distance (|dx_s| >= ... ~ d for near points), then
-        # confirm candidates in float64
-        gram = zs @ zs.T
-        d2 = sq[:, None] + sq[None, :] - 2.0 * gram
-        screen = (4.0 * tol) ** 2 + 1e-5 * (1.0 + sq[:, None] + sq[None, :])
-        cand_i, cand_j = np.nonzero(np.triu(d2 <= screen, 1))
+        cand_i, cand_j = near_duplicate_candidates((self.table.z[rows] if block is None else block)[:, 1:],
+                                                   tol, self.cfg.c)
         if cand_i.size == 0:
             return
         drop = np.zeros(rows.size, dtype=bool)
@@ -530,7 +559,9 @@ class TreeBuilder:
                 for ch in reversed(n.children):
                     stack.append((ch, False))
         order = np.concatenate(order_parts) if order_parts else np.zeros(0, np.int64)
-        table = self.table.take(order)
+        spare = self._spare[:order.size] if self._spare is not None and len(self._spare) >= order.size else None
+        self._spare = None
+        table = self.table.take(order, z_out=spare)
         table.count = self.count[order].astype(np.int64)
         # refresh: exact weighted centroid of every subtree -- leaf sums over their entry slices, then
         # internal nodes bottom-up (children follow parents in BFS order)
@@ -558,6 +589,74 @@ class TreeBuilder:
             "entry_count": entry_count, "sub_lo": sub_lo, "sub_hi": sub_hi, "weight": weight.astype(np.int64),
         }
         return TreeLayout(table, arrays, labels)
+
+
+_SCREEN_DIRECTIONS = 8
+
+
+def near_duplicate_candidates(zs: np.ndarray, tol: float, c: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    r"""Index pairs ``i < j`` (sorted by ``i``, then ``j``) that include every pair of rows with
+    ``d_L(z_i, z_j) < tol``, from the space coordinates ``zs [n, n_space]`` (float32) alone.
+
+    The bound: with ``L = |x_s - y_s|^2 - (x_0 - y_0)^2``, the squared chord of :func:`dist_rows`, and
+    ``|x_0 - y_0| <= |x_s - y_s| s / sqrt(1/c + s^2)`` for ``s = max(|x_s|, |y_s|)``, ``d_L < tol`` gives
+    ``|x_s - y_s|^2 < L_tol (1 + c s^2)`` with ``L_tol = (2 sinh(sqrt(c) tol / 2))^2 / c``. So a pair closer
+    than ``tol`` is within ``R`` (that radius, plus the float32 rounding of a projection) along every unit
+    direction: rows are sorted along the widest of a few fixed directions, the pairs inside a window of
+    ``R`` kept, then those within ``R`` along every direction. Linear in ``n`` where rows are spread out;
+    where a window holds too many pairs, the Gram matrix of ``zs`` screens instead.
+    """
+    n, ns = zs.shape
+    if n < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    zs = np.asarray(zs, dtype=np.float32)
+    gamma = 1.01 * ns * 2.0 ** -24  # relative error bound of a float32 dot product of length ns
+    norms = np.sqrt(np.einsum("ij,ij->i", zs, zs))
+    smax = float(norms.max()) * (1.0 + gamma)  # a bound on the largest norm despite its float32 rounding
+    l_tol = (2.0 * math.sinh(math.sqrt(c) * tol / 2.0)) ** 2 / c
+    # margins: float64 rounding of dist_rows' chord (absolute ~1e-15 s^2) and of the projections (gamma)
+    radius = math.sqrt((l_tol + 1e-12 * (1.0 + smax * smax)) * (1.0 + c * smax * smax)) * (1.0 + 1e-4) \
+        + 2.0 * gamma * (smax + 1.0)
+    proj = zs @ _screen_directions(ns)  # [n, m]
+    widest = int(np.argmax(proj.max(0) - proj.min(0)))
+    order = np.argsort(proj[:, widest], kind="stable")
+    p_sorted = proj[order, widest].astype(np.float64)
+    ends = np.searchsorted(p_sorted, p_sorted + radius, side="right")
+    per = ends - np.arange(n) - 1  # partners after each row in the sorted order
+    total = int(per.sum())
+    if total > 16 * n:  # crowded along every direction tried: the Gram screen is cheaper
+        return _gram_candidates(zs, norms, radius)
+    if total == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    a = np.repeat(np.arange(n), per)
+    b = a + 1 + (np.arange(total) - np.repeat(np.cumsum(per) - per, per))
+    ia, ib = order[a], order[b]
+    keep = np.all(np.abs(proj[ia] - proj[ib]) <= radius, axis=1)
+    ia, ib = ia[keep], ib[keep]
+    lo, hi = np.minimum(ia, ib), np.maximum(ia, ib)
+    srt = np.lexsort((hi, lo))
+    return lo[srt].astype(np.int64), hi[srt].astype(np.int64)
+
+
+def _gram_candidates(zs: np.ndarray, norms: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``i < j`` with ``|z_i - z_j| <= radius`` by the Gram matrix, widened for its float32 rounding."""
+    sq = norms.astype(np.float64) ** 2
+    d2 = sq[:, None] + sq[None, :] - 2.0 * (zs @ zs.T).astype(np.float64)
+    slack = 1.01 * zs.shape[1] * 2.0 ** -24 * 2.0 * (sq[:, None] + sq[None, :])
+    i, j = np.nonzero(np.triu(d2 <= radius * radius + slack, 1))
+    return i.astype(np.int64), j.astype(np.int64)
+
+
+_DIRECTIONS: dict[int, np.ndarray] = {}
+
+
+def _screen_directions(ns: int) -> np.ndarray:
+    """``[ns, m]`` fixed orthonormal directions of :func:`near_duplicate_candidates` (the same in every run)."""
+    if ns not in _DIRECTIONS:
+        g = np.random.default_rng(20261222).standard_normal((ns, min(_SCREEN_DIRECTIONS, ns)))
+        q, _ = np.linalg.qr(g)
+        _DIRECTIONS[ns] = np.ascontiguousarray(q.astype(np.float32))
+    return _DIRECTIONS[ns]
 
 
 def segment_sums(z: np.ndarray, starts: np.ndarray, counts: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -223,6 +223,25 @@ class StringColumn:
         return StringColumn(np.concatenate(blobs) if blobs else np.zeros(0, np.uint8), np.concatenate(parts))
 
 
+try:  # a compiled row gather (the numpy fallback gives the same rows)
+    from ._build_nb import gather_rows as _gather_rows_nb
+except ImportError:  # pragma: no cover - numba is an optional extra
+    _gather_rows_nb = None
+
+
+def take_rows(src: np.ndarray, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out[:] = src[idx]`` for the rows of 2-d ``src``; returns ``out``."""
+    idx = np.asarray(idx, np.int64)
+    if idx.size and (int(idx.min()) < 0 or int(idx.max()) >= src.shape[0]):
+        raise IndexError(f"row indices must lie in [0, {src.shape[0]}), got [{int(idx.min())}, {int(idx.max())}]")
+    if _gather_rows_nb is not None and src.dtype == out.dtype and src.flags.c_contiguous \
+            and out.flags.c_contiguous:
+        _gather_rows_nb(src, idx, out)
+    else:
+        np.take(src, idx, axis=0, out=out)
+    return out
+
+
 _STRING_FIELDS = ("ids", "instruction", "subgoal", "episode_id", "source")
 _NUMERIC_FIELDS = {"step": np.int64, "created": np.float64, "hits": np.int64, "count": np.int64}
 
@@ -391,8 +410,19 @@ class EntryTable:
         return self._id_index.get(entry_id)
 
     # ------------------------------------------------------------------ whole-table operations
-    def take(self, idx: np.ndarray) -> EntryTable:
+    def take(self, idx: np.ndarray, *, z_out: np.ndarray | None = None) -> EntryTable:
+        """Rows ``idx`` as a new table; ``z_out`` (``[len(idx), dim]`` float32, not a view of ``z``) receives
+        and becomes the new ``z``, for a caller with a spare buffer (fresh pages cost more than the copy)."""
         idx = np.asarray(idx, dtype=np.int64)
+        if z_out is None:
+            z = self.z[idx]
+        else:
+            if z_out.shape != (idx.size, self.dim) or z_out.dtype != np.float32:
+                raise ValueError(f"z_out must be float32 of shape {(idx.size, self.dim)}, got {z_out.dtype} "
+                                 f"{z_out.shape}")
+            if np.shares_memory(z_out, self.z):
+                raise ValueError("z_out must not share memory with the table's z")
+            z = take_rows(self.z, idx, z_out)
         starts = self.action_offsets[idx]
         lens = self.action_offsets[idx + 1] - starts
         new_off = np.zeros(idx.size + 1, dtype=np.int64)
@@ -404,7 +434,7 @@ class EntryTable:
         else:
             acts = np.zeros(0, np.float32)
         return EntryTable(
-            z=self.z[idx],
+            z=z,
             ids=self.ids.take(idx),
             instruction=self.instruction.take(idx),
             subgoal=self.subgoal.take(idx),

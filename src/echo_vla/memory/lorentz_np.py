@@ -100,8 +100,9 @@ def centroid_from_sum(s: np.ndarray, c: float = 1.0) -> np.ndarray:
 
 
 def two_means_np(
-    x: np.ndarray, weights: np.ndarray | None = None, *, iters: int = 10, seed: int = 0, c: float = 1.0
-) -> tuple[np.ndarray, np.ndarray]:
+    x: np.ndarray, weights: np.ndarray | None = None, *, iters: int = 10, seed: int = 0, c: float = 1.0,
+    return_settled: bool = False,
+) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, bool]:
     r"""Lorentzian 2-means on numpy (mirrors ``geometry.lorentz_kmeans(x, 2, ...)``, App. B.1).
 
     k-means++ seeding (second centre drawn with probability proportional to the squared geodesic distance
@@ -109,6 +110,10 @@ def two_means_np(
     ``d_L = acosh(-c<x, mu>_L)/sqrt(c)`` is decreasing in it -- and the closed-form weighted centroid update
     (:func:`centroid_from_sum`). The tree splits thousands of nodes while it is built, where the torch
     version's per-call validation dominates. ``x [N, n+1]`` -> ``(labels [N] int64, centroids [2, n+1])``.
+
+    ``labels`` is the last assignment step's; with ``return_settled`` a third value says whether it is also
+    the plain assignment to the returned centroids (the steps stopped because no label changed, and no point
+    was moved to keep a cluster non-empty), which saves a caller that needs it one more product.
     """
     x = np.asarray(x, dtype=np.float32)
     n = x.shape[0]
@@ -125,20 +130,25 @@ def two_means_np(
     w32 = w.astype(np.float32)
     total_sum = (w32 @ x).astype(np.float64)
     x64: np.ndarray | None = None  # the float64 x that ``(w32 * labels) @ x`` casts to: cast once, not per step
+    settled = False
     for _ in range(iters):
         cf = cents.astype(np.float32)
         cf[:, 0] = -cf[:, 0]
         ip = x @ cf.T
         new = (ip[:, 1] > ip[:, 0]).astype(np.int64)
-        if new.min() == new.max():  # keep both clusters non-empty: move the worst-fitting point
+        moved = bool(new.min() == new.max())
+        if moved:  # keep both clusters non-empty: move the worst-fitting point
             far = int(np.argmin(ip[np.arange(n), new]))
             new[far] = 1 - new[far]
         changed = int((new != labels).sum())
         labels = new
         if changed == 0:
+            settled = not moved
             break
         if x64 is None:
             x64 = x.astype(np.float64)
         s1 = (w32 * labels) @ x64  # float32 * int64 is float64: the product numpy ran on the cast x
         cents = centroid_from_sum(np.stack([total_sum - s1, s1]), c)
+    if return_settled:
+        return labels, cents.astype(np.float32), settled
     return labels, cents.astype(np.float32)
