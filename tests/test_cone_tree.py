@@ -254,3 +254,18 @@ def test_take_into_a_spare_buffer_checks_it():
         t.take(np.array([0, 1]), z_out=t.z[3:5])
     with pytest.raises(IndexError, match="row indices"):
         take_rows(t.z, np.array([0, 6]), np.empty((2, DIM), np.float32))
+
+
+def test_string_column_knows_when_every_row_holds_one_string():
+    from echo_vla.memory.entry import StringColumn
+
+    assert StringColumn.from_list(["pick", "pick", "pick"]).uniform() == "pick"
+    assert StringColumn.from_list(["", ""]).uniform() == ""
+    assert StringColumn.from_list([]).uniform() == ""
+    assert StringColumn.from_list(["ab", "ba"]).uniform() is None
+    assert StringColumn.from_list(["a", "aa"]).uniform() is None
+    # one sub-goal text everywhere: every non-empty node is labelled with it
+    z, _ = synthetic_memories(600, SyntheticConfig(dim=DIM), seed=5)
+    tree = ConeTree.build(EntryTable.from_arrays(z, subgoal=["reach"] * 600), ConeTreeConfig(leaf_capacity=64,
+                                                                                          min_split_size=16))
+    assert set(tree.labels.to_list()) == {"reach"}

@@ -186,8 +186,9 @@ def test_fewer_entries_than_k_falls_back_to_the_occupied_slots(data):
     assert int(live.table.hits.sum()) == 5
 
 
+@pytest.mark.parametrize("batched", [False, True])
 @pytest.mark.parametrize("backend", ["auto", "numpy"])
-def test_searches_run_and_stay_valid_while_entries_are_inserted(data, backend):
+def test_searches_run_and_stay_valid_while_entries_are_inserted(data, backend, batched):
     z, q = data
     live = LiveConeTree.from_tree(ConeTree.build(EntryTable.from_arrays(z[:500], ids=[str(i) for i in range(500)]),
                                                  SMALL))
@@ -217,8 +218,12 @@ def test_searches_run_and_stay_valid_while_entries_are_inserted(data, backend):
     th = threading.Thread(target=reader)
     th.start()
     try:
-        for i in range(500, 2500):
-            live.insert(MemoryEntry(z=torch.from_numpy(z[i]), id=str(i)))
+        if batched:  # insert_arrays: on the numba backend runs of rows in one GIL-free kernel call
+            for a in range(500, 2500, 50):
+                live.insert_arrays(z[a:a + 50], ids=[str(i) for i in range(a, a + 50)])
+        else:
+            for i in range(500, 2500):
+                live.insert(MemoryEntry(z=torch.from_numpy(z[i]), id=str(i)))
     finally:
         done.set()
         th.join()
@@ -273,27 +278,35 @@ def test_batched_search_of_a_live_tree_matches_single_searches(data):
 
 @pytest.mark.parametrize("new_branches", [False, True])
 def test_one_call_insertion_writes_what_the_step_by_step_path_writes(data, new_branches, monkeypatch):
-    """place_and_write (descent, slot, path centroids in one kernel call) against the descent kernel followed
-    by the Python commit: the same slots, rows, counts, sums and centroids, bit for bit, through splits,
-    region moves, new branches and near-duplicates, by insert and by insert_arrays."""
+    """place_and_write (descent, slot, path centroids in one kernel call; insert_arrays: runs of them with the
+    publication and split check, place_and_write_many) against the descent kernel followed by the Python
+    commit: the same slots, rows, counts, sums and centroids, bit for bit, through splits, region moves, new
+    branches and near-duplicates, by insert and by insert_arrays."""
     pytest.importorskip("numba")
     z, _ = data
     dups = z[:40].copy()  # within dedup_dist (1e-4) of stored entries: the duplicate path
     dups[:, 1] += np.float32(1e-6)
-    views, fast_calls = [], []
+    views, fast_calls, slow_rows = [], [], []
     for fast in (True, False):
         live = LiveConeTree(z.shape[1], SMALL, new_branches=new_branches)
-        if fast:
-            orig = live._write_fast
+        if fast:  # count what the kernels wrote: insert's one call, insert_arrays' runs (all but its slow rows)
+            orig, orig_slow = live._write_fast, live._insert_slow
 
             def counting(*a, orig=orig):
                 out = orig(*a)
                 fast_calls.append(out[0] >= 0)
                 return out
 
+            def slow(*a, orig_slow=orig_slow):
+                slow_rows.append(a[1])
+                return orig_slow(*a)
+
             monkeypatch.setattr(live, "_write_fast", counting)
-        else:
+            monkeypatch.setattr(live, "_insert_slow", slow)
+        else:  # the descent kernel, then Python, for every row
             monkeypatch.setattr(live, "_write_fast", lambda *a: (-1, None))
+            monkeypatch.setattr(live, "_insert_run", lambda many, z, first, chunk, out, live=live:
+                                live._insert_rows(z, first, chunk, out))
         for i in range(600):
             live.insert(MemoryEntry(z=torch.from_numpy(z[i]), id=f"e{i}"))
         live.insert_arrays(z[600:1400], ids=[f"e{i}" for i in range(600, 1400)])
@@ -303,7 +316,8 @@ def test_one_call_insertion_writes_what_the_step_by_step_path_writes(data, new_b
         v = live.live_view()
         views.append((v, live.table.count[: len(live.table)].copy()))
     (a, ca), (b, cb) = views
-    assert sum(fast_calls) > 1000 and not all(fast_calls)  # most went through the one call, some could not
+    kernel_rows = sum(fast_calls) + 800 - len(slow_rows)
+    assert kernel_rows > 1000 and not all(fast_calls) and slow_rows  # most went through the kernels, some could not
     assert a.num_nodes == b.num_nodes and a.slot_end == b.slot_end
     np.testing.assert_array_equal(ca, cb)
     assert ca.max() > 1  # the near-duplicates were merged into stored entries

@@ -145,3 +145,36 @@ def place_and_write(centroid, c_c0, snorm, omega, cos_omega, sums, child_start, 
     slot_row[s] = row
     add_to_path(sums, centroid, snorm, c_c0, omega, cos_omega, path, ln, z, count, c, K)
     return ln, branch_at, dslot, dip, leaf
+
+
+@njit(cache=True, nogil=True)
+def place_and_write_many(centroid, c_c0, snorm, omega, cos_omega, sums, child_start, child_count, is_leaf, depth,
+                         entry_start, entry_count, entry_cap, zbuf, slot_row, zfs, zs, c, K, W, max_depth, path,
+                         scan_leaf, dup_screen, rows, counts, i0, since_check, leaf_capacity, min_split_size,
+                         check_every):
+    """:func:`place_and_write` for rows ``i0, i0+1, ...`` of ``zs`` / ``zfs``, each published on its own
+    (``entry_count[leaf] += 1`` after its slot and path are written) with the live tree's split check, in one
+    GIL-free call: a writer beside busy readers takes the GIL once per batch, not once per entry.
+
+    Stops at the first row that needs Python and returns ``(i, status, published, length, branch_at,
+    dup_slot, dup_ip, leaf)``: ``status`` 0 when every row is in (``i = len(zs)``), 1 when row ``i`` was not
+    written (``place_and_write`` returned ``leaf = -1``; the descent fields are its), 2 when row ``i`` was
+    published and its ``leaf`` is due for the Eq. 5 check (``since_check[leaf]`` already reset);
+    ``published`` counts the rows this call published."""
+    published = 0
+    for i in range(i0, zs.shape[0]):
+        ln, branch_at, dslot, dip, leaf = place_and_write(
+            centroid, c_c0, snorm, omega, cos_omega, sums, child_start, child_count, is_leaf, depth, entry_start,
+            entry_count, entry_cap, zbuf, slot_row, zfs[i], zs[i], c, K, W, max_depth, path, scan_leaf,
+            dup_screen, rows[i], counts[i])
+        if leaf < 0:
+            return i, 1, published, ln, branch_at, dslot, dip, -1
+        n = entry_count[leaf] + 1
+        entry_count[leaf] = n  # publishes the slot: after its row, its z and the path's centroids
+        published += 1
+        k = since_check[leaf] + 1
+        since_check[leaf] = k
+        if n > leaf_capacity or (n >= min_split_size and k >= check_every):
+            since_check[leaf] = 0
+            return i, 2, published, ln, branch_at, dslot, dip, leaf
+    return zs.shape[0], 0, published, 0, -1, -1, -np.inf, -1

@@ -677,6 +677,9 @@ def segment_sums(z: np.ndarray, starts: np.ndarray, counts: np.ndarray, weights:
 
 def _mode_labels(table: EntryTable, lo: np.ndarray, hi: np.ndarray) -> StringColumn:
     """The most frequent (count-weighted) sub-goal text of every node's entry range."""
+    same = table.subgoal.uniform()
+    if same is not None:  # one text (often none, as in a bank of bare vectors): no counting
+        return StringColumn.from_list([same if b > a else "" for a, b in zip(lo.tolist(), hi.tolist(), strict=True)])
     texts = table.subgoal.to_list()
     codes_of: dict[str, int] = {}
     codes = np.fromiter((codes_of.setdefault(t, len(codes_of)) for t in texts), dtype=np.int64, count=len(texts))

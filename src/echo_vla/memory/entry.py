@@ -199,6 +199,19 @@ class StringColumn:
         off = self.offsets.tolist()
         return [raw[off[i] : off[i + 1]].decode("utf-8") for i in range(len(off) - 1)]
 
+    def uniform(self) -> str | None:
+        """The one string every row holds (``""`` for an empty column), or None when they differ."""
+        n = len(self)
+        if n == 0:
+            return ""
+        lens = np.diff(self.offsets)
+        width = int(lens[0])
+        if not bool((lens == width).all()):
+            return None
+        if width and not bool((self.blob.reshape(n, width) == self.blob[:width]).all()):
+            return None
+        return self[0]
+
     def take(self, idx: np.ndarray) -> StringColumn:
         """Rows ``idx`` as a new column (vectorised byte gather, no per-string Python work)."""
         idx = np.asarray(idx, dtype=np.int64)

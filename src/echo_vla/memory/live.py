@@ -42,13 +42,13 @@ _KERNELS: list = []
 
 
 def _live_kernels() -> tuple | None:
-    """``(descend, add_to_path, place_and_write)`` of :mod:`._live_nb`, or None without numba (or when they
+    """``(descend, add_to_path, place_and_write, place_and_write_many)`` of :mod:`._live_nb`, or None without numba (or when they
     cannot build)."""
     if not _KERNELS:
         try:
-            from ._live_nb import add_to_path, descend, place_and_write
+            from ._live_nb import add_to_path, descend, place_and_write, place_and_write_many
 
-            _KERNELS.append((descend, add_to_path, place_and_write))
+            _KERNELS.append((descend, add_to_path, place_and_write, place_and_write_many))
         except ImportError:
             _KERNELS.append(None)
     return _KERNELS[0]
@@ -317,7 +317,7 @@ class LiveConeTree:
         v.child_start[0] = 1
         v.num_nodes = 1 + v.W
         self._view = v
-        self._since_check: dict[int, int] = {}
+        self._since_check = np.zeros(64, np.int64)  # per node: insertions since its last Eq. 5 check
 
     # ------------------------------------------------------------------ construction from a built tree
     @classmethod
@@ -546,27 +546,82 @@ class LiveConeTree:
         z = np.ascontiguousarray(z, dtype=np.float32)
         if z.ndim != 2 or z.shape[1] != self.dim:
             raise ValueError(f"z must be [B, {self.dim}], got shape {z.shape}")
-        checked = [self._check_z(row) for row in z]  # every row before anything is written: all or none
+        bad = np.nonzero(~np.isfinite(z).all(axis=1))[0]  # every row before anything is written: all or none
+        if bad.size:  # (what _check_z refuses: |z_s|^2 in float64 is finite iff every coordinate is)
+            raise ValueError(f"z must be a finite [{self.dim}] Lorentz vector (row {int(bad[0])} of the batch "
+                             "is not)")
         chunk = EntryTable.from_arrays(z, ids=ids, **columns)
         out = np.empty(len(z), np.int64)
+        kern = _live_kernels() if self.backend == "numba" else None
         with self._write:
             first = self.table.append(chunk)
-            for i in range(len(z)):
-                zi = checked[i]
-                row, pre = self._write_fast(zi, first + i, float(chunk.count[i]))
-                if row >= 0:
-                    self._publish(self._leaf)
-                    out[i] = row
-                    continue
-                dup = self._place(zi, None, pre)
-                if dup >= 0:  # the chunk's row stays (unreachable); its count moves to the stored entry
-                    self._merge_duplicate(dup, int(chunk.count[i]))
-                    self.table._count[first + i] = 0
-                    out[i] = dup
-                else:
-                    self._commit(zi, first + i, float(chunk.count[i]))
-                    out[i] = first + i
+            if kern is not None and len(z):
+                self._insert_run(kern[3], z, first, chunk, out)
+            else:
+                self._insert_rows(z, first, chunk, out)
         return out
+
+    def _insert_rows(self, z: np.ndarray, first: int, chunk: EntryTable, out: np.ndarray) -> None:
+        """:meth:`insert_arrays` one row at a time, as :meth:`insert` goes."""
+        for i in range(len(z)):
+            zi = self._check_z(z[i])
+            row, pre = self._write_fast(zi, first + i, float(chunk.count[i]))
+            if row >= 0:
+                self._publish(self._leaf)
+                out[i] = row
+                continue
+            self._insert_slow(zi, first + i, chunk, i, pre, out)
+
+    def _insert_slow(self, z: np.ndarray, row: int, chunk: EntryTable, i: int, pre: tuple | None,
+                     out: np.ndarray) -> None:
+        """Row ``i`` of a bulk insert that the kernel did not write: Python finishes its placement."""
+        dup = self._place(z, None, pre)
+        if dup >= 0:  # the chunk's row stays (unreachable); its count moves to the stored entry
+            self._merge_duplicate(dup, int(chunk.count[i]))
+            self.table._count[row] = 0
+            out[i] = dup
+        else:
+            self._commit(z, row, float(chunk.count[i]))
+            out[i] = row
+
+    _RUN = 16  # rows prepared in Python per kernel call: a busy reader waits for the GIL ~100 us at most
+
+    def _insert_run(self, many: Any, z: np.ndarray, first: int, chunk: EntryTable, out: np.ndarray) -> None:
+        """:meth:`insert_arrays` on the numba backend: runs of common insertions in one GIL-free kernel call
+        each (:func:`._live_nb.place_and_write_many`), Python only for the rows that need it."""
+        n = len(z)
+        z64 = np.empty((n, self.dim), np.float64)
+        zf = np.empty((n, self.dim), np.float32)
+        rows = np.arange(first, first + n, dtype=np.int64)
+        counts = chunk.count.astype(np.float64)
+        tol = self.config.dedup_dist
+        cfg = self.config
+        i = ready = 0
+        while i < n:
+            if i == ready:  # z_0 on the hyperboloid exactly as insert() computes it, a few rows at a time
+                ready = min(n, i + self._RUN)
+                for j in range(i, ready):
+                    z64[j] = self._check_z(z[j])
+                zf[i:ready] = z64[i:ready]
+                zf[i:ready, 0] = -zf[i:ready, 0]
+            v = self._view  # a split or a region move publishes a new view: re-read it for every run
+            i_stop, status, published, ln, branch_at, dslot, dip, leaf = many(
+                v.centroid, v.c_c0, v.snorm, v.omega, v.cos_omega, v.sums, v.child_start, v.child_count,
+                v.is_leaf, v.depth, v.entry_start, v.entry_count, v.entry_cap, v.zbuf, v.slot_row, zf[:ready],
+                z64[:ready], self.c, float(v.K), int(v.W) if self.new_branches else 1, int(cfg.max_depth),
+                self._path_buffer(v), tol > 0, self._dup_screen() if tol > 0 else 0.0, rows, counts, i,
+                self._since(v), int(cfg.leaf_capacity), int(cfg.min_split_size), int(self.split_check_every))
+            v.n_entries += int(published)
+            out[i: i + int(published)] = rows[i: i + int(published)]
+            if status == 0:
+                i = int(i_stop)
+                continue
+            if status == 2:  # row i_stop is in; its leaf is due for the Eq. 5 check
+                self._maybe_split(int(leaf))
+            else:  # row i_stop needs Python: a new branch, a near-duplicate candidate or a full region
+                self._insert_slow(z64[i_stop], int(rows[i_stop]), chunk, int(i_stop),
+                                  (int(ln), int(branch_at), int(dslot), float(dip)), out)
+            i = int(i_stop) + 1
 
     def _check_z(self, z: np.ndarray) -> np.ndarray:
         """``z`` as a new float64 vector with ``z_0`` recomputed on the hyperboloid; refuses a wrong shape or
@@ -606,6 +661,15 @@ class LiveConeTree:
         if self._path_buf.size < v.max_depth + 2:
             self._path_buf = np.zeros(2 * v.max_depth + 4, np.int64)
         return self._path_buf
+
+    def _since(self, v: LiveView) -> np.ndarray:
+        """The per-node counters of :meth:`_check_split`, as long as ``v``'s node buffers."""
+        need = v.centroid.shape[0]
+        if self._since_check.size < need:
+            grown = np.zeros(max(need, 2 * self._since_check.size), np.int64)
+            grown[: self._since_check.size] = self._since_check
+            self._since_check = grown
+        return self._since_check
 
     def _dup_screen(self) -> float:
         """The near-duplicate screen on ``-c <x, z>_L`` of the leaf's best match: ``d_L < tol`` iff ``-c <x,
@@ -749,8 +813,9 @@ class LiveConeTree:
     def _check_split(self, leaf: int, n: int) -> None:
         """Eq. 5 on ``leaf`` (now ``n`` entries) when it is over capacity or every ``split_check_every``
         insertions into it."""
-        k = self._since_check.get(leaf, 0) + 1
-        self._since_check[leaf] = k
+        since = self._since(self._view)
+        k = int(since[leaf]) + 1
+        since[leaf] = k
         cfg = self.config
         if n > cfg.leaf_capacity or (n >= cfg.min_split_size and k >= self.split_check_every):
             self._since_check[leaf] = 0
@@ -817,7 +882,7 @@ class LiveConeTree:
             v.slot_row[st: st + cnt] = rows[h]
             v.entry_count[t] = cnt
             v.sums[t] = (w[h] @ block[h]).astype(np.float64)
-            self._since_check[t] = 0
+            self._since(v)[t] = 0
         self._refresh(v, targets + touched)
         self._view = v
 
