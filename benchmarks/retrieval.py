@@ -6,7 +6,8 @@ Exact Lorentz kNN is maximum-inner-product search with the query's time coordina
 ``q' = (-q0, q1..qn)``: the flat, FAISS, hnswlib and usearch-IP engines index the raw vectors and search
 with ``q'``; usearch-Lorentz uses a numba-compiled ``acosh(-<x, y>_L)`` metric.
 
-Every search runs on one thread, one query at a time (the control-loop case); builds may use two threads.
+Every search runs on one thread, one query at a time (the control-loop case); builds may use two threads
+(``--build-threads``: FAISS's OpenMP threads, hnswlib's and usearch's build threads, the cone tree's BLAS).
 Writes rows ``{method, n, param, recall_at_10, p50_ms, p99_ms, build_s, dataset, run, load_1m, ...}`` to --out
 (``run``: when the row was measured; ``--merge`` keeps the rows of other sizes/datasets with their own ``run``).
 The cone tree's ``build_s`` includes its int8 leaf codes (``codes_s``), which the numba search scans; its
@@ -16,10 +17,13 @@ Two data generators (``--datasets``): ``echo`` (``SyntheticConfig()``: 4 levels,
 and ``alt`` (an independently parameterised hierarchy: 3 levels, branching 6/10/12, other spreads, noise,
 latent factors, radius 2.5 +- 0.3, another hierarchy seed). Cone-tree rows: ``cone_tree`` (the default
 ranking, ``rank="cone"``), ``cone_tree_phi`` (App. C.1's phi ranking), ``cone_tree_dist`` (distance only);
-``cone_tree_insert`` rows grow a tree built on the first 90% by single ``LiveConeTree.insert`` calls (Eq. 4):
-the first half of them alone (``inserts_per_s``), the second half from a writer thread while the main thread
-searches the growing tree (``p50_ms_during_inserts``, ``p99_ms_during_inserts``, ``inserts_per_s_with_reader``);
-then the grown tree's recall beside the fresh build's (``fresh_recall_at_10``).
+``cone_tree_insert`` rows grow a tree built on the first 90% by single-entry insertion (Eq. 4), in four quarters:
+one ``LiveConeTree.insert`` call per entry alone (``inserts_per_s``), ``insert_arrays`` batches of
+``--insert-batch`` entries alone (``inserts_per_s_batched``; each entry still placed and published on its own),
+then each of the two from a writer thread while the main thread searches the growing tree
+(``inserts_per_s_with_reader`` with ``p50_ms_during_inserts`` / ``p99_ms_during_inserts``;
+``inserts_per_s_batched_with_reader`` with ``p50_ms_during_batched_inserts`` / ``p99_...``); then the grown
+tree's recall beside the fresh build's (``fresh_recall_at_10``).
 ``faiss_ivf_hyp`` assigns vectors to their nearest centroid by the Lorentz inner product and probes the lists
 nearest the query in the same sense (``search_preassigned``); ``faiss_ivf`` is plain FAISS on the raw vectors.
 
@@ -29,6 +33,7 @@ nearest the query in the same sense (``search_preassigned``); ``faiss_ivf`` is p
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import math
@@ -104,6 +109,15 @@ def measure(search, queries: np.ndarray, gt: np.ndarray, warmup: int = 5) -> dic
             "p99_ms": round(float(np.percentile(times, 99)), 4), "queries": len(queries)}
 
 
+def build_threads(n: int):
+    """A context in which BLAS may use ``n`` threads (searches run with one: see ``main``)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(n)
+
+
 def lorentz_metric(ndim: int):
     """usearch CompiledMetric computing acosh(-<x, y>_L) with numba."""
     from numba import carray, cfunc, types
@@ -165,7 +179,8 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
 
     # ECHO cone tree
     t0 = time.perf_counter()
-    tree = ConeTree.build(EntryTable.from_arrays(z, ids=[str(i) for i in range(n)]), ConeTreeConfig(seed=0))
+    with build_threads(args.build_threads):  # as the peers' builds: --build-threads BLAS threads
+        tree = ConeTree.build(EntryTable.from_arrays(z, ids=[str(i) for i in range(n)]), ConeTreeConfig(seed=0))
     build_s = time.perf_counter() - t0  # includes the int8 leaf codes the numba search scans
     t1 = time.perf_counter()
     codes = tree.search_codes()
@@ -347,51 +362,84 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
 
 def grow(n: int, z: np.ndarray, q: np.ndarray, gt: np.ndarray, args, rows: list, fresh: dict,
          dataset: str) -> None:
-    """Build on the first 90%, insert the last 10% one ``LiveConeTree.insert`` call at a time (Eq. 4), then
-    search the grown tree; ``fresh_recall_at_10`` is the tree built over all N at the same beam width."""
+    """Build on the first 90%, insert the last 10% by single-entry insertion (Eq. 4; per-entry calls and
+    batched calls, alone and beside a reader), then search the grown tree; ``fresh_recall_at_10`` is the tree
+    built over all N at the same beam width."""
     n0 = int(round(0.9 * n))
-    base = ConeTree.build(EntryTable.from_arrays(z[:n0], ids=[str(i) for i in range(n0)]), ConeTreeConfig(seed=0))
+    with build_threads(args.build_threads):
+        base = ConeTree.build(EntryTable.from_arrays(z[:n0], ids=[str(i) for i in range(n0)]), ConeTreeConfig(seed=0))
     live = LiveConeTree.from_tree(base, reserve=n - n0)
     del base
-    entries = [MemoryEntry(z=torch.from_numpy(z[i]), id=str(i)) for i in range(n0, n)]
-    half = len(entries) // 2
-    live.insert(entries[0])
-    t0 = time.perf_counter()
-    for e in entries[1:half]:
-        live.insert(e)
-    dt = time.perf_counter() - t0
-    rate = (half - 1) / dt
-    # the second half is inserted by a writer thread while this thread searches (beam 4, default ranking)
+    # the 10% in four quarters: one insert(MemoryEntry) call per entry, then insert_arrays batches of
+    # --insert-batch entries (each still placed and published on its own by Eq. 4), each alone and then from a
+    # writer thread while this thread searches the growing tree back to back (beam 4, default ranking)
+    bounds = [int(x) for x in np.linspace(n0, n, 5).round()]
+    live.insert(MemoryEntry(z=torch.from_numpy(z[n0]), id=str(n0)))  # the kernels are loaded before timing
+    live.insert_arrays(z[n0 + 1: n0 + 2], ids=[str(n0 + 1)])
     reader = ConeTreeRetriever(live, beam_width=4, count_hits=False)
     for x in q[:5]:
         reader.search(x, K)
-    done = threading.Event()
-    t_w: list[float] = []
+    batch = int(args.insert_batch)
+    # the entries and id lists exist before the clock starts: the rates are the tree's, not MemoryEntry's
 
-    def writer() -> None:
-        t1 = time.perf_counter()
-        for e in entries[half:]:
-            live.insert(e)
-        t_w.append(time.perf_counter() - t1)
-        done.set()
+    def prepared(a: int, b: int, batched: bool) -> list:
+        if batched:
+            return [(z[s0: min(b, s0 + batch)], [str(i) for i in range(s0, min(b, s0 + batch))])
+                    for s0 in range(a, b, batch)]
+        return [MemoryEntry(z=torch.from_numpy(z[i]), id=str(i)) for i in range(a, b)]
 
-    th = threading.Thread(target=writer)
-    lat: list[float] = []
-    th.start()
-    while not done.is_set():
-        for x in q:
-            t1 = time.perf_counter_ns()
-            reader.search(x, K)
-            lat.append((time.perf_counter_ns() - t1) / 1e6)
-            if done.is_set():
-                break
-    th.join()
+    def insert_range(work: list, batched: bool) -> None:
+        if batched:
+            for zb, ids in work:
+                live.insert_arrays(zb, ids=ids)
+        else:
+            for e in work:
+                live.insert(e)
+
+    def timed(a: int, b: int, batched: bool, with_reader: bool) -> tuple[float, list[float]]:
+        a = max(a, n0 + 2)
+        work = prepared(a, b, batched)
+        if not with_reader:
+            t0 = time.perf_counter()
+            insert_range(work, batched)
+            return (b - a) / (time.perf_counter() - t0), []
+        done = threading.Event()
+        t_w: list[float] = []
+
+        def writer() -> None:
+            t1 = time.perf_counter()
+            insert_range(work, batched)
+            t_w.append(time.perf_counter() - t1)
+            done.set()
+
+        th = threading.Thread(target=writer)
+        lat: list[float] = []
+        th.start()
+        while not done.is_set():
+            for x in q:
+                t1 = time.perf_counter_ns()
+                reader.search(x, K)
+                lat.append((time.perf_counter_ns() - t1) / 1e6)
+                if done.is_set():
+                    break
+        th.join()
+        return (b - a) / t_w[0], lat
+
+    rate, _ = timed(bounds[0], bounds[1], False, False)
+    rate_b, _ = timed(bounds[1], bounds[2], True, False)
+    rate_r, lat = timed(bounds[2], bounds[3], False, True)
+    rate_br, lat_b = timed(bounds[3], bounds[4], True, True)
     during = {"p50_ms_during_inserts": round(float(np.percentile(lat, 50)), 4),
               "p99_ms_during_inserts": round(float(np.percentile(lat, 99)), 4), "searches_during_inserts": len(lat),
-              "inserts_per_s_with_reader": round((len(entries) - half) / t_w[0], 1)}
+              "inserts_per_s_with_reader": round(rate_r, 1),
+              "insert_batch": batch, "inserts_per_s_batched": round(rate_b, 1),
+              "inserts_per_s_batched_with_reader": round(rate_br, 1),
+              "p50_ms_during_batched_inserts": round(float(np.percentile(lat_b, 50)), 4),
+              "p99_ms_during_batched_inserts": round(float(np.percentile(lat_b, 99)), 4)}
     live.check()
     stats = live.stats()
-    log(f"  grew {n0} -> {n} by single inserts at {rate:,.0f} entries/s alone; with a reader searching: {during}")
+    log(f"  grew {n0} -> {n} by single inserts at {rate:,.0f} entries/s alone (insert) / {rate_b:,.0f}/s (insert_arrays "
+        f"of {batch}); with a reader searching: {during}")
     log(f"  grown tree: {stats}")
     for rank in args.ranks:
         for bw in args.beams:
@@ -439,6 +487,8 @@ def main() -> None:
     ap.add_argument("--usearch-lorentz-max-n", type=int, default=1_000_000)
     ap.add_argument("--bank-max-n", type=int, default=1_000_000, help="largest N for the bank save/open timing")
     ap.add_argument("--build-threads", type=int, default=2)
+    ap.add_argument("--insert-batch", type=int, default=64, help="entries per insert_arrays call in the batched "
+                    "quarters of the growth (each still inserted and published on its own)")
     ap.add_argument("--tmp", default=None, help="directory for the temporary bank")
     ap.add_argument("--out", default="benchmarks/results/retrieval.json")
     ap.add_argument("--merge", action="store_true", help="keep the rows of other sizes already in --out")
