@@ -347,3 +347,54 @@ def test_bad_vectors_are_refused_and_leave_the_tree_as_it_was(data):
     assert len(live) == 300
     live.check()
     np.testing.assert_array_equal(live.live_view().centroid, before)
+
+
+@pytest.mark.parametrize("backend", ["auto", "numpy"])
+def test_insert_many_builds_the_tree_insert_builds(data, backend):
+    """insert_many (stretches of rows per kernel call on numba) against one insert call per entry: the same
+    slots, entries, counts, sums and centroids, bit for bit, through splits, region moves and near-duplicates
+    (a batch keeps a merged duplicate's row, unreachable, so rows are compared through the entries' ids); the
+    entries' fields come back as they went in."""
+    z, _ = data
+    dups = z[:30].copy()
+    dups[:, 1] += np.float32(1e-6)  # within dedup_dist of stored entries
+    zz = np.concatenate([z[:1200], dups, z[1200:1300]])
+    ents = [MemoryEntry(z=torch.from_numpy(zz[i]), id=f"e{i}", subgoal=f"sg{i % 7}", step=i) for i in range(len(zz))]
+    got = []
+    for many in (False, True):
+        live = LiveConeTree(z.shape[1], SMALL, backend=backend)
+        if many:
+            rows = np.concatenate([live.insert_many(ents[a:a + 100]) for a in range(0, len(ents), 100)])
+        else:
+            rows = np.array([live.insert(e) for e in ents])
+        live.check()
+        v = live.live_view()
+        ids = live.table.ids
+        slots = [ids[int(r)] for r in v.slot_row[: v.slot_end] if r >= 0]
+        count = {ids[int(r)]: int(live.table.count[int(r)]) for r in v.slot_row[: v.slot_end] if r >= 0}
+        got.append((v, [ids[int(r)] for r in rows], slots, count, live))
+    (a, ia, sa, ca, _), (b, ib, sb, cb, lb) = got
+    assert ia == ib and sa == sb and ca == cb
+    assert max(ca.values()) > 1 and len(ca) < len(ents)  # near-copies merged into stored entries
+    for name in ("entry_start", "entry_count", "child_start", "child_count", "centroid", "sums"):
+        np.testing.assert_array_equal(getattr(a, name)[: a.num_nodes], getattr(b, name)[: b.num_nodes], err_msg=name)
+    assert lb.insert_many([]).size == 0
+    e = lb.table.entry(5)
+    assert (e.id, e.subgoal, e.step) == ("e5", "sg5", 5)
+
+
+def test_insert_many_refuses_a_bad_batch_whole(data):
+    z, _ = data
+    live = LiveConeTree(z.shape[1], SMALL)
+    live.insert_arrays(z[:50])
+    good = [MemoryEntry(z=torch.from_numpy(z[i]), id=f"g{i}") for i in range(50, 55)]
+    bad_z = z[55].copy()
+    bad_z[3] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        live.insert_many([*good, MemoryEntry(z=torch.from_numpy(bad_z), id="nan")])
+    with pytest.raises(ValueError, match="dimension"):
+        live.insert_many([*good, MemoryEntry(z=torch.zeros(5), id="short")])
+    with pytest.raises(ValueError, match="MemoryEntry"):
+        live.insert_many([*good, z[56]])
+    assert len(live) == 50
+    live.check()

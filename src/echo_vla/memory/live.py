@@ -546,16 +546,41 @@ class LiveConeTree:
         z = np.ascontiguousarray(z, dtype=np.float32)
         if z.ndim != 2 or z.shape[1] != self.dim:
             raise ValueError(f"z must be [B, {self.dim}], got shape {z.shape}")
-        bad = np.nonzero(~np.isfinite(z).all(axis=1))[0]  # every row before anything is written: all or none
-        if bad.size:  # (what _check_z refuses: |z_s|^2 in float64 is finite iff every coordinate is)
+        self._check_finite(z)
+        return self._insert_table(EntryTable.from_arrays(z, ids=ids, **columns))
+
+    def insert_many(self, entries: Sequence[MemoryEntry]) -> np.ndarray:
+        """Insert ``entries`` one after another, each by Eq. 4 and published on its own (:meth:`insert_arrays`
+        on their vectors and fields; on the numba backend stretches of them go through one GIL-free kernel
+        call, so a writer beside busy readers takes the GIL once per stretch, not once per entry). Returns each
+        entry's row (a duplicate's: the stored one). A batch holding anything but a ``MemoryEntry`` of the
+        tree's dimension with a finite ``z`` is refused whole, before any entry is inserted."""
+        entries = list(entries)
+        for e in entries:
+            if not isinstance(e, MemoryEntry):
+                raise ValueError(f"insert_many expects MemoryEntry objects, got {type(e).__name__}")
+        chunk = EntryTable.from_entries(entries, dim=self.dim)  # refuses a z of another dimension by its id
+        self._check_finite(chunk.z)
+        return self._insert_table(chunk)
+
+    def _check_finite(self, z: np.ndarray) -> None:
+        """Refuse a batch in which a row is not finite (what :meth:`_check_z` refuses: ``|z_s|^2`` in float64 is
+        finite iff every coordinate is), before anything is written: all or none."""
+        bad = np.nonzero(~np.isfinite(z).all(axis=1))[0]
+        if bad.size:
             raise ValueError(f"z must be a finite [{self.dim}] Lorentz vector (row {int(bad[0])} of the batch "
                              "is not)")
-        chunk = EntryTable.from_arrays(z, ids=ids, **columns)
+
+    def _insert_table(self, chunk: EntryTable) -> np.ndarray:
+        """Append ``chunk`` to the table and insert its rows one after another (Eq. 4)."""
+        z = chunk.z
         out = np.empty(len(z), np.int64)
+        if not len(z):
+            return out
         kern = _live_kernels() if self.backend == "numba" else None
         with self._write:
             first = self.table.append(chunk)
-            if kern is not None and len(z):
+            if kern is not None:
                 self._insert_run(kern[3], z, first, chunk, out)
             else:
                 self._insert_rows(z, first, chunk, out)
