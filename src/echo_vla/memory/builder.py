@@ -353,8 +353,8 @@ class TreeBuilder:
                 owned = owned or nxt == 0
                 if bufs[nxt].shape == self.table.z.shape:
                     self._spare = bufs[nxt]  # freeze lays the entries out in it: its pages are faulted in
-            na = _partition_into(seg, mask, bufs[nxt][lo:hi])
             child = bufs[nxt][lo:hi]
+            na = _partition_into(seg, mask, child)
             rows = node.rows
             node.rows = None
             # children sums from one product; the other is the parent's minus it
