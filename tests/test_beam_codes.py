@@ -89,6 +89,8 @@ def test_code_scan_returns_the_plain_scans_hits(case, rank):
                 c = beam_search_numpy(tree, x, k, beam_width=bw, rank=rank, trace=True)
                 np.testing.assert_array_equal(a[0], b[0])
                 np.testing.assert_array_equal(a[0], c[0])
+                np.testing.assert_array_equal(a[3], tree.table.z[a[0]])  # the kernel's copy of the hits' z
+                np.testing.assert_array_equal(b[3], tree.table.z[a[0]])
                 np.testing.assert_allclose(a[1], c[1], rtol=1e-9)
                 assert a[2]["leaves"] == c[2]["leaves"] and a[2]["candidates"] == c[2]["candidates"]
                 for da, dc in zip(a[2]["depths"], c[2]["depths"], strict=True):

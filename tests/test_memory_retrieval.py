@@ -96,6 +96,40 @@ def test_scores_vectors_and_trace_are_consistent(tree, queries):
     assert sum(first["selected"]) == min(3, len(key))
 
 
+def test_search_result_is_a_four_field_record_with_float32_tensors(tree, queries):
+    """scores and vectors come back as float32 tensors (built on first read from the search's arrays), the
+    result unpacks and slices like the named tuple it replaced, and survives pickling; both backends, one
+    query and a batch, give the hits' stored z as vectors."""
+    import pickle
+
+    backends = ["numpy"] + (["numba"] if ConeTreeRetriever(tree).backend == "numba" else [])
+    for backend in backends:
+        r = ConeTreeRetriever(tree, beam_width=3, count_hits=False, backend=backend)
+        for q in (queries[1], queries[:3]):
+            res = r.search(q, 4)
+            assert res.scores.dtype == torch.float32 and res.vectors.dtype == torch.float32
+            assert res.scores is res.scores and res.vectors is res.vectors  # built once
+            for b, hits in enumerate(res.entries):
+                np.testing.assert_array_equal(res.vectors[b].numpy(), tree.table.z[hits.rows])
+            entries, scores, trace, vectors = res
+            assert entries is res.entries and scores is res.scores and vectors is res.vectors
+            assert len(res) == 4 and res[1] is res.scores and res[:3][2] is res.trace
+            back = pickle.loads(pickle.dumps(res))
+            assert torch.equal(back.scores, res.scores) and torch.equal(back.vectors, res.vectors)
+            assert back.entries[0].ids == res.entries[0].ids
+            assert "SearchResult(" in repr(res)
+
+
+def test_bad_first_coordinate_is_rejected(tree):
+    """The time coordinate is not read by the beam search (it recomputes it from the spatial part), but a
+    NaN there is still refused: the query check covers every coordinate."""
+    r = ConeTreeRetriever(tree)
+    q = np.zeros(tree.dim, np.float32)
+    q[0] = float("nan")
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        r.search(q, 3)
+
+
 def test_batched_search_matches_single(tree, queries):
     r = ConeTreeRetriever(tree, beam_width=3, count_hits=False)
     batch = r.search(queries[:4], 6)

@@ -129,10 +129,13 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
     contained-first then by centroid distance (``rank="cone"``). With ``use_codes`` the leaves are scanned on
     ``codes``/``scale``/``slack``/``x0``/``leaf_mu`` (:class:`.beam.LeafCodes`; ``qs = qf[1:]``, ``qn = |qs|``).
 
-    Returns (rows [<=k] nearest first, their distances, leaves, trace_nodes, trace_phi, trace_omega,
-    trace_inside, trace_sel, depth_end, candidates, fallback); with ``fallback`` (the leaves hold fewer than k
-    entries) rows/distances are unset. ``trace_phi`` is ``acos`` of ``cos(phi)`` clipped to ``1e-6`` from
-    +-1, as ``beam_search_numpy`` records it."""
+    Returns ``(rows [<=k] nearest first, their similarities exp(-d_L) (float64), their z rows [<=k, n+1],
+    trace [5, T], info)``: ``trace`` holds, per scored node, its id, ``cos(phi)``, ``omega``, inside (0/1) and
+    selected (0/1) (:func:`.beam.trace_depths` reads it); ``info`` is ``[candidates, fallback, D,
+    depth_end[D], leaves...]``. Five arrays, not one per field: each returned array costs the caller about a
+    microsecond to box and free. With ``fallback`` (the leaves hold fewer than k entries) rows, similarities
+    and vectors are unset. The hits' rows are copied here because the caller returns them
+    (``SearchResult.vectors``) and they are in cache now."""
     dim = qf.shape[0]
     cap = bw * max_children
     beam = np.empty(bw, np.int64)
@@ -144,11 +147,7 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
     keys = np.empty(cap, np.float64)
     coss = np.empty(cap, np.float64)
     cips = np.empty(max(max_children, 1), np.float32)
-    t_nodes = np.empty(cap * (max_depth + 1), np.int64)
-    t_phi = np.empty(cap * (max_depth + 1), np.float64)
-    t_omega = np.empty(cap * (max_depth + 1), np.float64)
-    t_in = np.zeros(cap * (max_depth + 1), np.bool_)
-    t_sel = np.zeros(cap * (max_depth + 1), np.bool_)
+    tr = np.empty((5, cap * (max_depth + 1)), np.float64)  # per scored node: id, cos(phi), omega, inside, selected
     depth_end = np.empty(max_depth + 2, np.int64)
     tpos = 0
     nd = 0
@@ -184,13 +183,14 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
         nb = min(bw, m)
         for i in range(m):
             j = cand[i]
-            t_nodes[tpos + i] = j
-            t_phi[tpos + i] = math.acos(min(max(coss[i], -1.0 + 1e-6), 1.0 - 1e-6))
-            t_omega[tpos + i] = omega[j]
-            t_in[tpos + i] = coss[i] >= cos_omega[j]
+            tr[0, tpos + i] = j
+            tr[1, tpos + i] = coss[i]
+            tr[2, tpos + i] = omega[j]
+            tr[3, tpos + i] = 1.0 if coss[i] >= cos_omega[j] else 0.0
+            tr[4, tpos + i] = 0.0
         for i in range(nb):
             beam[i] = cand[order[i]]
-            t_sel[tpos + order[i]] = True
+            tr[4, tpos + order[i]] = 1.0
         tpos += m
         depth_end[nd] = tpos
         nd += 1
@@ -285,8 +285,18 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
         order = np.argsort(dist, kind="mergesort")
         top_row = top_row[order]
         dist = dist[order]
-    return (top_row[:kk], dist, leaves[:nl], t_nodes[:tpos], t_phi[:tpos], t_omega[:tpos], t_in[:tpos],
-            t_sel[:tpos], depth_end[:nd], total, fallback)
+    sim = np.exp(-dist)
+    vec = np.empty((kk, dim), np.float32)
+    if not fallback:
+        for s in range(kk):
+            vec[s] = z[top_row[s]]
+    info = np.empty(3 + nd + nl, np.int64)
+    info[0] = total
+    info[1] = 1 if fallback else 0
+    info[2] = nd
+    info[3:3 + nd] = depth_end[:nd]
+    info[3 + nd:] = leaves[:nl]
+    return top_row[:kk], sim, vec, tr[:, :tpos], info
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # no zero-division checks (scale is never 0): ~10% faster, same bits

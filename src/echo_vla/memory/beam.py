@@ -268,13 +268,14 @@ def beam_search_numpy(tree: TreeView, q: np.ndarray, k: int, *, beam_width: int,
     return rows, scores, tr
 
 
-def trace_depths(nodes: np.ndarray, phi: np.ndarray, omega: np.ndarray, inside: np.ndarray, selected: np.ndarray,
-                 depth_end: np.ndarray) -> list[dict]:
-    """The per-depth records of a search trace from the kernel's flat arrays (``depth_end[d]`` ends depth
-    ``d + 1``): ``{"depth", "nodes", "phi", "omega", "inside", "selected"}`` lists, as
-    :func:`beam_search_numpy` records them."""
-    nodes_l, phi_l, omega_l = nodes.tolist(), phi.tolist(), omega.tolist()
-    inside_l, sel_l = inside.tolist(), selected.tolist()
+def trace_depths(tr: np.ndarray, depth_end: np.ndarray) -> list[dict]:
+    """The per-depth records of a search trace from the kernel's ``tr [5, T]`` (per scored node: id,
+    ``cos(phi)``, ``omega``, inside, selected) and ``depth_end`` (``depth_end[d]`` ends depth ``d + 1``):
+    ``{"depth", "nodes", "phi", "omega", "inside", "selected"}`` lists, as :func:`beam_search_numpy` records
+    them; ``phi`` is ``acos`` of ``cos(phi)`` clipped to ``1e-6`` from +-1, the same expression as there."""
+    phi = np.arccos(np.clip(tr[1], -1.0 + 1e-6, 1.0 - 1e-6))
+    nodes_l, phi_l, omega_l = tr[0].astype(np.int64).tolist(), phi.tolist(), tr[2].tolist()
+    inside_l, sel_l = (tr[3] != 0).tolist(), (tr[4] != 0).tolist()
     depths, a = [], 0
     for d, b in enumerate(depth_end.tolist(), 1):
         depths.append({"depth": d, "nodes": nodes_l[a:b], "phi": phi_l[a:b], "omega": omega_l[a:b],
@@ -361,8 +362,9 @@ class SearchTrace(dict):
 
 
 def beam_search_kernel(kernel: Any, tree: TreeView, q: np.ndarray, k: int, *, beam_width: int, rank: str,
-                       trace: bool) -> tuple[np.ndarray, np.ndarray, dict]:
-    """:func:`beam_search_numpy` run by the numba ``kernel`` (:mod:`._beam_nb`): the same hits and trace.
+                       trace: bool) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
+    """:func:`beam_search_numpy` run by the numba ``kernel`` (:mod:`._beam_nb`): the same hits and trace, and
+    the hits' rows of ``tree.table.z`` as a fourth value (``[k', n+1]`` float32, copied by the kernel).
 
     A tree with a ``search_codes()`` method (a frozen :class:`~echo_vla.memory.tree.ConeTree`) is scanned on
     its int8 :class:`LeafCodes` with an exact re-score; a live view on ``z``."""
@@ -376,16 +378,17 @@ def beam_search_kernel(kernel: Any, tree: TreeView, q: np.ndarray, k: int, *, be
     lc = get_codes() if get_codes is not None else None
     use = lc is not None
     lc = lc if use else _NO_CODES
-    rows, dist, leaves, t_nodes, t_phi, t_omega, t_in, t_sel, depth_end, total, fallback = kernel(
+    z = tree.table.z
+    rows, scores, vec, tr, info = kernel(
         tree.centroid, tree.c_c0, tree.snorm, tree.omega, tree.cos_omega, tree.child_start, tree.child_count,
-        tree.is_leaf, tree.entry_start, tree.entry_count, tree.table.z, qf, q0, c, beam_width, k, tree.max_fanout,
+        tree.is_leaf, tree.entry_start, tree.entry_count, z, qf, q0, c, beam_width, k, tree.max_fanout,
         tree.max_depth, RANK_MODES[rank], lc.codes, lc.scale, lc.slack, lc.x0, lc.leaf_mu, qs, math.sqrt(qn2) * (1.0 + 1e-4),
         use)
+    total, fallback, nd = info[:3].tolist()
     if fallback:
-        rows, scores = rank_by_distance(tree.table.z, fallback_rows(tree, qf, k), q, c)
-    else:
-        scores = np.exp(-dist)
-    base = {"depths": [], "leaves": leaves.tolist(), "candidates": int(total), "beam_width": beam_width,
+        rows, scores = rank_by_distance(z, fallback_rows(tree, qf, k), q, c)
+        vec = z[rows]
+    base = {"depths": [], "leaves": info[3 + nd:].tolist(), "candidates": total, "beam_width": beam_width,
             "fallback": bool(fallback)}
-    raw = (t_nodes, t_phi, t_omega, t_in, t_sel, depth_end) if trace and t_nodes.size else None
-    return rows, scores, SearchTrace(base, raw)
+    raw = (tr, info[3:3 + nd]) if trace and tr.shape[1] else None
+    return rows, scores, SearchTrace(base, raw), vec

@@ -11,7 +11,7 @@ import time
 import uuid
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
@@ -75,21 +75,70 @@ class MemoryEntry:
     __hash__ = None  # type: ignore[assignment]  # mutable record
 
 
-class SearchResult(NamedTuple):
+def _as_tensor(a: Tensor | np.ndarray | None) -> Tensor | None:
+    """A float32 tensor of ``a`` (no copy where ``a`` is already a writable C-contiguous float32 array)."""
+    if a is None or isinstance(a, Tensor):
+        return a
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    if not a.flags.writeable:  # torch.from_numpy warns on read-only memory: hand it a copy
+        a = a.copy()
+    return torch.from_numpy(a)
+
+
+class SearchResult:
     """What every retriever's ``search(query, k)`` returns, always batched (as FAISS's ``search``): a single
     query ``[n+1]`` is a batch of one.
 
     For ``B`` queries: ``entries`` a list of ``B`` :class:`EntryList` (best first), ``scores [B, k']``
-    (similarity in (0, 1], higher is better), ``trace`` a list of ``B`` dicts (the cone tree lists its
-    visited nodes per depth), ``vectors [B, k', n+1]`` the stored ``z`` of the hits (so callers need not
-    stack ``entries``), or None where a retriever cannot give them. ``k' = min(k, N)`` for every query.
-    ``entries, scores, trace = result[:3]`` and attribute access both work.
+    (similarity in (0, 1], higher is better; a float32 tensor), ``trace`` a list of ``B`` dicts (the cone
+    tree lists its visited nodes per depth), ``vectors [B, k', n+1]`` the stored ``z`` of the hits as a float32
+    tensor (so callers need not stack ``entries``), or None where a retriever cannot give them.
+    ``k' = min(k, N)`` for every query. ``entries, scores, trace = result[:3]``, unpacking into four names,
+    and attribute access all work.
+
+    ``scores`` and ``vectors`` may be given as numpy arrays: each becomes a tensor when first read. A
+    control-loop search whose caller reads only ``entries`` (the retrieval benchmark, an id lookup) then
+    never pays for two tensor constructions (~8 us of a ~130 us search at 1e5 memories, BENCHMARKS.md).
     """
 
-    entries: list[EntryList]
-    scores: Tensor
-    trace: list[dict]
-    vectors: Tensor | None = None
+    __slots__ = ("entries", "trace", "_scores", "_vectors")
+
+    def __init__(self, entries: list[EntryList], scores: Tensor | np.ndarray, trace: list[dict],
+                 vectors: Tensor | np.ndarray | None = None) -> None:
+        self.entries = entries
+        self.trace = trace
+        self._scores = scores
+        self._vectors = vectors
+
+    @property
+    def scores(self) -> Tensor:
+        s = self._scores
+        if not isinstance(s, Tensor):
+            s = self._scores = _as_tensor(s)
+        return s
+
+    @property
+    def vectors(self) -> Tensor | None:
+        v = self._vectors
+        if v is not None and not isinstance(v, Tensor):
+            v = self._vectors = _as_tensor(v)
+        return v
+
+    def __iter__(self) -> Iterator[Any]:
+        return iter((self.entries, self.scores, self.trace, self.vectors))
+
+    def __len__(self) -> int:
+        return 4
+
+    def __getitem__(self, i: int | slice) -> Any:
+        return tuple(self)[i]
+
+    def __repr__(self) -> str:
+        return (f"SearchResult(entries={self.entries!r}, scores={self.scores!r}, trace={self.trace!r}, "
+                f"vectors={self.vectors!r})")
+
+    def __reduce__(self) -> tuple:
+        return SearchResult, tuple(self)
 
     @classmethod
     def stack(cls, entries: list[EntryList], scores: list[np.ndarray], trace: list[dict],
@@ -102,7 +151,7 @@ class SearchResult(NamedTuple):
             sc, vec = np.stack(scores), np.stack(vectors)
         else:
             sc, vec = np.zeros((0, 0)), np.zeros((0, 0, dim), np.float32)
-        return cls(entries, torch.from_numpy(sc.astype(np.float32, copy=False)), trace, torch.from_numpy(vec))
+        return cls(entries, sc, trace, vec)
 
 
 class EntryList(Sequence):

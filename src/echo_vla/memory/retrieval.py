@@ -61,14 +61,19 @@ def _as_query(query: Tensor | np.ndarray, dim: int) -> np.ndarray:
         q = np.asarray(query, dtype=np.float32)
     if q.ndim not in (1, 2) or q.shape[-1] != dim:
         raise ValueError(f"query must be [{dim}] or [B, {dim}], got shape {tuple(q.shape)}")
-    # q . q in float64 (it cannot overflow there) is finite iff every coordinate is: for one query ~2 us where
-    # np.isfinite(q).all() costs ~5; above float32's range the search's own |q_s|^2 would be inf
-    q64 = q.astype(np.float64)
-    n2 = float(q64 @ q64) if q.ndim == 1 else float(np.einsum("ij,ij->i", q64, q64).max(initial=0.0))
+    # |q|^2 in float32, the precision the search works in, is finite iff every coordinate is finite and the
+    # search's own |q_s|^2 cannot overflow (~1 us for one query; a float64 copy and check took ~3)
+    if q.ndim == 1:
+        n2 = float(np.vdot(q, q))  # vdot raises no floating-point warning on overflow
+    else:
+        with np.errstate(over="ignore", invalid="ignore"):
+            n2 = float(np.einsum("ij,ij->i", q, q).max(initial=0.0))
     if not math.isfinite(n2):
-        raise ValueError("query contains NaN or Inf")
-    if n2 > _F32_MAX:
-        raise ValueError(f"query is too large for float32 Lorentz arithmetic: |q|^2 = {n2:.3g} > {_F32_MAX:.3g}")
+        q64 = q.astype(np.float64)  # only to name the problem
+        if not np.isfinite(q64).all():
+            raise ValueError("query contains NaN or Inf")
+        big = float(np.einsum("...i,...i->...", q64, q64).max(initial=0.0))
+        raise ValueError(f"query is too large for float32 Lorentz arithmetic: |q|^2 = {big:.3g} > {_F32_MAX:.3g}")
     return q[None] if q.ndim == 1 else q
 
 
@@ -199,19 +204,35 @@ class ConeTreeRetriever:
         tree = self.tree  # one read: the whole search sees one version
         k = _check_k(k)
         qs = _as_query(query, tree.dim)
-        rows_list, scores_list, traces = [], [], []
+        live = isinstance(tree, LiveView)  # rows are slots of the view: the live tree maps them to entries
+        if len(qs) == 1 and not live:  # the control-loop case, without the batch's lists
+            rows, scores, tr, vec = self._search_one(tree, qs[0], k)
+            table = tree.table
+            if self.count_hits:
+                table.hits[rows] += 1
+            return SearchResult([EntryList(table, rows)], scores[None], [tr], vec[None])
+        rows_list, scores_list, traces, vectors = [], [], [], []
         for q in qs:
-            rows, scores, tr = self._search_one(tree, q, k)
+            rows, scores, tr, vec = self._search_one(tree, q, k)
             rows_list.append(rows)
             scores_list.append(scores)
             traces.append(tr)
-        if isinstance(tree, LiveView):  # rows are slots of the view: the live tree maps them to entries
+            vectors.append(vec)
+        if live:
             return tree.owner.finish_search(tree, rows_list, scores_list, traces, self.count_hits)
-        return _finish(tree.table, rows_list, scores_list, traces, self.count_hits)
+        table = tree.table
+        if self.count_hits:
+            for rows in rows_list:
+                table.hits[rows] += 1
+        return SearchResult.stack([EntryList(table, rows) for rows in rows_list], scores_list, traces, vectors,
+                                  table.dim)
 
-    def _search_one(self, tree: TreeView, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict]:
+    def _search_one(self, tree: TreeView, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
+        """One query's (rows, similarities, trace, the rows of ``tree.table.z``)."""
         if self._kernel is None or len(tree) == 0:
-            return beam_search_numpy(tree, q, k, beam_width=self.beam_width, rank=self.rank, trace=self.trace)
+            rows, scores, tr = beam_search_numpy(tree, q, k, beam_width=self.beam_width, rank=self.rank,
+                                                 trace=self.trace)
+            return rows, scores, tr, tree.table.z[rows]
         return beam_search_kernel(self._kernel, tree, q, k, beam_width=self.beam_width, rank=self.rank,
                                   trace=self.trace)
 
