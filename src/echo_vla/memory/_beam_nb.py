@@ -123,11 +123,12 @@ def _dots(a, lo, hi, x, out):
 
 @njit(cache=True, nogil=True, fastmath=_FM)
 def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_count, is_leaf, entry_start, entry_count,
-                z, qf, q0, c, bw, k, max_children, max_depth, mode, codes, scale, slack, x0, leaf_mu, qs, qn,
-                use_codes):
+                z, q, qn2, c, bw, k, max_children, max_depth, mode, codes, scale, slack, x0, leaf_mu, use_codes):
     """``mode``: 0 ranks children contained-first then by ``phi`` (App. C.1), 1 by centroid distance, 2
     contained-first then by centroid distance (``rank="cone"``). With ``use_codes`` the leaves are scanned on
-    ``codes``/``scale``/``slack``/``x0``/``leaf_mu`` (:class:`.beam.LeafCodes`; ``qs = qf[1:]``, ``qn = |qs|``).
+    ``codes``/``scale``/``slack``/``x0``/``leaf_mu`` (:class:`.beam.LeafCodes`). ``q [n+1]`` is the query and
+    ``qn2`` its ``|q_s|^2`` as numpy's float32 dot gives it (so that both backends put the same ``q_0`` on the
+    hyperboloid); the time-flipped query is made here.
 
     Returns ``(rows [<=k] nearest first, their similarities exp(-d_L) (float64), their z rows [<=k, n+1],
     trace [5, T], info)``: ``trace`` holds, per scored node, its id, ``cos(phi)``, ``omega``, inside (0/1) and
@@ -136,7 +137,13 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
     microsecond to box and free. With ``fallback`` (the leaves hold fewer than k entries) rows, similarities
     and vectors are unset. The hits' rows are copied here because the caller returns them
     (``SearchResult.vectors``) and they are in cache now."""
-    dim = qf.shape[0]
+    dim = q.shape[0]
+    q0 = math.sqrt(1.0 / c + qn2)
+    qf = q.copy()
+    qf[0] = -q0
+    qs = np.empty(dim - 1, np.float32)
+    qs[:] = q[1:]
+    qn = math.sqrt(qn2) * (1.0 + 1e-4)
     cap = bw * max_children
     beam = np.empty(bw, np.int64)
     beam[0] = 0

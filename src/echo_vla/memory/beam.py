@@ -369,11 +369,10 @@ def beam_search_kernel(kernel: Any, tree: TreeView, q: np.ndarray, k: int, *, be
     A tree with a ``search_codes()`` method (a frozen :class:`~echo_vla.memory.tree.ConeTree`) is scanned on
     its int8 :class:`LeafCodes` with an exact re-score; a live view on ``z``."""
     c = tree.c
-    qf = q.copy()
-    qs = np.ascontiguousarray(q[1:])
-    qn2 = float(qs @ qs)
-    q0 = math.sqrt(1.0 / c + qn2)
-    qf[0] = -q0
+    if not q.flags.c_contiguous:
+        q = np.ascontiguousarray(q)
+    qs = q[1:]
+    qn2 = float(qs.dot(qs))  # the same float32 BLAS dot as numpy's `qs @ qs`, without the gufunc machinery
     get_codes = getattr(tree, "search_codes", None)
     lc = get_codes() if get_codes is not None else None
     use = lc is not None
@@ -381,11 +380,12 @@ def beam_search_kernel(kernel: Any, tree: TreeView, q: np.ndarray, k: int, *, be
     z = tree.table.z
     rows, scores, vec, tr, info = kernel(
         tree.centroid, tree.c_c0, tree.snorm, tree.omega, tree.cos_omega, tree.child_start, tree.child_count,
-        tree.is_leaf, tree.entry_start, tree.entry_count, z, qf, q0, c, beam_width, k, tree.max_fanout,
-        tree.max_depth, RANK_MODES[rank], lc.codes, lc.scale, lc.slack, lc.x0, lc.leaf_mu, qs, math.sqrt(qn2) * (1.0 + 1e-4),
-        use)
+        tree.is_leaf, tree.entry_start, tree.entry_count, z, q, qn2, c, beam_width, k, tree.max_fanout,
+        tree.max_depth, RANK_MODES[rank], lc.codes, lc.scale, lc.slack, lc.x0, lc.leaf_mu, use)
     total, fallback, nd = info[:3].tolist()
     if fallback:
+        qf = q.copy()
+        qf[0] = -math.sqrt(1.0 / c + qn2)
         rows, scores = rank_by_distance(z, fallback_rows(tree, qf, k), q, c)
         vec = z[rows]
     base = {"depths": [], "leaves": info[3 + nd:].tolist(), "candidates": total, "beam_width": beam_width,
