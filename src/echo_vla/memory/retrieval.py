@@ -96,13 +96,16 @@ def _resolve_tree(source: Any) -> ConeTree:
 
 
 def _finish(table: EntryTable, rows_list: list[np.ndarray], scores_list: list[np.ndarray],
-            traces: list[dict], count_hits: bool) -> SearchResult:
-    """Assemble the batched SearchResult from per-query rows and scores."""
+            traces: list[dict], count_hits: bool, vectors: list[np.ndarray] | None = None) -> SearchResult:
+    """Assemble the batched SearchResult from per-query rows and scores; ``vectors`` are the hits' rows of
+    ``table.z`` where the search already has them (else they are gathered here)."""
     if count_hits:
         for rows in rows_list:
             table.hits[rows] += 1
-    return SearchResult.stack([EntryList(table, rows) for rows in rows_list], scores_list, traces,
-                              [table.z[rows] for rows in rows_list], table.dim)
+    if vectors is None:
+        vectors = [table.z[rows] for rows in rows_list]
+    return SearchResult.stack([EntryList(table, rows) for rows in rows_list], scores_list, traces, vectors,
+                              table.dim)
 
 
 _KERNEL: list = []
@@ -204,13 +207,9 @@ class ConeTreeRetriever:
         tree = self.tree  # one read: the whole search sees one version
         k = _check_k(k)
         qs = _as_query(query, tree.dim)
-        live = isinstance(tree, LiveView)  # rows are slots of the view: the live tree maps them to entries
-        if len(qs) == 1 and not live:  # the control-loop case, without the batch's lists
+        if len(qs) == 1 and not isinstance(tree, LiveView):  # the control-loop case: ~3 us less than the loop
             rows, scores, tr, vec = self._search_one(tree, qs[0], k)
-            table = tree.table
-            if self.count_hits:
-                table.hits[rows] += 1
-            return SearchResult([EntryList(table, rows)], scores[None], [tr], vec[None])
+            return _finish(tree.table, [rows], [scores], [tr], self.count_hits, [vec])
         rows_list, scores_list, traces, vectors = [], [], [], []
         for q in qs:
             rows, scores, tr, vec = self._search_one(tree, q, k)
@@ -218,14 +217,9 @@ class ConeTreeRetriever:
             scores_list.append(scores)
             traces.append(tr)
             vectors.append(vec)
-        if live:
-            return tree.owner.finish_search(tree, rows_list, scores_list, traces, self.count_hits)
-        table = tree.table
-        if self.count_hits:
-            for rows in rows_list:
-                table.hits[rows] += 1
-        return SearchResult.stack([EntryList(table, rows) for rows in rows_list], scores_list, traces, vectors,
-                                  table.dim)
+        if isinstance(tree, LiveView):  # rows are slots of the view: the live tree maps them to entries
+            return tree.owner.finish_search(tree, rows_list, scores_list, traces, self.count_hits, vectors)
+        return _finish(tree.table, rows_list, scores_list, traces, self.count_hits, vectors)
 
     def _search_one(self, tree: TreeView, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
         """One query's (rows, similarities, trace, the rows of ``tree.table.z``)."""
