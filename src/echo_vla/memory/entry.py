@@ -7,6 +7,8 @@ that a search touches only arrays and builds ``MemoryEntry`` objects for its ``k
 
 from __future__ import annotations
 
+import mmap
+import os
 import time
 import uuid
 from collections.abc import Iterable, Iterator, Sequence
@@ -17,12 +19,28 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["MemoryEntry", "SearchResult", "EntryList", "StringColumn", "EntryTable", "new_entry_id"]
+__all__ = ["MemoryEntry", "SearchResult", "EntryList", "StringColumn", "EntryTable", "new_entry_id", "new_entry_ids",
+           "take_rows", "is_mapped"]
 
 
 def new_entry_id() -> str:
     """A fresh stable entry id (32 hex characters)."""
     return uuid.uuid4().hex
+
+
+_HEX = np.frombuffer(b"0123456789abcdef", np.uint8)
+
+
+def new_entry_ids(n: int) -> StringColumn:
+    """``n`` fresh ids in the form of :func:`new_entry_id` (random UUID version 4 as 32 hex characters), made
+    as one byte matrix: 1e7 of them in about a second instead of ~50 s of ``uuid.uuid4()`` calls."""
+    raw = np.frombuffer(os.urandom(16 * n), np.uint8).reshape(n, 16).copy()
+    raw[:, 6] = (raw[:, 6] & 0x0F) | 0x40  # version 4
+    raw[:, 8] = (raw[:, 8] & 0x3F) | 0x80  # RFC 4122 variant
+    hexed = np.empty((n, 32), np.uint8)
+    hexed[:, 0::2] = _HEX[raw >> 4]
+    hexed[:, 1::2] = _HEX[raw & 0x0F]
+    return StringColumn(hexed.reshape(-1), np.arange(n + 1, dtype=np.int64) * 32)
 
 
 @dataclass(eq=False)
@@ -262,8 +280,17 @@ class StringColumn:
         return self[0]
 
     def take(self, idx: np.ndarray) -> StringColumn:
-        """Rows ``idx`` as a new column (vectorised byte gather, no per-string Python work)."""
+        """Rows ``idx`` as a new column (vectorised byte gather, no per-string Python work; strings of one
+        width, such as entry ids, are gathered as the rows of a byte matrix, without an index per byte)."""
         idx = np.asarray(idx, dtype=np.int64)
+        n = len(self)
+        if n and idx.size and self.blob.size == n * int(self.offsets[1]) and self.blob.size:
+            width = int(self.offsets[1])
+            if bool((np.diff(self.offsets) == width).all()):
+                if int(idx.min()) < -n or int(idx.max()) >= n:
+                    raise IndexError(f"row indices must lie in [0, {n})")
+                blob = self.blob.reshape(n, width)[idx].reshape(-1)
+                return StringColumn(blob, np.arange(idx.size + 1, dtype=np.int64) * width)
         starts = self.offsets[idx]
         lens = self.offsets[idx + 1] - starts
         new_off = np.zeros(idx.size + 1, dtype=np.int64)
@@ -291,16 +318,49 @@ except ImportError:  # pragma: no cover - numba is an optional extra
     _gather_rows_nb = None
 
 
-def take_rows(src: np.ndarray, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """``out[:] = src[idx]`` for the rows of 2-d ``src``; returns ``out``."""
-    idx = np.asarray(idx, np.int64)
-    if idx.size and (int(idx.min()) < 0 or int(idx.max()) >= src.shape[0]):
-        raise IndexError(f"row indices must lie in [0, {src.shape[0]}), got [{int(idx.min())}, {int(idx.max())}]")
+def _gather(src: np.ndarray, idx: np.ndarray, out: np.ndarray) -> None:
     if _gather_rows_nb is not None and src.dtype == out.dtype and src.flags.c_contiguous \
             and out.flags.c_contiguous:
         _gather_rows_nb(src, idx, out)
     else:
         np.take(src, idx, axis=0, out=out)
+
+
+# the rows a memory-mapped gather reads at once: 256k rows of 513 float32 are 0.5 GB
+_MAPPED_CHUNK = 1 << 18
+
+
+def is_mapped(a: np.ndarray) -> bool:
+    """Whether ``a`` is (a view of) a memory-mapped file (``np.ascontiguousarray`` of a memmap is a plain
+    ndarray whose ``base`` is the map)."""
+    b: Any = a
+    while b is not None:
+        if isinstance(b, np.memmap | mmap.mmap):
+            return True
+        b = getattr(b, "base", None)
+    return False
+
+
+def take_rows(src: np.ndarray, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out[:] = src[idx]`` for the rows of 2-d ``src``; returns ``out``.
+
+    A memory-mapped ``src`` (a tree too big for memory, :func:`~echo_vla.memory.builder.build_layout_partitioned`)
+    is read in windows: for each chunk of ``idx`` whose rows lie within a few chunks' span of ``src``, that
+    span is read once, in order, and the rows are gathered from the copy, instead of one page fault (a random
+    read from disk) per row."""
+    idx = np.asarray(idx, np.int64)
+    if idx.size and (int(idx.min()) < 0 or int(idx.max()) >= src.shape[0]):
+        raise IndexError(f"row indices must lie in [0, {src.shape[0]}), got [{int(idx.min())}, {int(idx.max())}]")
+    if idx.size <= _MAPPED_CHUNK or not is_mapped(src):
+        _gather(src, idx, out)
+        return out
+    for a in range(0, idx.size, _MAPPED_CHUNK):
+        part = idx[a: a + _MAPPED_CHUNK]
+        lo, hi = int(part.min()), int(part.max()) + 1
+        if hi - lo <= 8 * _MAPPED_CHUNK:
+            _gather(np.array(src[lo:hi]), part - lo, out[a: a + part.size])
+        else:
+            _gather(src, part, out[a: a + part.size])
     return out
 
 
@@ -422,7 +482,7 @@ class EntryTable:
         per = acts.shape[1] * acts.shape[2]
         return cls(
             z=z,
-            ids=col(ids) if ids is not None else StringColumn.from_list(new_entry_id() for _ in range(n)),
+            ids=col(ids) if ids is not None else new_entry_ids(n),
             instruction=col(instruction),
             subgoal=col(subgoal),
             episode_id=col(episode_id),
@@ -472,11 +532,15 @@ class EntryTable:
         return self._id_index.get(entry_id)
 
     # ------------------------------------------------------------------ whole-table operations
-    def take(self, idx: np.ndarray, *, z_out: np.ndarray | None = None) -> EntryTable:
+    def take(self, idx: np.ndarray, *, z_out: np.ndarray | None = None, z_filled: bool = False) -> EntryTable:
         """Rows ``idx`` as a new table; ``z_out`` (``[len(idx), dim]`` float32, not a view of ``z``) receives
-        and becomes the new ``z``, for a caller with a spare buffer (fresh pages cost more than the copy)."""
+        and becomes the new ``z``, for a caller with a spare buffer (fresh pages cost more than the copy) or
+        a memory-mapped file. ``z_filled=True``: the caller has already written ``z[idx]`` into ``z_out``
+        (a file-backed ``z`` copied in its own order), so only the other columns are gathered."""
         idx = np.asarray(idx, dtype=np.int64)
         if z_out is None:
+            if z_filled:
+                raise ValueError("z_filled needs the z_out the caller filled")
             z = self.z[idx]
         else:
             if z_out.shape != (idx.size, self.dim) or z_out.dtype != np.float32:
@@ -484,7 +548,7 @@ class EntryTable:
                                  f"{z_out.shape}")
             if np.shares_memory(z_out, self.z):
                 raise ValueError("z_out must not share memory with the table's z")
-            z = take_rows(self.z, idx, z_out)
+            z = z_out if z_filled else take_rows(self.z, idx, z_out)
         starts = self.action_offsets[idx]
         lens = self.action_offsets[idx + 1] - starts
         new_off = np.zeros(idx.size + 1, dtype=np.int64)

@@ -49,15 +49,18 @@ def _unit(x: np.ndarray) -> np.ndarray:
 
 
 def synthetic_memories(n: int, config: SyntheticConfig | None = None, *, seed: int = 0,
-                       hierarchy_seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                       hierarchy_seed: int = 0, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``n`` memories: ``z [n, dim] float32`` on L^n and their path ``[n, levels] int64`` (suite, task, ...).
 
     ``hierarchy_seed`` fixes the hierarchy, ``seed`` the sampled instances, so held-out queries come from
-    the same hierarchy with another ``seed``.
+    the same hierarchy with another ``seed``. ``out`` (``[n, dim]`` float32, e.g. an ``np.memmap`` for more
+    memories than fit in memory) receives ``z`` chunk by chunk and is returned as it; the values are the same.
     """
     cfg = config or SyntheticConfig()
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
+    if out is not None and (out.shape != (n, cfg.dim) or out.dtype != np.float32):
+        raise ValueError(f"out must be float32 of shape {(n, cfg.dim)}, got {out.dtype} {out.shape}")
     space = cfg.dim - 1
     hrng = np.random.default_rng(hierarchy_seed)
     dirs = [np.zeros((1, space))]
@@ -73,7 +76,7 @@ def synthetic_memories(n: int, config: SyntheticConfig | None = None, *, seed: i
     bases = hrng.standard_normal((num_parents, m, space)).astype(np.float32) / np.sqrt(space) if m else None
     rng = np.random.default_rng(seed)
     leaf = rng.integers(num_leaves, size=n)
-    z = np.empty((n, cfg.dim), np.float32)
+    z = np.empty((n, cfg.dim), np.float32) if out is None else out
     chunk = 65536
     for a in range(0, n, chunk):
         lf = leaf[a: a + chunk]
