@@ -352,7 +352,7 @@ def test_tree_file_is_memory_mapped_copy_on_write_and_a_bad_header_is_refused(tm
     p = _bank_with_tree(tmp_path / "b")
     arr = p / "tree-000001" / "tree.safetensors"
     ref = load_file(str(arr))
-    got = _read_safetensors(arr)
+    got, _ = _read_safetensors(arr)
     assert sorted(got) == sorted(ref)
     for k, v in ref.items():
         assert got[k].dtype == v.dtype and got[k].shape == v.shape, k

@@ -309,12 +309,14 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
 @njit(cache=True, nogil=True, error_model="numpy")  # no zero-division checks (scale is never 0): ~10% faster, same bits
 def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma):
     """numba form of :func:`.beam.leaf_codes` (same arithmetic, one pass per leaf): ``(codes, scale, slack,
-    leaf_mu)``; see there and :func:`.beam.code_error_slack` for the formulas."""
+    leaf_mu, x0)``; see there and :func:`.beam.code_error_slack` for the formulas. ``x0`` (the time
+    coordinates) comes from the same pass: a strided read of ``z[:, 0]`` alone touches every page of ``z``."""
     n_rows, dim = z.shape
     ns = dim - 1
     codes = np.zeros((n_rows, ns), np.int8)
     scale = np.zeros(n_rows, np.float32)
     slack = np.zeros(n_rows, np.float32)
+    x0 = np.zeros(n_rows, np.float32)
     leaf_mu = np.zeros((num_nodes, ns), np.float32)
     acc = np.zeros(ns, np.float64)
     mu = np.zeros(ns, np.float64)
@@ -335,6 +337,7 @@ def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma):
             mun += mu[t] * mu[t]
         mun = math.sqrt(mun)
         for r in range(a, b):
+            x0[r] = z[r, 0]
             m = 0.0
             for t in range(ns):
                 res[t] = np.float64(z[r, t + 1]) - mu[t]
@@ -354,4 +357,4 @@ def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma):
             scale[r] = sc
             s = math.sqrt(e2) * (1.0 + 1e-6) + gamma * (mun + math.sqrt(c2)) + 1e-30
             slack[r] = np.nextafter(np.float32(s), np.float32(np.inf))
-    return codes, scale, slack, leaf_mu
+    return codes, scale, slack, leaf_mu, x0

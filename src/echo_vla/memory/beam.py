@@ -109,9 +109,9 @@ def leaf_codes(z: np.ndarray, is_leaf: np.ndarray, entry_start: np.ndarray, entr
         except ImportError:
             quantize_leaves = None
         if quantize_leaves is not None:  # the same arithmetic compiled: ~20x faster than the chunks below
-            codes, scale, slack, leaf_mu = quantize_leaves(z, np.nonzero(is_leaf)[0], entry_start, entry_count, m,
-                                                           code_gamma(ns))
-            return LeafCodes(codes, scale, slack, np.ascontiguousarray(z[:, 0]), leaf_mu)
+            codes, scale, slack, leaf_mu, x0 = quantize_leaves(z, np.nonzero(is_leaf)[0], entry_start, entry_count,
+                                                               m, code_gamma(ns))
+            return LeafCodes(codes, scale, slack, x0, leaf_mu)
     leaf_mu = np.zeros((m, ns), np.float32)
     leaf_of_row = np.zeros(n_rows, np.int64)
     for leaf in np.nonzero(is_leaf)[0]:

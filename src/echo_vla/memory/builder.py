@@ -11,7 +11,10 @@ of a :class:`~echo_vla.memory.tree.ConeTree` (a :class:`TreeLayout`). :func:`bui
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -42,7 +45,8 @@ def _partition_into(src: np.ndarray, mask: np.ndarray, dst: np.ndarray) -> int:
     return na
 
 
-__all__ = ["ConeTreeConfig", "TreeBuilder", "BuildNode", "TreeLayout", "build_layout", "consolidate_layout",
+__all__ = ["ConeTreeConfig", "TreeBuilder", "BuildNode", "TreeLayout", "build_layout", "build_layout_partitioned",
+           "consolidate_layout",
            "violation_ratio", "opens_new_branch", "segment_sums", "near_duplicate_candidates"]
 
 
@@ -153,6 +157,183 @@ def build_layout(table: EntryTable, config: ConeTreeConfig) -> TreeLayout:
     return b.freeze()
 
 
+class _TopNode:
+    """A node of the sampled top of a partitioned build: ``flip`` holds its two children's 2-means centroids
+    with the time coordinate negated (a row goes to the second child when its product with the second is
+    larger, the nearer centroid), ``None`` for a partition."""
+
+    __slots__ = ("parent", "depth", "sample", "flip", "children", "part")
+
+    def __init__(self, parent: int, depth: int, sample: np.ndarray) -> None:
+        self.parent, self.depth, self.sample = parent, depth, sample
+        self.flip: np.ndarray | None = None
+        self.children: tuple[int, int] = (-1, -1)
+        self.part = -1
+
+
+def _sampled_top(sample: np.ndarray, weights: np.ndarray, n_total: int, part_rows: int, config: ConeTreeConfig,
+                 rng: np.random.Generator) -> list[_TopNode]:
+    """The top of the tree from a uniform sample of the rows: a node whose share of the sample stands for
+    more than ``part_rows`` rows is split by Lorentzian 2-means (App. B.1, fitted on ``kmeans_sample`` of its
+    sample rows, as the in-memory build fits a big node) -- such a node always splits there too, being over
+    ``leaf_capacity`` (Eq. 5) -- and the others are the partitions."""
+    nodes = [_TopNode(-1, 0, np.arange(sample.shape[0]))]
+    scale = n_total / max(1, sample.shape[0])
+    stack = [0]
+    while stack:
+        i = stack.pop()
+        nd = nodes[i]
+        if nd.sample.size * scale <= part_rows or nd.sample.size < 2 or nd.depth >= config.max_depth - 1:
+            continue
+        x, w = sample[nd.sample], weights[nd.sample]
+        if x.shape[0] > config.kmeans_sample:
+            fit = np.sort(rng.choice(x.shape[0], config.kmeans_sample, replace=False))
+            xf, wf = x[fit], w[fit]
+        else:
+            xf, wf = x, w
+        _, cents = two_means_np(xf, wf, iters=config.kmeans_iters, seed=int(rng.integers(1 << 31)), c=config.c)
+        flip = cents.astype(np.float32)
+        flip[:, 0] = -flip[:, 0]
+        ip = x @ np.ascontiguousarray(flip.T)
+        second = ip[:, 1] > ip[:, 0]
+        if second.all() or not second.any():
+            continue  # the sample cannot be separated: this node is a partition, whatever its size
+        nd.flip = flip
+        a, b = len(nodes), len(nodes) + 1
+        nodes.append(_TopNode(i, nd.depth + 1, nd.sample[~second]))
+        nodes.append(_TopNode(i, nd.depth + 1, nd.sample[second]))
+        nd.children = (a, b)
+        stack.extend([b, a])
+    for nd in nodes:
+        if nd.flip is None:
+            nd.part = sum(1 for m in nodes if m.part >= 0)
+    return nodes
+
+
+def _route(x: np.ndarray, nodes: list[_TopNode]) -> np.ndarray:
+    """The partition of every row of ``x``: down the sampled top, one pair of products per level."""
+    internal = [i for i, nd in enumerate(nodes) if nd.flip is not None]
+    part = np.array([nd.part for nd in nodes], np.int64)
+    if not internal:
+        return np.zeros(x.shape[0], np.int64)
+    col = np.full(len(nodes), -1, np.int64)
+    col[internal] = np.arange(len(internal))
+    kids = np.array([nd.children for nd in nodes], np.int64)
+    prod = x @ np.ascontiguousarray(np.concatenate([nodes[i].flip for i in internal]).T)  # [rows, 2 * internal]
+    cur = np.zeros(x.shape[0], np.int64)
+    rows = np.arange(x.shape[0])
+    while True:
+        k = col[cur]
+        inner = k >= 0
+        if not inner.any():
+            return part[cur]
+        kk = np.where(inner, k, 0)
+        second = prod[rows, 2 * kk + 1] > prod[rows, 2 * kk]
+        cur = np.where(inner, kids[cur, second.astype(np.int64)], cur)
+
+
+def build_layout_partitioned(table: EntryTable, config: ConeTreeConfig, workdir: str | os.PathLike, *,
+                             part_rows: int = 1 << 20, sample_rows: int | None = None, chunk: int = 1 << 16,
+                             progress: Callable[[str], None] | None = None) -> TreeLayout:
+    """A tree over a table too big to build in memory (its ``z`` typically an ``np.memmap``), written to
+    ``workdir/z.npy``: the layout's ``table.z`` is a memory map of that file.
+
+    The top of the tree is fitted on a uniform sample (:func:`_sampled_top`) down to partitions of about
+    ``part_rows`` rows; one pass over ``z`` routes every row to its partition, a second copies the rows into
+    ``workdir/routed.f32`` grouped by partition (both read ``z`` in order); each partition is then read into
+    memory and split top-down like a bulk build (Eq. 5, App. B.1); the whole tree is compacted and frozen
+    as :func:`build_layout` does, the entries gathered into ``z.npy`` in leaf order window by window.
+    Peak memory: about two partitions of ``z`` (``2 * part_rows * dim * 4`` bytes) plus the non-vector
+    columns; disk: two copies of ``z`` (the routed copy is deleted at the end).
+
+    The tree differs from :func:`build_layout`'s only in where the top splits' 2-means are fitted (a sample
+    of the node's rows either way: ``kmeans_sample`` of them) and in the random draws.
+    """
+    say = progress or (lambda msg: None)
+    work = Path(workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    n, dim = len(table), table.dim
+    if part_rows < config.leaf_capacity:
+        raise ValueError(f"part_rows ({part_rows}) must be at least leaf_capacity ({config.leaf_capacity})")
+    z_path, routed_path = work / "z.npy", work / "routed.f32"
+    for f in (z_path, routed_path):
+        if f.exists():
+            raise ValueError(f"{f} exists: give a partitioned build an empty working directory")
+    if n == 0:  # nothing to partition (and no file to map)
+        return build_layout(table, config)
+    rng = np.random.default_rng(config.seed)
+    n_parts = max(1, math.ceil(n / part_rows))
+    s = min(n, sample_rows or 8 * config.kmeans_sample * n_parts)
+    srows = np.sort(rng.choice(n, s, replace=False)) if s < n else np.arange(n)
+    sample = np.empty((s, dim), np.float32)
+    for a in range(0, s, chunk):  # in row order: a memory-mapped z is read forwards
+        sample[a: a + chunk] = table.z[srows[a: a + chunk]]
+    nodes = _sampled_top(sample, table.count[srows].astype(np.float64), n, part_rows, config, rng)
+    del sample
+    parts = sum(1 for nd in nodes if nd.part >= 0)
+    say(f"top of the tree from {s} sampled rows: {parts} partitions of ~{n // parts} rows")
+    label = np.empty(n, np.int64)
+    for a in range(0, n, chunk):
+        label[a: a + chunk] = _route(np.asarray(table.z[a: a + chunk]), nodes)
+    order0 = np.argsort(label, kind="stable")
+    sizes = np.bincount(label, minlength=parts)
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    del label
+    say(f"rows routed; partition sizes {int(sizes.min())}..{int(sizes.max())}")
+    routed = np.memmap(routed_path, dtype=np.float32, mode="w+", shape=(max(n, 1), dim))[:n]
+    pos = np.empty(n, np.int64)
+    pos[order0] = np.arange(n)
+    for a in range(0, n, chunk):
+        routed[pos[a: a + chunk]] = table.z[a: a + chunk]
+    del pos
+    rtable = table.take(order0, z_out=routed, z_filled=True)
+    del order0
+    b = TreeBuilder(rtable, config)
+    b.rng = rng
+    built: list[BuildNode] = [b.root]  # the top's internal nodes, then each partition as one leaf at its place
+    for nd in nodes[1:]:
+        par = built[nd.parent]
+        if nd.part < 0:
+            node = BuildNode(par, None, dim)
+        else:
+            lo, hi = int(starts[nd.part]), int(starts[nd.part + 1])
+            node = BuildNode(par, np.arange(lo, hi, dtype=np.int64), dim)
+        par.children.append(node)
+        built.append(node)
+    for i, nd in enumerate(nodes):
+        if nd.part < 0:
+            continue
+        lo, hi = int(starts[nd.part]), int(starts[nd.part + 1])
+        if i == 0:  # one partition: the whole table in one leaf under the root, as build_layout starts
+            leaf = BuildNode(b.root, np.arange(lo, hi, dtype=np.int64), dim)
+            b.root.children.append(leaf)
+        else:
+            leaf = built[i]
+        if hi > lo:
+            block = np.array(routed[lo:hi])  # one sequential read of the partition
+            leaf.sum = b.weighted_sum(leaf.rows, block)
+            b.split_recursive(leaf, block=block)
+            del block
+        say(f"partition {nd.part + 1}/{parts} built ({hi - lo} rows)")
+    for i in range(len(nodes) - 1, -1, -1):  # children after parents: the top's sums bottom-up
+        if nodes[i].part < 0 or i == 0:
+            node = built[i]
+            node.sum = np.sum([ch.sum for ch in node.children], axis=0) if node.children else np.zeros(dim)
+    b.compact(b.root)
+    out: list[np.memmap] = []
+
+    def alloc(m: int) -> np.ndarray:
+        out.append(np.lib.format.open_memmap(z_path, mode="w+", dtype=np.float32, shape=(m, dim)))
+        return out[0]
+
+    layout = b.freeze(z_alloc=alloc)
+    out[0].flush()
+    del b, rtable, routed
+    routed_path.unlink()
+    say(f"tree laid out: {len(layout.table)} entries, {len(layout.labels)} nodes")
+    return layout
+
+
 def consolidate_layout(tree: TreeView, new: EntryTable, config: ConeTreeConfig) -> TreeLayout:
     """``tree``'s entries plus ``new`` (App. B.3): near-duplicates of stored entries merge into them, the
     others descend top-down (Eq. 4), touched leaves are de-duplicated and split (Eq. 5), redundant
@@ -198,15 +379,19 @@ class TreeBuilder:
         self._spare: np.ndarray | None = None  # a work buffer of split_recursive shaped like table.z
 
     # ------------------------------------------------------------------ helpers
-    def weighted_sum(self, rows: np.ndarray) -> np.ndarray:
-        """``sum_i count_i z_i`` over ``rows`` (float32 products in chunks, accumulated in float64)."""
+    def weighted_sum(self, rows: np.ndarray, block: np.ndarray | None = None) -> np.ndarray:
+        """``sum_i count_i z_i`` over ``rows`` (float32 products in chunks, accumulated in float64);
+        ``block``, when given, is ``z[rows]`` already in memory."""
         acc = np.zeros(self.dim, np.float64)
         # a bulk build passes arange(N): slice z instead of gathering a copy (the same product, no copy)
         contiguous = rows.size > 0 and int(rows[-1]) - int(rows[0]) == rows.size - 1 and bool(
             np.all(np.diff(rows) == 1))
         for a in range(0, rows.size, 65536):
             r = rows[a: a + 65536]
-            zr = self.table.z[int(r[0]): int(r[-1]) + 1] if contiguous else self.table.z[r]
+            if block is not None:
+                zr = block[a: a + r.size]
+            else:
+                zr = self.table.z[int(r[0]): int(r[-1]) + 1] if contiguous else self.table.z[r]
             acc += (self.count[r].astype(np.float32) @ zr).astype(np.float64)
         return acc
 
@@ -512,8 +697,10 @@ class TreeBuilder:
                 return
 
     # ------------------------------------------------------------------ freeze
-    def freeze(self) -> TreeLayout:
-        """Lay the tree out as flat arrays (BFS node order, DFS entry order) with refreshed centroids."""
+    def freeze(self, z_alloc: Callable[[int], np.ndarray] | None = None) -> TreeLayout:
+        """Lay the tree out as flat arrays (BFS node order, DFS entry order) with refreshed centroids.
+        ``z_alloc(n)``, when given, returns the ``[n, dim]`` float32 array (a memory-mapped file for a tree
+        too big for memory) that receives the entries' ``z`` in leaf order."""
         c = self.cfg.c
         bfs: list[BuildNode] = [self.root]
         parent_idx = [-1]
@@ -559,7 +746,10 @@ class TreeBuilder:
                 for ch in reversed(n.children):
                     stack.append((ch, False))
         order = np.concatenate(order_parts) if order_parts else np.zeros(0, np.int64)
-        spare = self._spare[:order.size] if self._spare is not None and len(self._spare) >= order.size else None
+        if z_alloc is not None:
+            spare = z_alloc(order.size)
+        else:
+            spare = self._spare[:order.size] if self._spare is not None and len(self._spare) >= order.size else None
         self._spare = None
         table = self.table.take(order, z_out=spare)
         table.count = self.count[order].astype(np.int64)

@@ -35,7 +35,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from safetensors.numpy import save_file
 
 from .entry import EntryTable, MemoryEntry, StringColumn
 from .retrieval import ConeTreeRetriever, EuclideanKNN, HyperbolicKNN, Retriever
@@ -135,12 +134,53 @@ _ST_DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np
 _MAPPED = frozenset({"entry.z", "codes.codes"})
 
 
-def _read_safetensors(path: Path, mapped: frozenset[str] = _MAPPED) -> dict[str, np.ndarray]:
+_ST_NAMES = {np.dtype(v): k for k, v in _ST_DTYPES.items()}
+_WRITE_BLOCK = 1 << 26  # bytes per write: big arrays are written (and hashed) from their memory in 64 MB steps
+
+
+def _write_safetensors(path: Path, arrays: dict[str, np.ndarray], mapped: frozenset[str] = _MAPPED) -> tuple[str, str]:
+    """Write ``arrays`` as a safetensors file (8-byte little-endian header length, a JSON header padded to 8
+    bytes, then the data; arrays ordered by item size, largest first, then name, so every array starts
+    aligned to its item size) without building the file in memory: a tree of 1e7 entries is ~26 GB and its
+    ``z`` a memory map. Returns the SHA-256 of the whole file and that of the header and the arrays not in
+    ``mapped`` (the quick check of :meth:`MemoryBank.open`, ``verify="quick"``), both computed while writing."""
+    items = []
+    for name in sorted(arrays, key=lambda k: (-np.dtype(arrays[k].dtype).itemsize, k)):
+        a = np.asarray(arrays[name])
+        if a.dtype not in _ST_NAMES:
+            raise ValueError(f"array {name!r} has dtype {a.dtype}, which a safetensors file cannot hold")
+        items.append((name, a))
+    header, pos = {}, 0
+    for name, a in items:
+        header[name] = {"dtype": _ST_NAMES[a.dtype], "shape": list(a.shape), "data_offsets": [pos, pos + a.nbytes]}
+        pos += a.nbytes
+    hb = json.dumps(header, separators=(",", ":")).encode()
+    hb += b" " * (-len(hb) % 8)
+    head = len(hb).to_bytes(8, "little") + hb
+    full, quick = hashlib.sha256(head), hashlib.sha256(head)
+    with open(path, "wb") as f:
+        f.write(head)
+        for name, a in items:
+            flat = a.reshape(-1) if a.flags.c_contiguous else np.ascontiguousarray(a).reshape(-1)
+            raw = flat.view(np.uint8) if flat.size else np.zeros(0, np.uint8)
+            for k in range(0, raw.size, _WRITE_BLOCK):
+                block = memoryview(np.ascontiguousarray(raw[k: k + _WRITE_BLOCK]))
+                f.write(block)
+                full.update(block)
+                if name not in mapped:
+                    quick.update(block)
+        f.flush()
+        os.fsync(f.fileno())
+    return full.hexdigest(), quick.hexdigest()
+
+
+def _read_safetensors(path: Path, mapped: frozenset[str] = _MAPPED) -> tuple[dict[str, np.ndarray], str]:
     """The arrays of a safetensors file (8-byte little-endian header length, JSON header of ``dtype``,
-    ``shape``, ``data_offsets``, then the data). Those named in ``mapped`` are copy-on-write memory maps of
-    the file (``np.memmap(mode="c")``: pages are read when a search touches them and shared through the page
-    cache, and a write changes only this process's copy, never the file); the rest are read into memory.
-    A header that does not describe the file raises ``ValueError``."""
+    ``shape``, ``data_offsets``, then the data) and the SHA-256 of its header and the arrays read into memory
+    (the quick check). Those named in ``mapped`` are copy-on-write memory maps of the file
+    (``np.memmap(mode="c")``: pages are read when a search touches them and shared through the page cache,
+    and a write changes only this process's copy, never the file); the rest are read into memory, in file
+    order. A header that does not describe the file raises ``ValueError``."""
     size = path.stat().st_size
     out: dict[str, np.ndarray] = {}
     with open(path, "rb") as f:
@@ -148,11 +188,16 @@ def _read_safetensors(path: Path, mapped: frozenset[str] = _MAPPED) -> dict[str,
         n = int.from_bytes(head, "little") if len(head) == 8 else -1
         if not 0 < n <= size - 8:
             raise ValueError(f"{path} is not a safetensors file (header length {n}, file {size} bytes)")
+        hb = f.read(n)
         try:
-            header = json.loads(f.read(n))
+            header = json.loads(hb)
         except ValueError:
             raise ValueError(f"{path} has an unreadable safetensors header") from None
+        if not isinstance(header, dict):
+            raise ValueError(f"{path} has an unreadable safetensors header")
+        quick = hashlib.sha256(head + hb)
         base = 8 + n
+        entries = []
         for name, info in header.items():
             if name == "__metadata__":
                 continue
@@ -165,12 +210,19 @@ def _read_safetensors(path: Path, mapped: frozenset[str] = _MAPPED) -> dict[str,
             count = math.prod(shape)
             if b - a != count * dtype.itemsize or a < 0 or base + b > size:
                 raise ValueError(f"{path}: tensor {name!r} does not fit the file (offsets {a}..{b})")
+            entries.append((a, name, dtype, shape, count))
+        for a, name, dtype, shape, count in sorted(entries, key=lambda e: e[0]):
             if name in mapped and count:
                 out[name] = np.memmap(path, dtype=dtype, mode="c", offset=base + a, shape=shape)
             else:
                 f.seek(base + a)
-                out[name] = np.fromfile(f, dtype=dtype, count=count).reshape(shape)
-    return out
+                buf = bytearray(count * dtype.itemsize)
+                if f.readinto(buf) != len(buf):
+                    raise ValueError(f"{path}: tensor {name!r} is truncated")
+                if name not in mapped:
+                    quick.update(buf)
+                out[name] = np.frombuffer(buf, dtype=dtype).reshape(shape)
+    return out, quick.hexdigest()
 
 
 def _crc(z: bytes, a: bytes) -> int:
@@ -189,8 +241,11 @@ class MemoryBank:
     """
 
     def __init__(self, path: str | os.PathLike, dim: int | None = None, *, c: float = 1.0,
-                 config: ConeTreeConfig | None = None, create: bool = True, verify: bool = True,
+                 config: ConeTreeConfig | None = None, create: bool = True, verify: bool | str = True,
                  new_pool: bool = False) -> None:
+        if verify not in (True, False, "full", "quick"):
+            raise ValueError(f"verify must be True, False, 'full' or 'quick', got {verify!r}")
+        verify = True if verify == "full" else verify
         self.path = Path(path)
         self._db_lock = threading.RLock()
         self._consolidate_lock = threading.Lock()
@@ -253,8 +308,13 @@ class MemoryBank:
 
     # ------------------------------------------------------------------ open / create / close
     @classmethod
-    def open(cls, path: str | os.PathLike, *, verify: bool = True, new_pool: bool = False) -> MemoryBank:
+    def open(cls, path: str | os.PathLike, *, verify: bool | str = True, new_pool: bool = False) -> MemoryBank:
         """Open an existing bank (refuses a missing, foreign, corrupt or newer-format one).
+
+        ``verify=True`` (or ``"full"``) checks the tree file's SHA-256 and every pool row's CRC;
+        ``verify="quick"`` hashes only what is read into memory -- the file's header and every array but the
+        memory-mapped ``entry.z`` and ``codes.codes`` (whose sizes the header fixes) -- so a bank of 1e7
+        entries opens in seconds instead of hashing 26 GB; ``verify=False`` checks neither.
 
         A bank whose ``pool.sqlite`` is gone is refused too; ``new_pool=True`` is the explicit way to go on
         with the consolidated tree and an empty pool (the lost pool's entries stay lost).
@@ -381,7 +441,7 @@ class MemoryBank:
         return None
 
     # ------------------------------------------------------------------ snapshots
-    def _load_current(self, verify: bool) -> tuple[int, ConeTree]:
+    def _load_current(self, verify: bool | str) -> tuple[int, ConeTree]:
         cur = self.path / "CURRENT"
         if not cur.exists():
             return 0, ConeTree.empty(self.dim, self.config)
@@ -392,7 +452,7 @@ class MemoryBank:
             raise ValueError(f"{cur} is not a valid tree pointer") from None
         return version, self._load_snapshot(self.path / dirname, version, pointer.get("tree_json_sha256"), verify)
 
-    def _load_snapshot(self, d: Path, version: int, json_sha: str | None, verify: bool) -> ConeTree:
+    def _load_snapshot(self, d: Path, version: int, json_sha: str | None, verify: bool | str) -> ConeTree:
         tj = d / "tree.json"
         if json_sha is not None and tj.exists() and hashlib.sha256(tj.read_bytes()).hexdigest() != json_sha:
             raise ValueError(f"{tj} does not match the checksum recorded in CURRENT")
@@ -410,9 +470,13 @@ class MemoryBank:
             raise ValueError(f"tree arrays missing: {arr_path}")
         if arr_path.stat().st_size != int(info.get("bytes", -1)):
             raise ValueError(f"{arr_path} has the wrong size (truncated or replaced)")
-        if verify and _sha256_file(arr_path) != info.get("sha256"):
+        quick = verify == "quick" and "sha256_unmapped" in info  # older snapshots: the whole file is hashed
+        if verify and not quick and _sha256_file(arr_path) != info.get("sha256"):
             raise ValueError(f"{arr_path} is corrupt: its SHA-256 does not match tree.json")
-        arrays = _read_safetensors(arr_path)
+        arrays, digest = _read_safetensors(arr_path)
+        if quick and digest != info["sha256_unmapped"]:
+            raise ValueError(f"{arr_path} is corrupt: the SHA-256 of its header and small arrays does not match "
+                             "tree.json")
         config = ConeTreeConfig(**info["config"])
         tree = ConeTree.from_arrays(arrays, config)
         self._drained_ids = StringColumn(arrays["drained.ids.bytes"], arrays["drained.ids.offsets"]) \
@@ -431,14 +495,12 @@ class MemoryBank:
         arrays["drained.ids.bytes"] = dcol.blob
         arrays["drained.ids.offsets"] = dcol.offsets
         arr_path = tmp / "tree.safetensors"
-        save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(arr_path))
-        with open(arr_path, "rb+") as f:
-            os.fsync(f.fileno())
+        sha, sha_unmapped = _write_safetensors(arr_path, arrays)
         info = {
             "format": TREE_FORMAT, "format_version": FORMAT_VERSION, "version": version, "dim": self.dim,
             "c": self.c, "config": tree.config.to_dict(), "num_entries": len(tree), "num_nodes": tree.num_nodes,
-            "drained": len(drained_ids), "bytes": arr_path.stat().st_size, "sha256": _sha256_file(arr_path),
-            "written": time.time(),
+            "drained": len(drained_ids), "bytes": arr_path.stat().st_size, "sha256": sha,
+            "sha256_unmapped": sha_unmapped, "mapped": sorted(_MAPPED), "written": time.time(),
         }
         text = json.dumps(info, indent=1)
         _atomic_write_text(tmp / "tree.json", text)

@@ -13,15 +13,16 @@ of the leaves (so every subtree's entries are the contiguous range ``[sub_lo, su
 from __future__ import annotations
 
 import importlib.util
+import os
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from .beam import LeafCodes, leaf_codes
-from .builder import ConeTreeConfig, build_layout, consolidate_layout
+from .builder import ConeTreeConfig, build_layout, build_layout_partitioned, consolidate_layout
 from .entry import EntryTable, StringColumn
 from .lorentz_np import half_aperture_np
 
@@ -228,8 +229,9 @@ class ConeTree:
     # ------------------------------------------------------------------ persistence
     # the stored int8 leaf codes: their arrays and the version of their arithmetic (beam.leaf_codes and
     # beam.code_error_slack); codes of another version are not read (they are made again on first search)
-    CODE_KEYS = ("codes", "scale", "slack", "leaf_mu")
-    CODES_FORMAT = 1
+    # (format 2 adds x0, the entries' time coordinates: read from z they would touch every page of a mapped z)
+    CODE_KEYS = ("codes", "scale", "slack", "x0", "leaf_mu")
+    CODES_FORMAT = 2
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The tree as named arrays (``node.*``, ``entry.*``; ``codes.*`` when its leaf codes are made)."""
@@ -255,14 +257,16 @@ class ConeTree:
         labels = StringColumn(arrays["node.labels.bytes"], arrays["node.labels.offsets"])
         tree = cls(table, {k: arrays[f"node.{k}"] for k in cls.ARRAY_KEYS}, labels, config)
         fmt = arrays.get("codes.format")
-        if fmt is not None and fmt.shape == (1,) and int(fmt[0]) == cls.CODES_FORMAT:
-            tree._codes = tree._stored_codes(arrays)
+        if fmt is not None and fmt.shape == (1,) and int(fmt[0]) in (1, cls.CODES_FORMAT):
+            tree._codes = tree._stored_codes(arrays, int(fmt[0]))
         return tree
 
-    def _stored_codes(self, arrays: dict[str, np.ndarray]) -> LeafCodes:
+    def _stored_codes(self, arrays: dict[str, np.ndarray], fmt: int) -> LeafCodes:
         n, ns = len(self.table), self.dim - 1
         want = {"codes": ((n, ns), np.int8), "scale": ((n,), np.float32), "slack": ((n,), np.float32),
                 "leaf_mu": ((self.num_nodes, ns), np.float32)}
+        if fmt >= 2:
+            want["x0"] = ((n,), np.float32)
         got = {}
         for k, (shape, dtype) in want.items():
             a = arrays.get(f"codes.{k}")
@@ -271,8 +275,8 @@ class ConeTree:
                 raise ValueError(f"tree file's leaf codes do not match its tree: codes.{k} is {have}, expected "
                                  f"{np.dtype(dtype)}{list(shape)}")
             got[k] = np.ascontiguousarray(a)
-        return LeafCodes(got["codes"], got["scale"], got["slack"], np.ascontiguousarray(self.table.z[:, 0]),
-                         got["leaf_mu"])
+        x0 = got["x0"] if fmt >= 2 else np.ascontiguousarray(self.table.z[:, 0])  # format 1 had no x0
+        return LeafCodes(got["codes"], got["scale"], got["slack"], x0, got["leaf_mu"])
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -287,6 +291,21 @@ class ConeTree:
         if isinstance(table, np.ndarray):
             table = EntryTable.from_arrays(table)
         return cls(*build_layout(table, config), config)._with_codes()
+
+    @classmethod
+    def build_partitioned(cls, table: EntryTable | np.ndarray, config: ConeTreeConfig | None = None, *,
+                          workdir: str | os.PathLike, part_rows: int = 1 << 20,
+                          progress: Callable[[str], None] | None = None) -> ConeTree:
+        """Build a tree over more entries than fit in memory twice (``table.z`` may be an ``np.memmap``):
+        the top of the tree is fitted on a sample, the rows are routed to partitions of about ``part_rows``
+        and each partition is split in memory (:func:`~echo_vla.memory.builder.build_layout_partitioned`).
+        The tree's ``z`` is a memory map of ``workdir/z.npy``: keep that file while the tree is in use (a
+        :class:`~echo_vla.memory.store.MemoryBank` made with ``from_tree`` holds its own copy)."""
+        config = config or ConeTreeConfig()
+        if isinstance(table, np.ndarray):
+            table = EntryTable.from_arrays(table)
+        layout = build_layout_partitioned(table, config, workdir, part_rows=part_rows, progress=progress)
+        return cls(*layout, config)._with_codes()
 
     def consolidated(self, new: EntryTable, config: ConeTreeConfig | None = None) -> ConeTree:
         """A new tree holding this tree's entries plus ``new`` (this one is left unchanged).
