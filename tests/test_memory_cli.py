@@ -41,3 +41,39 @@ def test_bad_arguments_give_clear_errors(tmp_path):
     assert res.exit_code != 0 and "no memory bank" in words(res.output)
     res = runner.invoke(app, ["memory", "build", str(tmp_path / "b")])
     assert res.exit_code != 0 and "exactly one" in words(res.output)
+
+
+def test_partitioned_build_of_vectors_and_of_synthetic_memories(tmp_path):
+    """`memory build --partitioned WORKDIR` builds a new bank out of core (a .npy memory-mapped), leaves the
+    working directory empty, and refuses an existing bank or a non-empty working directory."""
+    import numpy as np
+
+    from echo_vla.memory.synthetic import synthetic_memories
+
+    z, _ = synthetic_memories(3000, seed=4)
+    np.save(tmp_path / "z.npy", z)
+    work = tmp_path / "work"
+    res = runner.invoke(app, ["memory", "build", str(tmp_path / "b"), "--vectors", str(tmp_path / "z.npy"),
+                              "--partitioned", str(work), "--part-rows", "1024", "--leaf-capacity", "256",
+                              "--min-split-size", "64"])
+    assert res.exit_code == 0, res.output
+    assert "partitions of ~" in res.output
+    summary = json.loads(res.output.strip().splitlines()[-1])
+    assert summary["entries"] == 3000 and summary["version"] == 1
+    assert work.exists() and not any(work.iterdir())
+    with MemoryBank.open(tmp_path / "b") as b:
+        b.tree.check()
+        assert sorted(map(tuple, b.tree.table.z[:, :3].tolist())) == sorted(map(tuple, z[:, :3].tolist()))
+    res = runner.invoke(app, ["memory", "build", str(tmp_path / "b"), "--vectors", str(tmp_path / "z.npy"),
+                              "--partitioned", str(work)])
+    assert res.exit_code == 1 and "already holds one" in words(res.output)
+    (work / "x").write_text("keep")
+    res = runner.invoke(app, ["memory", "build", str(tmp_path / "c"), "--synthetic", "100", "--partitioned", str(work)])
+    assert res.exit_code == 1 and "needs an empty working directory" in words(res.output)
+    assert (work / "x").read_text() == "keep"
+    res = runner.invoke(app, ["memory", "build", str(tmp_path / "d"), "--synthetic", "2500", "--dim", "33",
+                              "--partitioned", str(tmp_path / "w2"), "--part-rows", "1024", "--leaf-capacity", "256",
+                              "--min-split-size", "64"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output.strip().splitlines()[-1])["entries"] == 2500
+    assert not any((tmp_path / "w2").iterdir())

@@ -30,11 +30,11 @@ def _open_bank(command: str, bank_dir: Path, **kwargs):
         _fail(command, exc)
 
 
-def _load_vectors(path: Path):
+def _load_vectors(path: Path, mapped: bool = False):
     import numpy as np
 
     if path.suffix == ".npy":
-        z = np.load(path, allow_pickle=False)
+        z = np.load(path, allow_pickle=False, mmap_mode="r" if mapped else None)
         extra: dict = {}
     elif path.suffix == ".safetensors":
         from safetensors.numpy import load_file
@@ -62,36 +62,75 @@ def build(
     leaf_capacity: int = typer.Option(1024, help="Leaf capacity of the tree (new banks)."),
     min_split_size: int = typer.Option(256, help="Leaves smaller than this never split (new banks)."),
     seed: int = typer.Option(0, help="Seed of the synthetic memories and of the tree's 2-means splits."),
+    partitioned: Path | None = typer.Option(
+        None, "--partitioned", metavar="WORKDIR",
+        help="Build a new bank's tree out of core in WORKDIR (for more memories than fit in memory twice, e.g. "
+             "1e7: a .npy --vectors file is memory-mapped, the top of the tree is fitted on a sample and each "
+             "partition of --part-rows is split in memory). Needs ~2x the vectors' size free in WORKDIR."),
+    part_rows: int = typer.Option(1 << 20, min=2, help="Rows per partition of --partitioned (memory: ~2 x 4 x dim "
+                                                       "bytes x this)."),
 ) -> None:
     """Create or extend a bank.
 
     The memories are consolidated straight into its tree."""
+    import shutil
+
     import numpy as np
     from tqdm import tqdm
 
-    from echo_vla.memory import ConeTreeConfig, EntryTable, MemoryBank
+    from echo_vla.memory import ConeTree, ConeTreeConfig, EntryTable, MemoryBank
     from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
 
     if (synthetic > 0) == (vectors is not None):
         raise typer.BadParameter("give exactly one of --synthetic N or --vectors FILE")
+    if partitioned is not None:
+        if (bank_dir / "bank.json").exists():
+            _fail("build", ValueError(f"--partitioned builds a new bank, and {bank_dir} already holds one"))
+        if partitioned.exists() and any(partitioned.iterdir()):
+            _fail("build", ValueError(f"--partitioned needs an empty working directory, {partitioned} is not"))
+    scratch: list[Path] = []
     if vectors is not None:
-        z, extra = _load_vectors(vectors)
+        z, extra = _load_vectors(vectors, mapped=partitioned is not None)
         dim = int(z.shape[1]) if z.ndim == 2 else dim
         table = EntryTable.from_arrays(z, subgoal=extra.get("subgoal"), instruction=extra.get("instruction"),
                                        source=extra.get("source"))
     else:
         cfg = SyntheticConfig(dim=dim)
-        parts, paths = [], []
         chunk = 50_000
+        if partitioned is not None:  # generated into a file, chunk by chunk, not concatenated in memory
+            partitioned.mkdir(parents=True, exist_ok=True)
+            scratch.append(partitioned / "synthetic.npy")
+            z = np.lib.format.open_memmap(scratch[0], mode="w+", dtype=np.float32, shape=(synthetic, dim))
+        else:
+            z = np.empty((synthetic, dim), np.float32)
+        paths = []
         for a in tqdm(range(0, synthetic, chunk), desc="synthetic memories", unit="chunk"):
             zz, pp = synthetic_memories(min(chunk, synthetic - a), cfg, seed=seed * 1000 + a // chunk)
-            parts.append(zz)
+            z[a: a + len(zz)] = zz
             paths.append(pp)
-        z, path = np.concatenate(parts), np.concatenate(paths)
+        path = np.concatenate(paths)
         table = EntryTable.from_arrays(
             z, subgoal=[f"suite{p[0]}/task{p[1]}/subgoal{p[2]}" for p in path],
             instruction=[f"suite{p[0]} task{p[1]}" for p in path], source=[f"synthetic/suite{p[0]}" for p in path])
     config = ConeTreeConfig(leaf_capacity=leaf_capacity, min_split_size=min_split_size, seed=seed)
+    if partitioned is not None:
+        t0 = time.perf_counter()
+        typer.echo(f"building the tree of {len(table)} memories in partitions of {part_rows} under {partitioned} ...")
+        try:
+            tree = ConeTree.build_partitioned(table, config, workdir=partitioned / "build", part_rows=part_rows,
+                                              progress=lambda msg: typer.echo(f"  {msg}"))
+            bank = MemoryBank.from_tree(bank_dir, tree)
+        except ValueError as exc:
+            _fail("build", exc)
+        with bank:
+            out = {"bank": str(bank_dir), "version": bank.version, "added": len(table), "entries": len(tree),
+                   "nodes": tree.num_nodes, "depth": tree.max_depth, "seconds": round(time.perf_counter() - t0, 2)}
+        del tree, table, z
+        shutil.rmtree(partitioned / "build")  # the bank holds its own copy of the entries
+        for f in scratch:
+            f.unlink()
+        typer.echo(json.dumps(out))
+        return
     try:
         bank = MemoryBank(bank_dir, dim=dim, config=config)
     except ValueError as exc:
