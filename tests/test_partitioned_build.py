@@ -244,3 +244,74 @@ def test_an_empty_table_builds_the_empty_tree(tmp_path):
     tree = ConeTree.build_partitioned(EntryTable.empty(9), CFG, workdir=tmp_path / "w", part_rows=1024)
     tree.check()
     assert len(tree) == 0 and tree.num_nodes == 1
+
+
+def _bank_with_pool(tmp_path, n_tree=4000, n_new=600):
+    from echo_vla.memory import MemoryEntry
+
+    z, _ = synthetic_memories(n_tree + n_new, seed=6)
+    tree = ConeTree.build(EntryTable.from_arrays(z[:n_tree], ids=[f"t{i}" for i in range(n_tree)]), CFG)
+    bank = MemoryBank.from_tree(tmp_path / "b", tree)
+    import torch
+
+    for i in range(n_new):
+        bank.append(MemoryEntry(id=f"n{i}", z=torch.from_numpy(z[n_tree + i]), instruction="x", subgoal=f"g{i % 5}",
+                                actions=torch.zeros(2, 3), episode_id=f"ep{i // 100}"))
+    for e in range(n_new // 100):
+        bank.commit(f"ep{e}")
+    return bank, z
+
+
+def test_out_of_core_consolidation_drains_the_pool_into_a_rebuilt_tree(tmp_path):
+    """MemoryBank.consolidate(workdir=...) rebuilds the tree in partitions over the stored and the committed
+    entries: every id is in the tree once, the pool is drained, the new version is read from the bank's own file
+    (the working directory is empty afterwards), the vectors are the ones stored, and a reopened bank agrees."""
+    bank, z = _bank_with_pool(tmp_path)
+    said = []
+    rep = bank.consolidate(workdir=tmp_path / "w", part_rows=1024, progress=said.append)
+    assert rep.drained == 600 and rep.entries_after == 4600 and bank.counts() == {"pool": 0, "committed": 0,
+                                                                                   "tree": 4600}
+    assert any("partitions" in s for s in said)
+    assert not any((tmp_path / "w").iterdir())
+    t = bank.tree
+    t.check()
+    ids = t.table.ids.to_list()
+    assert sorted(ids) == sorted([f"t{i}" for i in range(4000)] + [f"n{i}" for i in range(600)])
+    want = {**{f"t{i}": z[i] for i in range(4000)}, **{f"n{i}": z[4000 + i] for i in range(600)}}
+    for r in range(0, 4600, 7):  # stored rows bit for bit; pooled ones as the pool keeps them (x0 re-derived)
+        if ids[r].startswith("t"):
+            np.testing.assert_array_equal(t.table.z[r], want[ids[r]])
+        else:
+            np.testing.assert_allclose(t.table.z[r], want[ids[r]], rtol=1e-6)
+    assert is_mapped(t.table.z)  # the bank's own file, not the working copy
+    hit = ConeTreeRetriever(t, beam_width=4).search(want["n7"], 1).entries[0][0]
+    assert hit.id == "n7" and hit.subgoal == "g2"
+    v = bank.version
+    bank.close()
+    with MemoryBank.open(tmp_path / "b") as b2:
+        assert b2.version == v and sorted(b2.tree.table.ids.to_list()) == sorted(ids)
+
+
+def test_a_consolidation_that_would_not_fit_in_memory_is_refused_and_changes_nothing(tmp_path, monkeypatch):
+    """With too little memory for two copies of z, consolidate() (and a rebuild, and a live tree) refuse by name
+    before touching anything: the committed entries stay in the pool, the tree version stays; the out-of-core
+    path, which needs no such memory, then drains them."""
+    from echo_vla.memory import LiveConeTree, resources
+
+    bank, _ = _bank_with_pool(tmp_path, 3000, 300)
+    v, counts = bank.version, bank.counts()
+    monkeypatch.setattr(resources, "available_bytes", lambda: 1_000_000)
+    with pytest.raises(ValueError, match=r"consolidating 300 entries into a tree of 3000 in memory needs ~0.0 GB of "
+                                         r"memory and 0.0 GB is available; consolidate out of core instead"):
+        bank.consolidate()
+    with pytest.raises(ValueError, match=r"building a tree over 3000 entries in memory needs .* build it out of core"):
+        bank.rebuild()
+    with pytest.raises(ValueError, match=r"a live tree over 3000 entries needs"):
+        LiveConeTree.from_tree(bank.tree)
+    assert bank.version == v and bank.counts() == counts
+    rep = bank.consolidate(workdir=tmp_path / "w", part_rows=1024)
+    assert rep.drained == 300 and bank.counts()["committed"] == 0
+    rep = bank.rebuild(workdir=tmp_path / "w", part_rows=1024)
+    assert rep.entries_after == 3300 and bank.version == v + 2
+    bank.tree.check()
+    bank.close()

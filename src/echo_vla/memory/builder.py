@@ -234,6 +234,7 @@ def _route(x: np.ndarray, nodes: list[_TopNode]) -> np.ndarray:
 
 def build_layout_partitioned(table: EntryTable, config: ConeTreeConfig, workdir: str | os.PathLike, *,
                              part_rows: int = 1 << 20, sample_rows: int | None = None, chunk: int = 1 << 16,
+                             protected: np.ndarray | None = None,
                              progress: Callable[[str], None] | None = None) -> TreeLayout:
     """A tree over a table too big to build in memory (its ``z`` typically an ``np.memmap``), written to
     ``workdir/z.npy``: the layout's ``table.z`` is a memory map of that file.
@@ -247,7 +248,9 @@ def build_layout_partitioned(table: EntryTable, config: ConeTreeConfig, workdir:
     columns; disk: two copies of ``z`` (the routed copy is deleted at the end).
 
     The tree differs from :func:`build_layout`'s only in where the top splits' 2-means are fitted (a sample
-    of the node's rows either way: ``kmeans_sample`` of them) and in the random draws.
+    of the node's rows either way: ``kmeans_sample`` of them) and in the random draws. ``protected`` (a
+    boolean per row) marks rows that near-duplicate merging keeps (a consolidation's stored entries keep their
+    ids; a newer near-duplicate is merged into them).
     """
     say = progress or (lambda msg: None)
     work = Path(workdir)
@@ -259,6 +262,8 @@ def build_layout_partitioned(table: EntryTable, config: ConeTreeConfig, workdir:
     for f in (z_path, routed_path):
         if f.exists():
             raise ValueError(f"{f} exists: give a partitioned build an empty working directory")
+    if protected is not None and np.shape(protected) != (n,):
+        raise ValueError(f"protected must hold one flag per row ({n}), got shape {np.shape(protected)}")
     if n == 0:  # nothing to partition (and no file to map)
         return build_layout(table, config)
     rng = np.random.default_rng(config.seed)
@@ -287,9 +292,11 @@ def build_layout_partitioned(table: EntryTable, config: ConeTreeConfig, workdir:
         routed[pos[a: a + chunk]] = table.z[a: a + chunk]
     del pos
     rtable = table.take(order0, z_out=routed, z_filled=True)
-    del order0
     b = TreeBuilder(rtable, config)
     b.rng = rng
+    if protected is not None:
+        b.protected = np.asarray(protected, bool)[order0]
+    del order0
     built: list[BuildNode] = [b.root]  # the top's internal nodes, then each partition as one leaf at its place
     for nd in nodes[1:]:
         par = built[nd.parent]
@@ -377,6 +384,7 @@ class TreeBuilder:
         self.alive = np.ones(len(table), dtype=bool)
         self.rng = np.random.default_rng(config.seed)
         self._spare: np.ndarray | None = None  # a work buffer of split_recursive shaped like table.z
+        self.protected: np.ndarray | None = None  # rows that de-duplication never drops (stored entries)
 
     # ------------------------------------------------------------------ helpers
     def weighted_sum(self, rows: np.ndarray, block: np.ndarray | None = None) -> np.ndarray:
@@ -558,7 +566,12 @@ class TreeBuilder:
         (each into an earlier row, whose ``count`` grows), so stored entries keep their ids."""
         tol = self.cfg.dedup_dist
         rows = leaf.rows
-        if tol <= 0 or rows.size < 2 or not (rows >= first_new).any():
+        if tol <= 0 or rows.size < 2:
+            return
+        droppable = rows >= first_new
+        if self.protected is not None:
+            droppable &= ~self.protected[rows]
+        if not droppable.any():
             return
         cand_i, cand_j = near_duplicate_candidates((self.table.z[rows] if block is None else block)[:, 1:],
                                                    tol, self.cfg.c)
@@ -566,7 +579,7 @@ class TreeBuilder:
             return
         drop = np.zeros(rows.size, dtype=bool)
         for i, j in zip(cand_i.tolist(), cand_j.tolist(), strict=True):
-            if drop[i] or drop[j] or rows[j] < first_new:
+            if drop[i] or drop[j] or not droppable[j]:
                 continue
             if dist_rows(self.table.z[rows[i]], self.table.z[rows[j]], self.cfg.c) < tol:
                 drop[j] = True

@@ -576,19 +576,32 @@ class EntryTable:
         )
 
     @staticmethod
-    def concat(tables: Sequence[EntryTable]) -> EntryTable:
+    def concat(tables: Sequence[EntryTable], *, z_out: np.ndarray | None = None) -> EntryTable:
+        """The tables' rows one after the other; ``z_out`` (``[total, dim]`` float32, e.g. a memory-mapped
+        file) receives the vectors chunk by chunk instead of a concatenated copy in memory."""
         if not tables:
             raise ValueError("concat needs at least one table")
         dims = {t.dim for t in tables}
         if len(dims) != 1:
             raise ValueError(f"cannot concatenate entry tables of dimensions {sorted(dims)}")
+        if z_out is not None:
+            total = sum(len(t) for t in tables)
+            if z_out.shape != (total, tables[0].dim) or z_out.dtype != np.float32:
+                raise ValueError(f"z_out must be float32 of shape {(total, tables[0].dim)}, got {z_out.dtype} "
+                                 f"{z_out.shape}")
+            pos = 0
+            for t in tables:
+                for a in range(0, len(t), _MAPPED_CHUNK):
+                    block = t.z[a: a + _MAPPED_CHUNK]
+                    z_out[pos: pos + len(block)] = block
+                    pos += len(block)
         off_parts = [np.zeros(1, np.int64)]
         base = 0
         for t in tables:
             off_parts.append(t.action_offsets[1:] + base)
             base += t.actions.size
         return EntryTable(
-            z=np.concatenate([t.z for t in tables]),
+            z=z_out if z_out is not None else np.concatenate([t.z for t in tables]),
             ids=StringColumn.concat([t.ids for t in tables]),
             instruction=StringColumn.concat([t.instruction for t in tables]),
             subgoal=StringColumn.concat([t.subgoal for t in tables]),

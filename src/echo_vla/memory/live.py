@@ -33,6 +33,7 @@ import numpy as np
 from .builder import BuildNode, ConeTreeConfig, TreeBuilder, violation_ratio
 from .entry import EntryList, EntryTable, MemoryEntry, SearchResult
 from .lorentz_np import centroid_from_sum, dist_rows, half_aperture_np, two_means_np
+from .resources import require_memory
 from .tree import ConeTree
 
 __all__ = ["LiveConeTree", "LiveView", "eq4_choose_child", "cos_exterior_angle"]
@@ -374,8 +375,11 @@ class LiveConeTree:
             old_of[1] = -2
         v = LiveView()
         v.c, v.K, v.W, v.owner = self.c, float(tree.config.K), W, self
-        self._alloc(v, tree.dim, nodes=m + 8 * W + 2 * W * (int(reserve) // max(1, tree.config.min_split_size)),
-                    slots=slots + 1024 + 3 * int(reserve))
+        nodes = m + 8 * W + 2 * W * (int(reserve) // max(1, tree.config.min_split_size))
+        require_memory((slots + 1024 + 3 * int(reserve)) * tree.dim * 4 + nodes * tree.dim * 12,
+                       f"a live tree over {n} entries", "a live tree holds every entry in memory; a bank this size "
+                       "grows by consolidation (MemoryBank.consolidate(workdir=...))")
+        self._alloc(v, tree.dim, nodes=nodes, slots=slots + 1024 + 3 * int(reserve))
         pos = 0
         for j, o in enumerate(old_of):
             if j > 0 and o == -1:

@@ -29,7 +29,7 @@ import sqlite3
 import threading
 import time
 import zlib
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -696,11 +696,15 @@ class MemoryBank:
         return self._rows_to_table(rows).entry(0) if rows else None
 
     # ------------------------------------------------------------------ consolidation
-    def consolidate(self) -> ConsolidationReport:
+    def consolidate(self, *, workdir: str | os.PathLike | None = None, part_rows: int = 1 << 20,
+                    progress: Callable[[str], None] | None = None) -> ConsolidationReport:
         """Drain committed entries into a new tree version (App. B.3) and swap it in.
 
         Readers keep using the old version until the swap; a crash before ``CURRENT`` moves leaves the old
-        tree and every committed row intact.
+        tree and every committed row intact. In memory this holds two copies of the tree's ``z``, and a tree
+        that would not fit is refused (``ValueError``, nothing changed); ``workdir`` consolidates out of core
+        instead (:meth:`ConeTree.consolidated_partitioned`: the tree rebuilt in partitions, ~2x ``z`` of disk
+        there, freed when the new version is written).
         """
         self._check_open()
         t0 = time.perf_counter()
@@ -713,10 +717,16 @@ class MemoryBank:
                 return ConsolidationReport(self._version, 0, len(old), len(old), old.num_nodes, old.max_depth,
                                            time.perf_counter() - t0)
             new_table = self._rows_to_table(rows)
-            tree = old.consolidated(new_table, self.config)
             version = self._version + 1
             drained = [r[0] for r in rows]
-            self._write_snapshot(tree, version, drained)
+            if workdir is None:
+                tree = old.consolidated(new_table, self.config)
+                self._write_snapshot(tree, version, drained)
+            else:
+                tree = self._write_partitioned(
+                    lambda work: old.consolidated_partitioned(new_table, self.config, workdir=work,
+                                                              part_rows=part_rows, progress=progress),
+                    Path(workdir), version, drained)
             self._swap(tree, version, drained)
             with self._db_lock:
                 self._db.execute("BEGIN IMMEDIATE")
@@ -734,16 +744,40 @@ class MemoryBank:
             return ConsolidationReport(version, len(rows), len(old), len(tree), tree.num_nodes, tree.max_depth,
                                        time.perf_counter() - t0)
 
-    def rebuild(self, config: ConeTreeConfig | None = None) -> ConsolidationReport:
-        """Rebuild the whole tree from its entries (e.g. with a new configuration) as a new version."""
+    def _write_partitioned(self, make: Callable[[Path], ConeTree], work: Path, version: int,
+                           drained: Sequence[str]) -> ConeTree:
+        """Build a tree out of core in ``work/echo-build`` (``make``), write it as ``version`` and return it as
+        read back from the bank's own file (so that the working copy can go at once)."""
+        work = work / "echo-build"
+        if work.exists() and any(work.iterdir()):
+            raise ValueError(f"{work} exists and is not empty: give the out-of-core build an empty directory")
+        try:
+            built = make(work)
+            self._write_snapshot(built, version, drained)
+            del built
+            name = f"tree-{version:06d}"
+            tree = self._load_snapshot(self.path / name, version, None, False)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        return tree
+
+    def rebuild(self, config: ConeTreeConfig | None = None, *, workdir: str | os.PathLike | None = None,
+                part_rows: int = 1 << 20, progress: Callable[[str], None] | None = None) -> ConsolidationReport:
+        """Rebuild the whole tree from its entries (e.g. with a new configuration) as a new version;
+        ``workdir``: out of core (:meth:`ConeTree.build_partitioned`), for a tree too big for memory."""
         self._check_open()
         t0 = time.perf_counter()
         with self._consolidate_lock:
             cfg = config or self.config
             old = self._tree
-            tree = ConeTree.build(old.table, cfg)
             version = self._version + 1
-            self._write_snapshot(tree, version, [])
+            if workdir is None:
+                tree = ConeTree.build(old.table, cfg)
+                self._write_snapshot(tree, version, [])
+            else:
+                tree = self._write_partitioned(
+                    lambda work: ConeTree.build_partitioned(old.table, cfg, workdir=work, part_rows=part_rows,
+                                                            progress=progress), Path(workdir), version, [])
             self._swap(tree, version, [])
             self.config = cfg
             with self._db_lock:

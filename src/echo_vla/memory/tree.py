@@ -16,6 +16,7 @@ import importlib.util
 import os
 from collections import Counter
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -23,8 +24,9 @@ import torch
 
 from .beam import LeafCodes, leaf_codes
 from .builder import ConeTreeConfig, build_layout, build_layout_partitioned, consolidate_layout
-from .entry import EntryTable, StringColumn
+from .entry import EntryTable, StringColumn, is_mapped
 from .lorentz_np import half_aperture_np
+from .resources import require_memory
 
 __all__ = ["ConeTree", "NodeInfo"]
 
@@ -290,6 +292,9 @@ class ConeTree:
         config = config or ConeTreeConfig()
         if isinstance(table, np.ndarray):
             table = EntryTable.from_arrays(table)
+        zbytes = len(table) * table.dim * 4  # a work buffer and the laid-out copy; a mapped z adds its own pages
+        require_memory((2 if is_mapped(table.z) else 1) * zbytes, f"building a tree over {len(table)} entries in memory",
+                       "build it out of core instead: ConeTree.build_partitioned (echo-vla memory build --partitioned)")
         return cls(*build_layout(table, config), config)._with_codes()
 
     @classmethod
@@ -319,7 +324,38 @@ class ConeTree:
             return self
         if len(self) == 0:
             return ConeTree.build(new, config)
+        require_memory(2 * (len(self) + len(new)) * self.dim * 4,
+                       f"consolidating {len(new)} entries into a tree of {len(self)} in memory",
+                       "consolidate out of core instead: MemoryBank.consolidate(workdir=...) or echo-vla memory "
+                       "consolidate BANK --workdir DIR (ConeTree.consolidated_partitioned); nothing was changed")
         return ConeTree(*consolidate_layout(self, new, config), config)._with_codes()
+
+    def consolidated_partitioned(self, new: EntryTable, config: ConeTreeConfig | None = None, *,
+                                 workdir: str | os.PathLike, part_rows: int = 1 << 20,
+                                 progress: Callable[[str], None] | None = None) -> ConeTree:
+        """This tree's entries plus ``new`` for a tree too big to consolidate in memory: the entries are
+        copied to ``workdir/input.npy`` (stored ones first) and rebuilt by :meth:`build_partitioned` --
+        a new structure, not Eq. 4 insertions into this one. Stored entries keep their ids (near-duplicate
+        merging drops only new rows, into the stored one they duplicate). The returned tree's ``z`` is a memory
+        map of ``workdir/build/z.npy``; the input copy is deleted."""
+        config = config or self.config
+        work = Path(workdir)
+        work.mkdir(parents=True, exist_ok=True)
+        inp = work / "input.npy"
+        if inp.exists():
+            raise ValueError(f"{inp} exists: give a partitioned consolidation an empty working directory")
+        if new.dim != self.dim:
+            raise ValueError(f"new entries have dim {new.dim}, the tree {self.dim}")
+        total = len(self) + len(new)
+        z_in = np.lib.format.open_memmap(inp, mode="w+", dtype=np.float32, shape=(total, self.dim))
+        table = EntryTable.concat([self.table, new], z_out=z_in)
+        try:
+            layout = build_layout_partitioned(table, config, work / "build", part_rows=part_rows,
+                                              protected=np.arange(total) < len(self), progress=progress)
+        finally:
+            del table, z_in
+            inp.unlink()
+        return ConeTree(*layout, config)._with_codes()
 
     def _with_codes(self) -> ConeTree:
         """Make the leaf codes now where the numba search will use them, so that the first search after a
