@@ -77,3 +77,24 @@ def test_partitioned_build_of_vectors_and_of_synthetic_memories(tmp_path):
     assert res.exit_code == 0, res.output
     assert json.loads(res.output.strip().splitlines()[-1])["entries"] == 2500
     assert not any((tmp_path / "w2").iterdir())
+
+
+def test_consolidate_out_of_core_from_the_command_line(tmp_path):
+    import numpy as np
+    import torch
+
+    from echo_vla.memory import ConeTree, ConeTreeConfig, EntryTable, MemoryEntry
+    from echo_vla.memory.synthetic import synthetic_memories
+
+    z, _ = synthetic_memories(2500, seed=8)
+    cfg = ConeTreeConfig(leaf_capacity=256, min_split_size=64)
+    bank = MemoryBank.from_tree(tmp_path / "b", ConeTree.build(EntryTable.from_arrays(z[:2000]), cfg))
+    for i in range(500):
+        bank.append(MemoryEntry(id=f"n{i}", z=torch.from_numpy(np.ascontiguousarray(z[2000 + i])), episode_id="e"))
+    bank.commit("e")
+    bank.close()
+    res = runner.invoke(app, ["memory", "consolidate", str(tmp_path / "b"), "--workdir", str(tmp_path / "w"),
+                              "--part-rows", "1024"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output.strip().splitlines()[-1])
+    assert out["drained"] == 500 and out["entries_after"] == 2500 and out["pool_after"]["committed"] == 0

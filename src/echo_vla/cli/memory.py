@@ -144,7 +144,13 @@ def build(
 
 
 @memory_app.command("consolidate")
-def consolidate(bank_dir: Path = typer.Argument(..., help="Bank directory.")) -> None:
+def consolidate(
+    bank_dir: Path = typer.Argument(..., help="Bank directory."),
+    workdir: Path | None = typer.Option(
+        None, "--workdir", help="Consolidate out of core in this directory (a tree too big to hold twice in "
+                                "memory, e.g. 1e7 entries: rebuilt in partitions; ~2x its vectors' size of disk)."),
+    part_rows: int = typer.Option(1 << 20, min=2, help="Rows per partition with --workdir."),
+) -> None:
     """Consolidate the committed pool entries.
 
     They are drained into a new tree version (App. B.3)."""
@@ -152,7 +158,8 @@ def consolidate(bank_dir: Path = typer.Argument(..., help="Bank directory.")) ->
     with bank:
         before = bank.counts()
         try:
-            rep = bank.consolidate()
+            rep = bank.consolidate(workdir=workdir, part_rows=part_rows,
+                                   progress=(lambda msg: typer.echo(f"  {msg}", err=True)) if workdir else None)
         except ValueError as exc:  # e.g. a pool row that went bad while the bank was open
             _fail("consolidate", exc)
         out = {"version": rep.version, "drained": rep.drained, "entries_before": rep.entries_before,
