@@ -3,6 +3,7 @@
     python benchmarks/run_all.py                 # retrieval (1e3..1e6), step overhead, serving load
     python benchmarks/run_all.py --quick         # smaller sizes, for a smoke run (minutes)
     python benchmarks/run_all.py --only retrieval step_overhead
+    python benchmarks/run_all.py --with-1e7 /var/tmp/echo-1e7   # also the 1e7 bank (~35 min, ~70 GB free there)
 
 Each benchmark writes its JSON under benchmarks/results/; BENCHMARKS.md shows the tables with the command,
 the machine and the date.
@@ -37,10 +38,17 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes; results go to /tmp, not benchmarks/results")
     ap.add_argument("--only", nargs="+", choices=sorted(FULL), default=sorted(FULL))
+    ap.add_argument("--with-1e7", metavar="WORKDIR", default=None,
+                    help="also build and search a bank of 1e7 memories (benchmarks/retrieval_1e7.py, ~35 min the "
+                         "first time, ~70 GB free in WORKDIR; its rows are merged into results/retrieval.json)")
     args = ap.parse_args()
-    plan = QUICK if args.quick else FULL
+    plan = dict(QUICK if args.quick else FULL)
+    names = list(args.only)
+    if args.with_1e7:
+        plan["retrieval_1e7"] = ["retrieval_1e7.py", "--work", args.with_1e7]
+        names.append("retrieval_1e7")
     failed = []
-    for name in args.only:
+    for name in names:
         cmd = [sys.executable, str(HERE / plan[name][0]), *plan[name][1:]]
         print(f"== {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
