@@ -191,10 +191,16 @@ def test_quick_verify_hashes_what_is_read_and_full_verify_everything(tmp_path):
         MemoryBank.open(tmp_path / "b", verify="full")
 
 
-def test_quick_verify_of_an_older_snapshot_hashes_the_whole_file(tmp_path):
+@pytest.mark.parametrize("change", ["older", "other_mapped"])
+def test_quick_verify_of_an_older_snapshot_hashes_the_whole_file(tmp_path, change):
+    """A snapshot without sha256_unmapped (written before it), or one whose mapped arrays are not this
+    version's, is hashed whole by verify="quick": a changed byte of z is found."""
     arr, info = _bank(tmp_path)
     tj = arr.parent / "tree.json"
-    old = {k: v for k, v in info.items() if k not in ("sha256_unmapped", "mapped")}
+    if change == "older":
+        old = {k: v for k, v in info.items() if k not in ("sha256_unmapped", "mapped")}
+    else:
+        old = dict(info, mapped=["entry.z"])
     tj.write_text(json.dumps(old, indent=1))
     import hashlib
 

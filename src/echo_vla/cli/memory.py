@@ -148,7 +148,7 @@ def consolidate(
     bank_dir: Path = typer.Argument(..., help="Bank directory."),
     workdir: Path | None = typer.Option(
         None, "--workdir", help="Consolidate out of core in this directory (a tree too big to hold twice in "
-                                "memory, e.g. 1e7 entries: rebuilt in partitions; ~2x its vectors' size of disk)."),
+                                "memory, e.g. 1e7 entries: rebuilt in partitions; up to ~3x its vectors' size of disk)."),
     part_rows: int = typer.Option(1 << 20, min=2, help="Rows per partition with --workdir."),
 ) -> None:
     """Consolidate the committed pool entries.

@@ -141,7 +141,7 @@ _WRITE_BLOCK = 1 << 26  # bytes per write: big arrays are written (and hashed) f
 def _write_safetensors(path: Path, arrays: dict[str, np.ndarray], mapped: frozenset[str] = _MAPPED) -> tuple[str, str]:
     """Write ``arrays`` as a safetensors file (8-byte little-endian header length, a JSON header padded to 8
     bytes, then the data; arrays ordered by item size, largest first, then name, so every array starts
-    aligned to its item size) without building the file in memory: a tree of 1e7 entries is ~26 GB and its
+    aligned to its item size) without building the file in memory: a tree of 1e7 entries is ~27 GB and its
     ``z`` a memory map. Returns the SHA-256 of the whole file and that of the header and the arrays not in
     ``mapped`` (the quick check of :meth:`MemoryBank.open`, ``verify="quick"``), both computed while writing."""
     items = []
@@ -314,7 +314,7 @@ class MemoryBank:
         ``verify=True`` (or ``"full"``) checks the tree file's SHA-256 and every pool row's CRC;
         ``verify="quick"`` hashes only what is read into memory -- the file's header and every array but the
         memory-mapped ``entry.z`` and ``codes.codes`` (whose sizes the header fixes) -- so a bank of 1e7
-        entries opens in seconds instead of hashing 26 GB; ``verify=False`` checks neither.
+        entries opens in seconds instead of hashing 27 GB; ``verify=False`` checks neither.
 
         A bank whose ``pool.sqlite`` is gone is refused too; ``new_pool=True`` is the explicit way to go on
         with the consolidated tree and an empty pool (the lost pool's entries stay lost).
@@ -470,7 +470,8 @@ class MemoryBank:
             raise ValueError(f"tree arrays missing: {arr_path}")
         if arr_path.stat().st_size != int(info.get("bytes", -1)):
             raise ValueError(f"{arr_path} has the wrong size (truncated or replaced)")
-        quick = verify == "quick" and "sha256_unmapped" in info  # older snapshots: the whole file is hashed
+        # older snapshots (no sha256_unmapped), or ones whose mapped arrays differ from this version's: hashed whole
+        quick = verify == "quick" and "sha256_unmapped" in info and info.get("mapped") == sorted(_MAPPED)
         if verify and not quick and _sha256_file(arr_path) != info.get("sha256"):
             raise ValueError(f"{arr_path} is corrupt: its SHA-256 does not match tree.json")
         arrays, digest = _read_safetensors(arr_path)
@@ -703,8 +704,8 @@ class MemoryBank:
         Readers keep using the old version until the swap; a crash before ``CURRENT`` moves leaves the old
         tree and every committed row intact. In memory this holds two copies of the tree's ``z``, and a tree
         that would not fit is refused (``ValueError``, nothing changed); ``workdir`` consolidates out of core
-        instead (:meth:`ConeTree.consolidated_partitioned`: the tree rebuilt in partitions, ~2x ``z`` of disk
-        there, freed when the new version is written).
+        instead (:meth:`ConeTree.consolidated_partitioned`: the tree rebuilt in partitions, up to ~3x ``z`` of
+        disk there, freed when the new version is written).
         """
         self._check_open()
         t0 = time.perf_counter()
