@@ -109,6 +109,28 @@ def measure(search, queries: np.ndarray, gt: np.ndarray, warmup: int = 5) -> dic
             "p99_ms": round(float(np.percentile(times, 99)), 4), "queries": len(queries)}
 
 
+def one_thread() -> None:
+    """Searches run on one thread: torch's and BLAS's pools to one (builds raise BLAS's with build_threads)."""
+    torch.set_num_threads(1)
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:
+        pass
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), for the rows' machine."""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def build_threads(n: int):
     """A context in which BLAS may use ``n`` threads (searches run with one: see ``main``)."""
     try:
@@ -493,13 +515,7 @@ def main() -> None:
     ap.add_argument("--out", default="benchmarks/results/retrieval.json")
     ap.add_argument("--merge", action="store_true", help="keep the rows of other sizes already in --out")
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1)
-    except ImportError:
-        pass
+    one_thread()
     kept: list = []
     if args.merge and Path(args.out).exists():
         kept = [r for r in json.loads(Path(args.out).read_text())
@@ -516,14 +532,7 @@ def main() -> None:
                 r.setdefault("dataset", dataset)
             Path(args.out).parent.mkdir(parents=True, exist_ok=True)
             Path(args.out).write_text(json.dumps(sorted(kept + rows, key=lambda r: r["n"]), indent=1))
-    cpu = platform.processor()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_name()
     meta = {"cpu": cpu, "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "seconds": round(time.perf_counter() - t_all, 1), "load_avg_start": load0,
             "load_avg_end": [round(x, 2) for x in os.getloadavg()]}

@@ -29,7 +29,6 @@ import argparse
 import gc
 import json
 import os
-import platform
 import resource
 import shutil
 import sys
@@ -40,7 +39,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from retrieval import DATASETS, K, build_threads, flip, log  # noqa: E402
+from retrieval import DATASETS, K, build_threads, cpu_name, flip, log, one_thread  # noqa: E402
 
 from echo_vla import geometry as G  # noqa: E402
 from echo_vla.memory import ConeTree, ConeTreeConfig, ConeTreeRetriever, EntryTable, MemoryBank  # noqa: E402
@@ -98,8 +97,10 @@ def ground_truth(z: np.ndarray, q: np.ndarray, chunk: int = 1 << 20) -> np.ndarr
         rows = np.sort(gt[j])
         d = G.dist(torch.from_numpy(np.array(z[rows])), torch.from_numpy(q[j]).expand(len(rows), -1))
         far = float(d.max())
-        sample = np.array(z[np.random.default_rng(j).choice(len(z), 2000, replace=False)])
-        assert float(G.dist(torch.from_numpy(sample), torch.from_numpy(q[j]).expand(2000, -1)).min()) >= far - 1e-4
+        others = np.setdiff1d(np.random.default_rng(j).choice(len(z), min(2000, len(z)), replace=False), rows)
+        sample = np.array(z[np.sort(others)])  # rows outside the top-K are no nearer than its farthest
+        d_other = G.dist(torch.from_numpy(sample), torch.from_numpy(q[j]).expand(len(sample), -1))
+        assert float(d_other.min()) >= far - 1e-4, "time-flipped MIPS disagrees with exact Lorentz kNN"
     return gt
 
 
@@ -207,13 +208,7 @@ def main() -> None:
     ap.add_argument("--search-only", action="store_true", help="search the bank an earlier run left in WORK")
     ap.add_argument("--out", default="benchmarks/results/retrieval.json")
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1)
-    except ImportError:
-        pass
+    one_thread()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     load0 = [round(x, 2) for x in os.getloadavg()]
@@ -229,14 +224,7 @@ def main() -> None:
     else:
         info = build_phase(args, work, q)
     rows = search_phase(args, work, q, info)
-    cpu = platform.processor()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_name()
     meta = {"peak_rss_gb": rss_gb(), "load_1m": [load0[0], round(os.getloadavg()[0], 2)],
             "seconds": round(time.perf_counter() - t_all, 1), "cpu": cpu, "cores": os.cpu_count()}
     for r in rows:
