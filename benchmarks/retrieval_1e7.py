@@ -15,7 +15,7 @@
    (their rows of ``z`` and codes read from disk as they are touched) and a repeat pass.
 
 Rows (``method`` ``cone_tree``, ``n`` 1e7, with ``pass`` ``first`` / ``repeat``) are merged into --out, replacing
-earlier 1e7 rows of the same dataset. Takes ~25 min on 2 cores (~8 more to generate the memories the first
+earlier 1e7 rows of the same dataset. Takes ~12 min on 2 cores (7-10 more to generate the memories the first
 time); needs ~70 GB free in WORK, and leaves the input (20.5 GB) and the bank (27 GB) there: ``--search-only``
 searches that bank again (its exact top-K is kept in ``WORK/gt.npy``, what the build measured in
 ``WORK/build.json``).

@@ -3,7 +3,7 @@
     python benchmarks/run_all.py                 # retrieval (1e3..1e6), step overhead, serving load
     python benchmarks/run_all.py --quick         # smaller sizes, for a smoke run (minutes)
     python benchmarks/run_all.py --only retrieval step_overhead
-    python benchmarks/run_all.py --with-1e7 /var/tmp/echo-1e7   # also the 1e7 bank (~35 min, ~70 GB free there)
+    python benchmarks/run_all.py --with-1e7 /var/tmp/echo-1e7   # also the 1e7 bank (~22 min the first time, ~70 GB free there)
 
 Each benchmark writes its JSON under benchmarks/results/; BENCHMARKS.md shows the tables with the command,
 the machine and the date.
@@ -39,7 +39,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes; results go to /tmp, not benchmarks/results")
     ap.add_argument("--only", nargs="+", choices=sorted(FULL), default=sorted(FULL))
     ap.add_argument("--with-1e7", metavar="WORKDIR", default=None,
-                    help="also build and search a bank of 1e7 memories (benchmarks/retrieval_1e7.py, ~35 min the "
+                    help="also build and search a bank of 1e7 memories (benchmarks/retrieval_1e7.py, ~22 min the "
                          "first time, ~70 GB free in WORKDIR; its rows are merged into results/retrieval.json)")
     args = ap.parse_args()
     plan = dict(QUICK if args.quick else FULL)
