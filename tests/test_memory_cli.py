@@ -64,6 +64,13 @@ def test_partitioned_build_of_vectors_and_of_synthetic_memories(tmp_path):
     with MemoryBank.open(tmp_path / "b") as b:
         b.tree.check()
         assert sorted(map(tuple, b.tree.table.z[:, :3].tolist())) == sorted(map(tuple, z[:, :3].tolist()))
+    for mode in ("quick", "none", "full"):
+        res = runner.invoke(app, ["memory", "inspect", str(tmp_path / "b"), "--verify", mode])
+        assert res.exit_code == 0 and "node 0: 3000 entries" in res.output, res.output
+    res = runner.invoke(app, ["memory", "search", str(tmp_path / "b"), "--synthetic", "--verify", "quick"])
+    assert res.exit_code == 0 and "cone_tree:" in res.output, res.output
+    res = runner.invoke(app, ["memory", "inspect", str(tmp_path / "b"), "--verify", "fast"])
+    assert res.exit_code != 0 and "--verify must be one of full, quick, none" in words(res.output)
     res = runner.invoke(app, ["memory", "build", str(tmp_path / "b"), "--vectors", str(tmp_path / "z.npy"),
                               "--partitioned", str(work)])
     assert res.exit_code == 1 and "already holds one" in words(res.output)

@@ -30,6 +30,17 @@ def _open_bank(command: str, bank_dir: Path, **kwargs):
         _fail(command, exc)
 
 
+_VERIFY = {"full": True, "quick": "quick", "none": False}
+_VERIFY_HELP = ("How much of the tree file to check at open: full (its SHA-256), quick (only what is read into "
+                "memory: a 1e7-entry bank opens in ~4 s instead of ~50), none.")
+
+
+def _verify_mode(value: str):
+    if value not in _VERIFY:
+        raise typer.BadParameter(f"--verify must be one of {', '.join(_VERIFY)}, got {value!r}", param_hint="--verify")
+    return _VERIFY[value]
+
+
 def _load_vectors(path: Path, mapped: bool = False):
     import numpy as np
 
@@ -188,12 +199,14 @@ def inspect(
     bank_dir: Path = typer.Argument(..., help="Bank directory."),
     depth: int = typer.Option(1, help="Print the tree down to this depth."),
     as_json: bool = typer.Option(False, "--json", help="Print the whole tree as JSON (tree.to_dict())."),
+    verify: str = typer.Option("full", help=_VERIFY_HELP),
 ) -> None:
     """Print a bank's counts, tree statistics and top levels.
 
     The top levels are shown with their sub-goal labels."""
+    mode = _verify_mode(verify)
     t0 = time.perf_counter()
-    bank = _open_bank("inspect", bank_dir)
+    bank = _open_bank("inspect", bank_dir, verify=mode)
     opened = time.perf_counter() - t0
     with bank:
         tree = bank.tree
@@ -224,6 +237,7 @@ def search(
     beam_width: int = typer.Option(3, help="Beam width of the cone-tree search (App. C.1: 3)."),
     method: str = typer.Option("cone_tree", help="cone_tree | hyperbolic_knn"),
     seed: int = typer.Option(0, help="Seed of the synthetic query."),
+    verify: str = typer.Option("full", help=_VERIFY_HELP),
 ) -> None:
     """Search a bank and print the hits.
 
@@ -234,7 +248,7 @@ def search(
 
     if (like is None) == (not synthetic):
         raise typer.BadParameter("give exactly one of --like ID or --synthetic")
-    bank = _open_bank("search", bank_dir)
+    bank = _open_bank("search", bank_dir, verify=_verify_mode(verify))
     with bank:
         if like is not None:
             e = bank.get(like)
