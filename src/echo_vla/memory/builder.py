@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from .beam import TreeView, beam_search_numpy
-from .entry import EntryTable, StringColumn
+from .entry import EntryTable, StringColumn, take_rows
 from .lorentz_np import (
     centroid_from_sum,
     dist_rows,
@@ -204,9 +204,10 @@ def _sampled_top(sample: np.ndarray, weights: np.ndarray, n_total: int, part_row
         nodes.append(_TopNode(i, nd.depth + 1, nd.sample[second]))
         nd.children = (a, b)
         stack.extend([b, a])
+    parts = 0
     for nd in nodes:
         if nd.flip is None:
-            nd.part = sum(1 for m in nodes if m.part >= 0)
+            nd.part, parts = parts, parts + 1
     return nodes
 
 
@@ -270,9 +271,7 @@ def build_layout_partitioned(table: EntryTable, config: ConeTreeConfig, workdir:
     n_parts = max(1, math.ceil(n / part_rows))
     s = min(n, sample_rows or 8 * config.kmeans_sample * n_parts)
     srows = np.sort(rng.choice(n, s, replace=False)) if s < n else np.arange(n)
-    sample = np.empty((s, dim), np.float32)
-    for a in range(0, s, chunk):  # in row order: a memory-mapped z is read forwards
-        sample[a: a + chunk] = table.z[srows[a: a + chunk]]
+    sample = take_rows(table.z, srows, np.empty((s, dim), np.float32))  # sorted rows: a mapped z is read forwards
     nodes = _sampled_top(sample, table.count[srows].astype(np.float64), n, part_rows, config, rng)
     del sample
     parts = sum(1 for nd in nodes if nd.part >= 0)

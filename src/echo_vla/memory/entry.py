@@ -266,14 +266,21 @@ class StringColumn:
         off = self.offsets.tolist()
         return [raw[off[i] : off[i + 1]].decode("utf-8") for i in range(len(off) - 1)]
 
+    def _width(self) -> int | None:
+        """The byte length every row has, or None when they differ (or the column is empty)."""
+        if len(self) == 0:
+            return None
+        width = int(self.offsets[1])
+        return width if self.blob.size == len(self) * width and bool((np.diff(self.offsets) == width).all()) \
+            else None
+
     def uniform(self) -> str | None:
         """The one string every row holds (``""`` for an empty column), or None when they differ."""
         n = len(self)
         if n == 0:
             return ""
-        lens = np.diff(self.offsets)
-        width = int(lens[0])
-        if not bool((lens == width).all()):
+        width = self._width()
+        if width is None:
             return None
         if width and not bool((self.blob.reshape(n, width) == self.blob[:width]).all()):
             return None
@@ -283,14 +290,10 @@ class StringColumn:
         """Rows ``idx`` as a new column (vectorised byte gather, no per-string Python work; strings of one
         width, such as entry ids, are gathered as the rows of a byte matrix, without an index per byte)."""
         idx = np.asarray(idx, dtype=np.int64)
-        n = len(self)
-        if n and idx.size and self.blob.size == n * int(self.offsets[1]) and self.blob.size:
-            width = int(self.offsets[1])
-            if bool((np.diff(self.offsets) == width).all()):
-                if int(idx.min()) < -n or int(idx.max()) >= n:
-                    raise IndexError(f"row indices must lie in [0, {n})")
-                blob = self.blob.reshape(n, width)[idx].reshape(-1)
-                return StringColumn(blob, np.arange(idx.size + 1, dtype=np.int64) * width)
+        width = self._width() if idx.size else None
+        if width:  # numpy's own IndexError names an index out of range
+            blob = self.blob.reshape(len(self), width)[idx].reshape(-1)
+            return StringColumn(blob, np.arange(idx.size + 1, dtype=np.int64) * width)
         starts = self.offsets[idx]
         lens = self.offsets[idx + 1] - starts
         new_off = np.zeros(idx.size + 1, dtype=np.int64)

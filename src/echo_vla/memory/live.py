@@ -512,16 +512,15 @@ class LiveConeTree:
                 "node_slots": int(v.num_nodes)}
 
     def finish_search(self, v: LiveView, slots_list: list[np.ndarray], scores_list: list[np.ndarray],
-                      traces: list[dict], count_hits: bool, vectors: list[np.ndarray] | None = None) -> SearchResult:
-        """The batched :class:`SearchResult` from the slots a search of view ``v`` returned (rows, hits,
-        vectors); ``vectors`` are the slots' rows of ``v.zbuf`` where the search already copied them."""
+                      traces: list[dict], count_hits: bool, vectors: list[np.ndarray]) -> SearchResult:
+        """The batched :class:`SearchResult` from the slots a search of view ``v`` returned (rows, hits);
+        ``vectors`` are the slots' rows of ``v.zbuf``, which the search already copied."""
         rows_list = [v.slot_row[s] for s in slots_list]
         if count_hits:
             for r in rows_list:
                 self.table._hits[r] += 1
         return SearchResult.stack([EntryList(self.table, r) for r in rows_list],  # type: ignore[arg-type]
-                                  scores_list, traces,
-                                  vectors if vectors is not None else [v.zbuf[s] for s in slots_list], self.dim)
+                                  scores_list, traces, vectors, self.dim)
 
     # ------------------------------------------------------------------ insertion
     def insert(self, entry: MemoryEntry) -> int:
