@@ -95,6 +95,17 @@ def ground_truth(z: np.ndarray, q: np.ndarray) -> np.ndarray:
     return gt
 
 
+def parse_budgets(items: list[str]) -> list[tuple[int, int]]:
+    """``["16:12", ...]`` -> ``[(beam 16, max_leaves 12), ...]`` (``ConeTreeRetriever(max_leaves=...)``)."""
+    out = []
+    for item in items:
+        beam, sep, leaves = item.partition(":")
+        if not sep or not beam.isdigit() or not leaves.isdigit() or int(beam) < 1 or int(leaves) < 1:
+            raise SystemExit(f"leaf budget {item!r} is not BEAM:LEAVES with two positive integers")
+        out.append((int(beam), int(leaves)))
+    return out
+
+
 def measure(search, queries: np.ndarray, gt: np.ndarray, warmup: int = 5) -> dict:
     for q in queries[:warmup]:
         search(q)
@@ -219,12 +230,14 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
     for method, rank in (("cone_tree", "cone"), ("cone_tree_phi", "phi"), ("cone_tree_dist", "distance")):
         if rank not in args.ranks:
             continue
-        for bw in args.beams:
-            r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, rank=rank)
+        for bw, leaves in [(b, None) for b in args.beams] + parse_budgets(args.leaf_budgets):
+            r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, rank=rank, max_leaves=leaves)
             res = measure(lambda x, r=r: id_of_row[r.search(x, K).entries[0].rows], q, gt)
-            fresh[(rank, bw)] = res["recall_at_10"]
-            add(method, f"beam_width={bw}", res, build_s, beam_width=bw, backend=r.backend, rank=rank,
-                codes_s=codes_s, hits_via="EntryList.rows",
+            if leaves is None:
+                fresh[(rank, bw)] = res["recall_at_10"]
+            add(method, f"beam_width={bw}" + (f",max_leaves={leaves}" if leaves else ""), res, build_s,
+                beam_width=bw, max_leaves=leaves, backend=r.backend, rank=rank, codes_s=codes_s,
+                hits_via="EntryList.rows",
                 **({"tree": stats, "config": tree.config.to_dict()} if method == "cone_tree" else {}))
     for bw in args.batch_beams:  # many robots at once: batches of 64 queries, one thread
         r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, trace=False)
@@ -499,6 +512,8 @@ def main() -> None:
     ap.add_argument("--slow-queries", type=int, default=50, help="queries for the exact scans at N >= 1e6")
     ap.add_argument("--dim", type=int, default=513)
     ap.add_argument("--beams", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8, 12, 16])
+    ap.add_argument("--leaf-budgets", nargs="*", default=["6:8", "8:8", "12:12", "16:12", "16:16"],
+                    help="BEAM:LEAVES settings of the cone tree searched after --beams (max_leaves)")
     ap.add_argument("--batch-beams", type=int, nargs="*", default=[4, 6], help="beams of the batch-64 rows")
     ap.add_argument("--batch-nprobes", type=int, nargs="*", default=[2, 4], help="nprobes of the batch-64 rows")
     ap.add_argument("--datasets", nargs="+", choices=sorted(DATASETS), default=["echo", "alt"])
@@ -515,6 +530,7 @@ def main() -> None:
     ap.add_argument("--out", default="benchmarks/results/retrieval.json")
     ap.add_argument("--merge", action="store_true", help="keep the rows of other sizes already in --out")
     args = ap.parse_args()
+    parse_budgets(args.leaf_budgets)  # a bad setting stops here, before any data is made
     one_thread()
     kept: list = []
     if args.merge and Path(args.out).exists():

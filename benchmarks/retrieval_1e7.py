@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from retrieval import DATASETS, K, build_threads, cpu_name, flip, log, one_thread  # noqa: E402
+from retrieval import DATASETS, K, build_threads, cpu_name, flip, log, one_thread, parse_budgets  # noqa: E402
 
 from echo_vla import geometry as G  # noqa: E402
 from echo_vla.memory import ConeTree, ConeTreeConfig, ConeTreeRetriever, EntryTable, MemoryBank  # noqa: E402
@@ -105,14 +105,17 @@ def ground_truth(z: np.ndarray, q: np.ndarray, chunk: int = 1 << 20) -> np.ndarr
 
 
 def measure(retr: ConeTreeRetriever, queries: np.ndarray, gt: np.ndarray) -> dict:
-    times, rec = [], []
+    times, rec, scanned = [], [], []
     for q, g in zip(queries, gt, strict=True):
         t0 = time.perf_counter_ns()
-        rows = retr.search(q, K).entries[0].rows
+        res = retr.search(q, K)
+        rows = res.entries[0].rows
         times.append((time.perf_counter_ns() - t0) / 1e6)
         rec.append(len(set(rows.tolist()) & set(g.tolist())) / K)
+        scanned.append(res.trace[0]["candidates"])
     return {"recall_at_10": round(float(np.mean(rec)), 4), "p50_ms": round(float(np.percentile(times, 50)), 4),
-            "p99_ms": round(float(np.percentile(times, 99)), 4), "queries": len(queries)}
+            "p99_ms": round(float(np.percentile(times, 99)), 4), "queries": len(queries),
+            "scanned": round(float(np.mean(scanned)), 1)}
 
 
 def build_phase(args, work: Path, q: np.ndarray) -> dict:
@@ -181,15 +184,17 @@ def search_phase(args, work: Path, q: np.ndarray, info: dict) -> list[dict]:
     base = {k: v for k, v in info.items() if k != "gt0_ids"}
     base.update({"method": "cone_tree", "rank": "cone", "run": run, "bank_open_s": opens, "hits_via": "EntryList.rows"})
     rows = []
-    for beam in args.beams:
-        retr = ConeTreeRetriever(tree, beam_width=beam, count_hits=False)
+    for beam, leaves in [(b, None) for b in args.beams] + parse_budgets(args.leaf_budgets):
+        retr = ConeTreeRetriever(tree, beam_width=beam, count_hits=False, max_leaves=leaves)
+        setting = f"beam_width={beam}" + (f",max_leaves={leaves}" if leaves else "")
         for pas in ("first", "repeat"):
             cold = drop_page_cache() if pas == "first" else False
             retr.warmup()  # the kernel (compiled once), one search of row 0
             m = measure(retr, q, gt)
-            rows.append({**base, "param": f"beam_width={beam},{pas}", "beam_width": beam, "pass": pas,
+            rows.append({**base, "param": f"{setting},{pas}", "beam_width": beam, "max_leaves": leaves, "pass": pas,
                          "page_cache_dropped_before": cold, **m})
-            log(f"beam {beam} {pas}: recall {m['recall_at_10']} p50 {m['p50_ms']} ms p99 {m['p99_ms']} ms")
+            log(f"{setting} {pas}: recall {m['recall_at_10']} p50 {m['p50_ms']} ms p99 {m['p99_ms']} ms "
+                f"({m['scanned']:.0f} entries scanned)")
     bank.close()
     return rows
 
@@ -201,6 +206,8 @@ def main() -> None:
     ap.add_argument("--dim", type=int, default=513)
     ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--beams", type=int, nargs="+", default=[4, 6, 8, 12, 16])
+    ap.add_argument("--leaf-budgets", nargs="*", default=["12:12", "16:12", "16:16", "24:16", "24:20"],
+                    help="BEAM:LEAVES settings searched after --beams (ConeTreeRetriever max_leaves)")
     ap.add_argument("--part-rows", type=int, default=1 << 20)
     ap.add_argument("--build-threads", type=int, default=2)
     ap.add_argument("--work", required=True, help="working directory (~70 GB free)")
@@ -208,6 +215,7 @@ def main() -> None:
     ap.add_argument("--search-only", action="store_true", help="search the bank an earlier run left in WORK")
     ap.add_argument("--out", default="benchmarks/results/retrieval.json")
     args = ap.parse_args()
+    parse_budgets(args.leaf_budgets)  # a bad setting stops here, not after the build
     one_thread()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)

@@ -3,8 +3,9 @@ alternating rounds (BENCHMARKS.md's "Interleaved at 1e6" table; ``retrieval.py``
 engine). Data, ground truth and the usearch metric as in ``retrieval.py``; rows go to OUT (JSON) with
 ``,interleaved`` in ``param``, to be merged into ``benchmarks/results/retrieval.json`` by hand.
 
-    BEAMS="8 12 16" EFS="16 32 64" OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/retrieval_interleaved.py \\
-        echo 1000000 2 /tmp/interleaved_1e6.json       # dataset, N, usearch build threads, OUT
+    BEAMS="8 12 16" BUDGETS="16:12 16:16" EFS="16 32 64" OPENBLAS_NUM_THREADS=1 \\
+        .venv/bin/python benchmarks/retrieval_interleaved.py echo 1000000 2 /tmp/interleaved_1e6.json
+        # dataset, N, usearch build threads, OUT; BUDGETS: BEAM:LEAVES (ConeTreeRetriever max_leaves)
 """
 
 from __future__ import annotations
@@ -53,6 +54,10 @@ def main() -> None:
     for bw in [int(b) for b in os.environ.get("BEAMS", "4 6 8 12").split()]:
         r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False)
         searches[("cone_tree", f"beam_width={bw}")] = lambda x, r=r: id_of_row[r.search(x, B.K).entries[0].rows]
+    for bw, leaves in B.parse_budgets(os.environ.get("BUDGETS", "").split()):
+        r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, max_leaves=leaves)
+        searches[("cone_tree", f"beam_width={bw},max_leaves={leaves}")] = \
+            lambda x, r=r: id_of_row[r.search(x, B.K).entries[0].rows]
     for ef in [int(e) for e in os.environ.get("EFS", "16 32 64").split()]:
         def search_u(x, ef=ef):
             u.expansion_search = ef
@@ -82,9 +87,11 @@ def main() -> None:
                "measured_beside": "usearch_lorentz" if method == "cone_tree" else "cone_tree",
                "load_1m": [round(load0, 2), round(load1, 2)], "build_threads": 1 if method == "cone_tree" else threads}
         if method == "cone_tree":
-            row.update(rank="cone", hits_via="EntryList.rows", beam_width=int(param.split("=")[1]))
+            setting = dict(kv.split("=") for kv in param.split(","))
+            row.update(rank="cone", hits_via="EntryList.rows", beam_width=int(setting["beam_width"]),
+                       max_leaves=int(setting["max_leaves"]) if "max_leaves" in setting else None)
         rows.append(row)
-        B.log(f"{method:16s} {param:14s} recall {row['recall_at_10']:.3f} p50 {row['p50_ms']:.3f} p99 {row['p99_ms']:.3f}")
+        B.log(f"{method:16s} {param:27s} recall {row['recall_at_10']:.3f} p50 {row['p50_ms']:.3f} p99 {row['p99_ms']:.3f}")
     Path(out).write_text(json.dumps(rows, indent=1))
 
 

@@ -141,27 +141,51 @@ def test_numba_codes_equal_the_numpy_codes(case):
     np.testing.assert_allclose(a.slack, b.slack, rtol=1e-6)  # norms summed in another order
 
 
-def test_prefetching_code_scan_gives_the_plain_scans_dot_products():
-    """_dots_ahead (the leaf scan that prefetches the next rows, across into the next leaf) returns the same
-    float32 dot products as _dots for every leaf length and look-ahead, at the end of the array too; and on
-    this install the prefetch is the LLVM hint, not the no-op fallback."""
+def test_prefetching_code_scan_gives_the_exact_integer_dot_products():
+    """_idots_ahead (the leaf scan of int8 codes against the int16 query that prefetches the next rows, across
+    into the next leaf) returns the exact dot products for every leaf length and look-ahead, at the end of
+    the array too, at the largest codes and query the grid allows; and on this install the prefetch is the
+    LLVM hint, not the no-op fallback."""
     nb = pytest.importorskip("echo_vla.memory._beam_nb")
     from numba import njit
 
     assert nb.HAVE_PREFETCH
 
     @njit
-    def both(a, lo, hi, x, nlo, nhi, ahead):
-        out1 = np.empty(max(hi - lo, 1), np.float32)
-        out2 = np.empty(max(hi - lo, 1), np.float32)
-        nb._dots(a, lo, hi, x, out1)
-        nb._dots_ahead(a, lo, hi, x, out2, nlo, nhi, ahead)
-        return out1[: hi - lo], out2[: hi - lo]
+    def scan(a, lo, hi, x, nlo, nhi, ahead):
+        out = np.empty(max(hi - lo, 1), np.int32)
+        nb._idots_ahead(a, lo, hi, x, out, nlo, nhi, ahead)
+        return out[: hi - lo]
 
     rng = np.random.default_rng(3)
     codes = rng.integers(-127, 128, (300, 512)).astype(np.int8)
-    x = rng.standard_normal(512).astype(np.float32)
+    codes[7] = -127  # the extreme rows: |sum| = 512 * 127 * 16383, inside int32
+    codes[8] = 127
+    x = rng.integers(-16383, 16384, 512).astype(np.int16)
+    x[:] = np.where(np.arange(512) % 3 == 0, x, 16383)
+    exact = codes.astype(np.int64) @ x.astype(np.int64)
     for lo, hi, nlo, nhi in ((0, 40, 200, 260), (260, 300, 0, 0), (10, 11, 299, 300), (0, 0, 5, 9), (120, 300, 0, 30)):
         for ahead in (0, 1, 8, 64):
-            a, b = both(codes, lo, hi, x, nlo, nhi, ahead)
-            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(scan(codes, lo, hi, x, nlo, nhi, ahead), exact[lo:hi])
+    far = np.full((1, 512), 127, np.int8)
+    np.testing.assert_array_equal(scan(far, 0, 1, np.full(512, 16383, np.int16), 0, 0, 8), [512 * 127 * 16383])
+
+
+def test_integer_query_error_is_within_its_bound():
+    """quantize_query: qs ~= step * qi on a grid of <= 16,383 levels (fewer where int32 sums would overflow),
+    and |c . qs - step (c . qi)| <= err for int8 code rows c, the worst-case rows included."""
+    nb = pytest.importorskip("echo_vla.memory._beam_nb")
+    rng = np.random.default_rng(5)
+    for n, scale in ((512, 1.0), (128, 1e-20), (512, 1e20), (40000, 3.0)):
+        qs = (rng.standard_normal(n) * scale).astype(np.float32)
+        qi, step, err = nb.quantize_query(qs)
+        levels = min(16383, (2 ** 31 - 1) // (127 * n))
+        assert np.abs(qi.astype(np.int64)).max() == levels and 127 * n * levels < 2 ** 31
+        codes = np.vstack([rng.integers(-127, 128, (200, n)), np.sign(qs - step * qi)[None] * 127,
+                           np.full((1, n), 127)]).astype(np.int8)
+        exact = codes.astype(np.float64) @ qs.astype(np.float64)
+        approx = step * (codes.astype(np.float64) @ qi.astype(np.float64))
+        assert np.all(np.abs(exact - approx) <= err)
+        assert err <= 127 * np.sqrt(n) * np.sqrt(n) * step  # never looser than the grid's worst case
+    qi, step, err = nb.quantize_query(np.zeros(16, np.float32))
+    assert not qi.any() and err == 0.0

@@ -113,6 +113,9 @@ def test_null_slot_without_synthesis_and_partial_memory(world):
     echo2 = EchoMemory(hae, E, memory=small, config=EchoConfig(variant="cone_tree", k_ret=3))
     f2 = echo2.retrieve(z)
     assert f2.valid.tolist() == [[True, False, False]] * 2
+    # a leaf budget reaches the cone-tree search (and one leaf still finds the one memory)
+    echo3 = EchoMemory(hae, E, memory=small, config=EchoConfig(variant="cone_tree", k_ret=3, max_leaves=1))
+    assert echo3.retrieve(z).valid.tolist() == [[True, False, False]] * 2 and echo3._retriever.max_leaves == 1
     out = echo2.fuse(torch.randn(2, D), z, None, f2.z, f2.valid)
     assert float(out.attention[:, 1:3].abs().max()) == 0.0
 

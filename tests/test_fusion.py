@@ -113,3 +113,6 @@ def test_config_variants_and_validation():
     with pytest.raises(ValueError, match="alpha_0"):
         EchoConfig(alpha_0=2.0)
     assert EchoConfig.from_dict(EchoConfig(k_ret=2).to_dict()).k_ret == 2
+    assert EchoConfig().max_leaves is None and EchoConfig.from_dict(EchoConfig(max_leaves=6).to_dict()).max_leaves == 6
+    with pytest.raises(ValueError, match="max_leaves"):
+        EchoConfig(max_leaves=0)

@@ -32,6 +32,13 @@ def test_build_inspect_search_consolidate(tmp_path):
     assert hits and some_id in hits[0] and "1.0000" in hits[0]  # the entry finds itself first
     res = runner.invoke(app, ["memory", "search", str(bank), "--synthetic", "--method", "hyperbolic_knn"])
     assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["memory", "search", str(bank), "--like", some_id, "--beam-width", "8",
+                              "--max-leaves", "1"])  # a budget: one leaf of those the beam collects, more if < k
+    assert res.exit_code == 0, res.output
+    assert "more collected, skipped" in res.output
+    assert [ln for ln in res.output.splitlines() if ln.strip().startswith("1 ")][0] == hits[0]
+    res = runner.invoke(app, ["memory", "search", str(bank), "--like", some_id, "--max-leaves", "0"])
+    assert res.exit_code != 0 and "max-leaves" in words(res.output)
     res = runner.invoke(app, ["memory", "consolidate", str(bank)])
     assert res.exit_code == 0 and json.loads(res.output)["drained"] == 0
 

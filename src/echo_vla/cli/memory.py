@@ -235,6 +235,8 @@ def search(
     synthetic: bool = typer.Option(False, help="Draw a fresh synthetic query (same hierarchy as `build`)."),
     k: int = typer.Option(10, help="Number of memories to return."),
     beam_width: int = typer.Option(3, help="Beam width of the cone-tree search (App. C.1: 3)."),
+    max_leaves: int | None = typer.Option(None, min=1, help="Scan only this many of the beam's collected leaves, "
+                                          "the nearest (default: all, as App. C.1)."),
     method: str = typer.Option("cone_tree", help="cone_tree | hyperbolic_knn"),
     seed: int = typer.Option(0, help="Seed of the synthetic query."),
     verify: str = typer.Option("full", help=_VERIFY_HELP),
@@ -258,7 +260,7 @@ def search(
         else:
             q = torch.from_numpy(synthetic_memories(1, SyntheticConfig(dim=bank.dim), seed=10_000 + seed)[0][0])
         if method == "cone_tree":
-            r = bank.retriever("cone_tree", beam_width=beam_width)
+            r = bank.retriever("cone_tree", beam_width=beam_width, max_leaves=max_leaves)
         elif method == "hyperbolic_knn":
             r = bank.retriever("hyperbolic_knn")
         else:
@@ -270,8 +272,10 @@ def search(
         res = r.search(q, k)
         ms = (time.perf_counter() - t0) * 1e3
         hits, trace = res.entries[0], res.trace[0]
+        skipped = trace.get("skipped_leaves") or []
         typer.echo(f"{method}: {len(hits)} hits in {ms:.2f} ms (first call {first:.0f} ms), "
-                   f"{trace.get('candidates')} candidates scanned")
+                   f"{trace.get('candidates')} candidates scanned"
+                   + (f" in {len(trace['leaves'])} leaves ({len(skipped)} more collected, skipped)" if skipped else ""))
         for depth_rec in trace.get("depths", []):
             chosen = [n for n, s in zip(depth_rec["nodes"], depth_rec["selected"], strict=True) if s]
             typer.echo(f"  depth {depth_rec['depth']}: {len(depth_rec['nodes'])} children ranked, beam {chosen}")

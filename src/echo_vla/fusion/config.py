@@ -34,6 +34,9 @@ class EchoConfig:
     variant: str = "echo"
     k_ret: int = 4  # retrieved memories (K_ret); the paper does not state a value
     beam_width: int = 3  # App. C.1
+    # scan only this many of the beam's collected leaves, the nearest by the beam's key (memory.beam.select_leaves);
+    # None scans them all, as App. C.1 (a wide beam with a budget scans fewer entries for a recall, docs/memory.md)
+    max_leaves: int | None = None
     # how the cone-tree beam ranks a node's children: "distance" (Lorentz distance to the child's centroid) or
     # the paper's "phi" (exterior angle, contained children first, App. C.1). Distance is the default: on the
     # memory-matters benchmark phi found a memory of the query's own configuration in 35% of lookups (top-1)
@@ -71,6 +74,8 @@ class EchoConfig:
             raise ValueError(f"k_ret must be >= 1, got {self.k_ret}")
         if self.beam_width < 1:
             raise ValueError(f"beam_width must be >= 1, got {self.beam_width}")
+        if self.max_leaves is not None and self.max_leaves < 1:
+            raise ValueError(f"max_leaves must be >= 1 or None, got {self.max_leaves}")
         if self.rank not in ("phi", "distance"):
             raise ValueError(f"rank must be 'phi' or 'distance', got {self.rank!r}")
         if self.lookahead not in LOOKAHEAD_MODES:

@@ -213,7 +213,7 @@ class EchoMemory(nn.Module):
             if kind == "cone_tree":
                 # a bank as source: the retriever reads the bank's current tree on every search
                 self._retriever = ConeTreeRetriever(self.memory, beam_width=self.config.beam_width,
-                                                    rank=self.config.rank)
+                                                    rank=self.config.rank, max_leaves=self.config.max_leaves)
             elif kind == "hyperbolic":
                 self._retriever = HyperbolicKNN(self.memory)
             else:

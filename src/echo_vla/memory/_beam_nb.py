@@ -7,9 +7,10 @@ microseconds instead of a few hundred numpy dispatches. ``tests/test_memory_retr
 paths return the same hits and traces. Import fails cleanly without numba; callers fall back to numpy.
 
 Where the tree carries int8 leaf codes (:class:`.beam.LeafCodes`, a frozen ``ConeTree``), the leaves are
-scanned on the codes -- a quarter of the bytes of ``z``, which is what a cold-cache search pays for -- and only
-the rows whose error bound (:func:`.beam.leaf_codes`) does not rule them out of the top ``k`` are scored on
-``z``: the hits are the exact top ``k`` of the collected leaves, as the plain scan's.
+scanned on the codes -- a quarter of the bytes of ``z``, which is what a cold-cache search pays for --, as exact
+integer dot products with the query rounded to an int16 grid (:func:`quantize_query`, whose rounding adds one
+term to the bound), and only the rows whose error bound (:func:`.beam.leaf_codes`) does not rule them out of
+the top ``k`` are scored on ``z``: the hits are the exact top ``k`` of the collected leaves, as the plain scan's.
 
 Both kernels release the GIL (``nogil``): a search in one thread no longer keeps a
 :class:`~.live.LiveConeTree` writer in another from running (the tree's read-copy-update design already lets
@@ -89,13 +90,24 @@ def _dot_row(a, r, x):
 
 
 @njit(inline="always", fastmath=_FM)
-def _dots_ahead(a, lo, hi, x, out, nlo, nhi, ahead):
-    """:func:`_dots` over int8 code rows that also prefetches the row ``ahead`` rows on (every 64-byte line),
-    running on from ``hi`` into the next range ``nlo..nhi`` (the next leaf): the hardware prefetcher follows
-    a stream but not the jump to the next leaf, whose first rows would otherwise arrive cold. 1,300 int8
-    rows in 10 leaves not in cache, 8 rows ahead: 41 vs 51 us; the kernel at beam 4: 93 vs 100 us at 1e5,
-    108 vs 117 at 1e6 (interleaved blocks of 200 queries, this project's 2-core EPYC). On float32 rows of
-    ``z`` (33 lines each) it was slower, so the live tree's scan does without."""
+def _idot_row(a, r, x):
+    """``a[r] . x`` exactly in int32 (int8 code row, int16 query; the caller keeps the sum in range)."""
+    s = np.int32(0)
+    for t in range(x.shape[0]):
+        s += np.int32(a[r, t]) * np.int32(x[t])
+    return s
+
+
+@njit(inline="always", fastmath=_FM)
+def _idots_ahead(a, lo, hi, x, out, nlo, nhi, ahead):
+    """``out[i - lo] = a[i] . x`` (int8 code rows, the int16 query, exact int32 sums) that also prefetches the
+    row ``ahead`` rows on (every 64-byte line), running on from ``hi`` into the next range ``nlo..nhi`` (the
+    next leaf): the hardware prefetcher follows a stream but not the jump to the next leaf, whose first rows
+    would otherwise arrive cold. 1,300 int8 rows in 10 leaves not in cache, 8 rows ahead: 41 vs 51 us; the
+    kernel at beam 4: 93 vs 100 us at 1e5, 108 vs 117 at 1e6 (interleaved blocks of 200 queries, this
+    project's 2-core EPYC; measured on the float32 form this replaced). Integer products instead of widening
+    the codes to float32: 2-6% less kernel time at 1e5 and 1e6, the same hits (one-process A/B, 2026-12-24).
+    On float32 rows of ``z`` (33 lines each) prefetching was slower, so the live tree's scan does without."""
     dim = x.shape[0]
     for r in range(lo, hi):
         p = r + ahead
@@ -106,7 +118,30 @@ def _dots_ahead(a, lo, hi, x, out, nlo, nhi, ahead):
         if p >= 0:
             for t in range(0, dim, 64):
                 _prefetch(a, p, t)
-        out[r - lo] = _dot_row(a, r, x)
+        out[r - lo] = _idot_row(a, r, x)
+
+
+@njit(cache=True, nogil=True)
+def quantize_query(qs):
+    r"""The query's spatial part on an integer grid for the code scan: ``(qi int16, step, err)`` with
+    ``qs ~= step * qi`` and, for every int8 code row ``c``, ``|c . qs - step * (c . qi)| <= err`` (``|c|_2 <=
+    127 sqrt(n)``, Cauchy-Schwarz against the rounding residual). The grid has at most 16,383 levels, and fewer
+    where ``127 n`` levels would overflow the int32 sum of ``n`` products; at 1e5 benchmark memories ``err``
+    is ~2% of the code bound it is added to (:func:`.beam.code_error_slack`)."""
+    n = qs.shape[0]
+    levels = max(1, min(16383, (2 ** 31 - 1) // (127 * max(n, 1))))
+    qmax = 0.0
+    for t in range(n):
+        qmax = max(qmax, abs(np.float64(qs[t])))
+    step = qmax / levels if qmax > 0 else 1.0
+    qi = np.empty(n, np.int16)
+    res2 = 0.0
+    for t in range(n):
+        v = min(max(np.rint(np.float64(qs[t]) / step), -levels), levels)
+        qi[t] = np.int16(v)
+        d = np.float64(qs[t]) - v * step
+        res2 += d * d
+    return qi, step, 127.0 * math.sqrt(n) * math.sqrt(res2) * (1.0 + 1e-6)
 
 
 @njit(inline="always", fastmath=_FM)
@@ -123,17 +158,20 @@ def _dots(a, lo, hi, x, out):
 
 @njit(cache=True, nogil=True, fastmath=_FM)
 def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_count, is_leaf, entry_start, entry_count,
-                z, q, qn2, c, bw, k, max_children, max_depth, mode, codes, scale, slack, x0, leaf_mu, use_codes):
+                z, q, qn2, c, bw, k, max_children, max_depth, mode, codes, scale, slack, x0, leaf_mu, use_codes,
+                max_leaves):
     """``mode``: 0 ranks children contained-first then by ``phi`` (App. C.1), 1 by centroid distance, 2
     contained-first then by centroid distance (``rank="cone"``). With ``use_codes`` the leaves are scanned on
     ``codes``/``scale``/``slack``/``x0``/``leaf_mu`` (:class:`.beam.LeafCodes`). ``q [n+1]`` is the query and
     ``qn2`` its ``|q_s|^2`` as numpy's float32 dot gives it (so that both backends put the same ``q_0`` on the
-    hyperboloid); the time-flipped query is made here.
+    hyperboloid); the time-flipped query is made here. ``max_leaves > 0`` scans only that many of the collected
+    leaves, those best by the descent's own key, and more in that order while they hold fewer than ``k``
+    entries (:func:`.beam.select_leaves`, the numpy form); 0 scans them all.
 
     Returns ``(rows [<=k] nearest first, their similarities exp(-d_L) (float64), their z rows [<=k, n+1],
     trace [5, T], info)``: ``trace`` holds, per scored node, its id, ``cos(phi)``, ``omega``, inside (0/1) and
-    selected (0/1) (:func:`.beam.trace_depths` reads it); ``info`` is ``[candidates, fallback, D,
-    depth_end[D], leaves...]``. Five arrays, not one per field: each returned array costs the caller about a
+    selected (0/1) (:func:`.beam.trace_depths` reads it); ``info`` is ``[candidates, fallback, D, S,
+    depth_end[D], scanned leaves..., skipped leaves...]`` with ``S`` the number scanned. Five arrays, not one per field: each returned array costs the caller about a
     microsecond to box and free. With ``fallback`` (the leaves hold fewer than k entries) rows, similarities
     and vectors are unset. The hits' rows are copied here because the caller returns them
     (``SearchResult.vectors``) and they are in cache now."""
@@ -146,9 +184,11 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
     qn = math.sqrt(qn2) * (1.0 + 1e-4)
     cap = bw * max_children
     beam = np.empty(bw, np.int64)
+    beam_key = np.zeros(bw, np.float64)  # each beam node's key: a collected leaf is ranked by it
     beam[0] = 0
     nb = 1
     leaves = np.empty(bw * (max_depth + 2), np.int64)
+    leaf_key = np.empty(bw * (max_depth + 2), np.float64)
     nl = 0
     cand = np.empty(cap, np.int64)
     keys = np.empty(cap, np.float64)
@@ -164,6 +204,7 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
             node = beam[b]
             if is_leaf[node]:
                 leaves[nl] = node
+                leaf_key[nl] = beam_key[b]
                 nl += 1
                 continue
             a = child_start[node]
@@ -197,10 +238,34 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
             tr[4, tpos + i] = 0.0
         for i in range(nb):
             beam[i] = cand[order[i]]
+            beam_key[i] = keys[order[i]]
             tr[4, tpos + order[i]] = 1.0
         tpos += m
         depth_end[nd] = tpos
         nd += 1
+    n_all = nl
+    if 0 < max_leaves < nl:  # the best max_leaves by key (ties: collected first), more while < k entries
+        lorder = np.argsort(leaf_key[:nl], kind="mergesort")
+        keep = np.zeros(nl, np.bool_)
+        got = 0
+        for i in range(nl):
+            if i >= max_leaves and got >= k:
+                break
+            keep[lorder[i]] = True
+            got += entry_count[leaves[lorder[i]]]
+        kept = np.empty(nl, np.int64)
+        nk = 0
+        for i in range(nl):  # scanned in collection order, as without a budget; the skipped ones after
+            if keep[i]:
+                kept[nk] = leaves[i]
+                nk += 1
+        ns = nk
+        for i in range(nl):
+            if not keep[i]:
+                kept[ns] = leaves[i]
+                ns += 1
+        leaves[:nl] = kept
+        nl = nk
     total = 0
     biggest = 1
     for i in range(nl):
@@ -234,6 +299,8 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
         worst = 0
         pos = 0
         mu1 = np.empty(1, np.float32)
+        qi, qstep, qerr = quantize_query(qs)  # codes times an integer query: exact sums, one bound more
+        ibuf = np.empty(biggest, np.int32)
         for i in range(nl):
             leaf = leaves[i]
             a = entry_start[leaf]
@@ -243,11 +310,12 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
             nxt = leaves[i + 1] if i + 1 < nl else leaves[i]
             nlo = entry_start[nxt] if i + 1 < nl else 0
             nhi = nlo + entry_count[nxt] if i + 1 < nl else 0
-            _dots_ahead(codes, a, a + n_leaf, qs, buf, nlo, nhi, 8)
+            _idots_ahead(codes, a, a + n_leaf, qi, ibuf, nlo, nhi, 8)
             for r in range(a, a + n_leaf):
                 xq = np.float64(x0[r]) * q0
-                e = muq + np.float64(scale[r]) * np.float64(buf[r - a]) - xq
-                d = np.float64(slack[r]) * qn + 1e-6 * xq
+                sc = np.float64(scale[r])
+                e = muq + sc * qstep * np.float64(ibuf[r - a]) - xq
+                d = np.float64(slack[r]) * qn + 1e-6 * xq + sc * qerr
                 est[pos] = e
                 bnd[pos] = d
                 rows[pos] = r
@@ -297,12 +365,13 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
     if not fallback:
         for s in range(kk):
             vec[s] = z[top_row[s]]
-    info = np.empty(3 + nd + nl, np.int64)
+    info = np.empty(4 + nd + n_all, np.int64)
     info[0] = total
     info[1] = 1 if fallback else 0
     info[2] = nd
-    info[3:3 + nd] = depth_end[:nd]
-    info[3 + nd:] = leaves[:nl]
+    info[3] = nl
+    info[4:4 + nd] = depth_end[:nd]
+    info[4 + nd:] = leaves[:n_all]
     return top_row[:kk], sim, vec, tr[:, :tpos], info
 
 

@@ -180,14 +180,35 @@ def cone_rank_key(ip: np.ndarray, inside: np.ndarray) -> np.ndarray:
     return np.where(inside, 1.0 / np.minimum(ipd, -1e-300), -ipd)
 
 
+def select_leaves(keys: np.ndarray, counts: np.ndarray, max_leaves: int, k: int) -> np.ndarray:
+    """Which collected leaves a search with a leaf budget scans (mask over ``keys``): the ``max_leaves`` best
+    by the descent's own sort key (smaller first, ties to the leaf collected first), then more in that order
+    while those kept hold fewer than ``k`` entries. ``max_leaves <= 0`` keeps all.
+
+    The beam of App. C.1 scans every leaf that enters it; most of a wide beam's leaves hold none of the
+    query's neighbours (1e6 benchmark memories: beam 16 collects ~49 leaves, the top 10 lie in ~4), so a wide
+    descent with a small budget reaches a recall with fewer scanned entries than a narrow one scanning all.
+    """
+    keys = np.asarray(keys, dtype=np.float64)
+    n = keys.size
+    if max_leaves <= 0 or n <= max_leaves:
+        return np.ones(n, dtype=bool)
+    order = np.argsort(keys, kind="stable")
+    before = np.cumsum(np.asarray(counts, dtype=np.int64)[order]) - np.asarray(counts, dtype=np.int64)[order]
+    keep = np.zeros(n, dtype=bool)
+    keep[order[(np.arange(n) < max_leaves) | (before < k)]] = True
+    return keep
+
+
 def beam_search_numpy(tree: TreeView, q: np.ndarray, k: int, *, beam_width: int, rank: str = "cone",
-                      trace: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+                      trace: bool = True, max_leaves: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
     r"""Hierarchical beam search of one query ``q [n+1]`` (App. C.1): ``(rows [min(k, N)] nearest first,
     similarities exp(-d_L), trace)``.
 
     From the root, the children of every beam node are ranked by ``rank`` (see ``ConeTreeRetriever``) and
     the best ``beam_width`` kept; leaves entering the beam are collected and their entries re-ranked by
-    exact Lorentz distance. Fewer than ``k`` collected entries fall back to an exact scan
+    exact Lorentz distance (with ``max_leaves > 0`` only the leaves :func:`select_leaves` keeps; the others are
+    listed in ``trace["skipped_leaves"]``). Fewer than ``k`` collected entries fall back to an exact scan
     (``trace["fallback"]``). With ``trace`` every depth's scored nodes, ``phi``, ``omega``, containment and
     selection are recorded.
     """
@@ -199,17 +220,20 @@ def beam_search_numpy(tree: TreeView, q: np.ndarray, k: int, *, beam_width: int,
     depths: list[dict] = []
     if len(tree) == 0:
         return np.zeros(0, np.int64), np.zeros(0), {"depths": depths, "leaves": [], "candidates": 0,
-                                                    "beam_width": bw, "fallback": False}
+                                                    "beam_width": bw, "fallback": False, "skipped_leaves": []}
     leaves: list[int] = []
+    leaf_keys: list[float] = []
     beam = [0]
+    beam_keys = [0.0]
     cs, cc, is_leaf = tree.child_start, tree.child_count, tree.is_leaf
     c_c0, snorm, cos_omega = tree.c_c0, tree.snorm, tree.cos_omega
     depth = 0
     while beam:
         expand = []
-        for node in beam:
+        for node, node_key in zip(beam, beam_keys, strict=True):
             if is_leaf[node]:
                 leaves.append(node)
+                leaf_keys.append(node_key)
             else:
                 expand.append(node)
         if not expand:
@@ -240,6 +264,7 @@ def beam_search_numpy(tree: TreeView, q: np.ndarray, k: int, *, beam_width: int,
         else:
             sel = np.argsort(key, kind="stable")
         beam = idx[sel].tolist()
+        beam_keys = key[sel].tolist()
         depth += 1
         if trace:
             selected = np.zeros(idx.size, dtype=bool)
@@ -249,6 +274,9 @@ def beam_search_numpy(tree: TreeView, q: np.ndarray, k: int, *, beam_width: int,
                            "omega": tree.omega[sl].tolist(), "inside": inside.tolist(),
                            "selected": selected.tolist()})
     z = tree.table.z
+    keep = select_leaves(np.array(leaf_keys), tree.entry_count[leaves], max_leaves, k)
+    skipped = [leaf for leaf, kept in zip(leaves, keep, strict=True) if not kept]
+    leaves = [leaf for leaf, kept in zip(leaves, keep, strict=True) if kept]
     starts = tree.entry_start[leaves]
     counts = tree.entry_count[leaves]
     total = int(counts.sum())
@@ -264,7 +292,8 @@ def beam_search_numpy(tree: TreeView, q: np.ndarray, k: int, *, beam_width: int,
         leaf = np.searchsorted(ends, pos, side="right")
         rows = starts[leaf] + pos - (ends[leaf] - counts[leaf])
     rows, scores = rank_by_distance(z, rows, q, c)
-    tr = {"depths": depths, "leaves": leaves, "candidates": total, "beam_width": bw, "fallback": bool(fallback)}
+    tr = {"depths": depths, "leaves": leaves, "candidates": total, "beam_width": bw, "fallback": bool(fallback),
+          "skipped_leaves": skipped}
     return rows, scores, tr
 
 
@@ -362,7 +391,7 @@ class SearchTrace(dict):
 
 
 def beam_search_kernel(kernel: Any, tree: TreeView, q: np.ndarray, k: int, *, beam_width: int, rank: str,
-                       trace: bool) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
+                       trace: bool, max_leaves: int = 0) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """:func:`beam_search_numpy` run by the numba ``kernel`` (:mod:`._beam_nb`): the same hits and trace, and
     the hits' rows of ``tree.table.z`` as a fourth value (``[k', n+1]`` float32, copied by the kernel).
 
@@ -381,14 +410,15 @@ def beam_search_kernel(kernel: Any, tree: TreeView, q: np.ndarray, k: int, *, be
     rows, scores, vec, tr, info = kernel(
         tree.centroid, tree.c_c0, tree.snorm, tree.omega, tree.cos_omega, tree.child_start, tree.child_count,
         tree.is_leaf, tree.entry_start, tree.entry_count, z, q, qn2, c, beam_width, k, tree.max_fanout,
-        tree.max_depth, RANK_MODES[rank], lc.codes, lc.scale, lc.slack, lc.x0, lc.leaf_mu, use)
-    total, fallback, nd = info[:3].tolist()
+        tree.max_depth, RANK_MODES[rank], lc.codes, lc.scale, lc.slack, lc.x0, lc.leaf_mu, use, max_leaves)
+    total, fallback, nd, ns = info[:4].tolist()
     if fallback:
         qf = q.copy()
         qf[0] = -math.sqrt(1.0 / c + qn2)
         rows, scores = rank_by_distance(z, fallback_rows(tree, qf, k), q, c)
         vec = z[rows]
-    base = {"depths": [], "leaves": info[3 + nd:].tolist(), "candidates": total, "beam_width": beam_width,
-            "fallback": bool(fallback)}
-    raw = (tr, info[3:3 + nd]) if trace and tr.shape[1] else None
+    leaves = info[4 + nd:].tolist()
+    base = {"depths": [], "leaves": leaves[:ns], "candidates": total, "beam_width": beam_width,
+            "fallback": bool(fallback), "skipped_leaves": leaves[ns:]}
+    raw = (tr, info[4:4 + nd]) if trace and tr.shape[1] else None
     return rows, scores, SearchTrace(base, raw), vec

@@ -168,14 +168,22 @@ class ConeTreeRetriever:
     On the project's benchmark data no child cone ever contains a query (``omega`` is ~0.05 rad at radius 3),
     so ``"cone"`` returns exactly the hits of ``"distance"``; both reach recall@10 0.975 at 1e5 with beam 4
     where ``"phi"`` needs beam 6-8 (docs/memory.md, BENCHMARKS.md).
+    ``max_leaves``: scan only the best ``max_leaves`` of the collected leaves by the same key (and more while
+    they hold fewer than ``k`` entries; :func:`.beam.select_leaves`); ``None`` scans every collected leaf, as
+    App. C.1. A wide beam with a small budget descends more paths and scans fewer entries: on the 1e6
+    benchmark memories beam 16 with 16 leaves reaches the recall of beam 12 over all its leaves with half the
+    entries scanned (BENCHMARKS.md).
     ``backend``: ``"numba"`` runs the whole search in one compiled kernel (needs numba, the ``fast`` extra),
     ``"numpy"`` in numpy; ``"auto"`` picks numba when it is installed. Both return the same hits.
     """
 
     def __init__(self, source: ConeTree | Any, beam_width: int = 3, *, count_hits: bool = True,
-                 trace: bool = True, backend: str = "auto", rank: str = "cone") -> None:
+                 trace: bool = True, backend: str = "auto", rank: str = "cone", max_leaves: int | None = None) -> None:
         if int(beam_width) < 1:
             raise ValueError(f"beam_width must be >= 1, got {beam_width}")
+        if max_leaves is not None and int(max_leaves) < 1:
+            raise ValueError(f"max_leaves must be >= 1 (or None to scan every collected leaf), got {max_leaves}")
+        self.max_leaves = None if max_leaves is None else int(max_leaves)
         if rank not in RANK_MODES:
             raise ValueError(f"rank must be 'phi', 'distance' or 'cone', got {rank!r}")
         self.rank = rank
@@ -225,10 +233,10 @@ class ConeTreeRetriever:
         """One query's (rows, similarities, trace, the rows of ``tree.table.z``)."""
         if self._kernel is None or len(tree) == 0:
             rows, scores, tr = beam_search_numpy(tree, q, k, beam_width=self.beam_width, rank=self.rank,
-                                                 trace=self.trace)
+                                                 trace=self.trace, max_leaves=self.max_leaves or 0)
             return rows, scores, tr, tree.table.z[rows]
         return beam_search_kernel(self._kernel, tree, q, k, beam_width=self.beam_width, rank=self.rank,
-                                  trace=self.trace)
+                                  trace=self.trace, max_leaves=self.max_leaves or 0)
 
 
 class HyperbolicKNN:
