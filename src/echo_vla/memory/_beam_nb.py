@@ -126,8 +126,9 @@ def quantize_query(qs):
     r"""The query's spatial part on an integer grid for the code scan: ``(qi int16, step, err)`` with
     ``qs ~= step * qi`` and, for every int8 code row ``c``, ``|c . qs - step * (c . qi)| <= err`` (``|c|_2 <=
     127 sqrt(n)``, Cauchy-Schwarz against the rounding residual). The grid has at most 16,383 levels, and fewer
-    where ``127 n`` levels would overflow the int32 sum of ``n`` products; at 1e5 benchmark memories ``err``
-    is ~2% of the code bound it is added to (:func:`.beam.code_error_slack`)."""
+    where ``127 n`` levels would overflow the int32 sum of ``n`` products. On the 1e5 benchmark memories
+    ``scale_r * err`` is 2.4% (median; at most 3.2%) of the code bound it is added to
+    (:func:`.beam.code_error_slack`), on both generators."""
     n = qs.shape[0]
     levels = max(1, min(16383, (2 ** 31 - 1) // (127 * max(n, 1))))
     qmax = 0.0
@@ -171,8 +172,8 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
     Returns ``(rows [<=k] nearest first, their similarities exp(-d_L) (float64), their z rows [<=k, n+1],
     trace [5, T], info)``: ``trace`` holds, per scored node, its id, ``cos(phi)``, ``omega``, inside (0/1) and
     selected (0/1) (:func:`.beam.trace_depths` reads it); ``info`` is ``[candidates, fallback, D, S,
-    depth_end[D], scanned leaves..., skipped leaves...]`` with ``S`` the number scanned. Five arrays, not one per field: each returned array costs the caller about a
-    microsecond to box and free. With ``fallback`` (the leaves hold fewer than k entries) rows, similarities
+    depth_end[D], scanned leaves..., skipped leaves...]`` with ``S`` the number scanned. Five arrays, not one
+    per field: each returned array costs the caller about a microsecond to box and free. With ``fallback`` (the leaves hold fewer than k entries) rows, similarities
     and vectors are unset. The hits' rows are copied here because the caller returns them
     (``SearchResult.vectors``) and they are in cache now."""
     dim = q.shape[0]
