@@ -136,3 +136,20 @@ def test_bad_budget_is_refused(tree):
     for bad in (0, -3):
         with pytest.raises(ValueError, match="max_leaves"):
             ConeTreeRetriever(tree, max_leaves=bad)
+
+
+def test_a_live_tree_searches_with_the_budget_as_the_frozen_tree(tree, queries):
+    """A LiveConeTree (scanned on z, not on codes) keeps the same leaves and finds the same entries as the
+    frozen tree it was made from, budget included."""
+    from echo_vla.memory import LiveConeTree
+
+    live = LiveConeTree.from_tree(tree)
+    for backend in backends():
+        a = ConeTreeRetriever(tree, beam_width=8, count_hits=False, backend=backend, max_leaves=3)
+        b = ConeTreeRetriever(live, beam_width=8, count_hits=False, backend=backend, max_leaves=3)
+        same = 0
+        for q in queries[:20]:
+            x, y = a.search(q, 10), b.search(q, 10)
+            assert y.trace[0]["candidates"] == x.trace[0]["candidates"] and len(y.trace[0]["leaves"]) == 3
+            same += set(x.entries[0].ids) == set(y.entries[0].ids)
+        assert same >= 19  # float32 summation order may flip one near-tie
