@@ -17,16 +17,27 @@ import math
 import numpy as np
 from numba import njit
 
+from echo_vla.geometry.kernels import np_dist_from_norms
+from echo_vla.memory.lorentz_np import x0_band
+
+# the band of near-duplicate candidates (lorentz_np.x0_band) and the distance dist_rows computes, compiled
+# into the descent
+_x0_band = njit(inline="always")(x0_band)
+_dist_from_norms = njit(inline="always")(np_dist_from_norms)
+
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf, depth, entry_start, entry_count,
-            zbuf, zf, z0, c, W, max_depth, path, scan_leaf):
+            zbuf, zf, z0, c, W, max_depth, path, dup_tol, x0_slack):
     # zf: the time-flipped point in float32 (inner products are float32 BLAS, as in the search kernel)
     """Eq. 4 descent of the time-flipped point ``zf`` from the root; fills ``path`` (root first).
 
-    Returns ``(length, branch_at, dup_slot, dup_ip)``: ``branch_at >= 0`` is the node under which Eq. 4 opens a
-    new branch (the path ends there); otherwise the path ends at a leaf and ``dup_slot`` is its entry with the
-    largest ``<x, z>_L`` (``dup_ip``; -1 / -inf for an empty leaf or without ``scan_leaf``)."""
+    Returns ``(length, branch_at, dup_slot, dup_d)``: ``branch_at >= 0`` is the node under which Eq. 4 opens a
+    new branch (the path ends there); otherwise the path ends at a leaf and ``dup_slot`` is, of its entries
+    that can lie within ``dup_tol`` (their ``x_0`` in :func:`.lorentz_np.x0_band` with ``x0_slack``), the
+    nearest, and ``dup_d`` its distance in float64 from the space parts, as ``lorentz_np.dist_rows`` computes
+    it (-1 / inf for none, or with ``dup_tol = 0``). Only those entries are read whole: a leaf of 170 entries is
+    340 KB of ``zbuf``, their ``x_0`` 170 cache lines."""
     node = 0
     path[0] = 0
     ln = 1
@@ -34,7 +45,7 @@ def descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf,
         a = child_start[node]
         cnt = child_count[node]
         if cnt == 0:
-            return ln, node, -1, -np.inf
+            return ln, node, -1, np.inf
         best_in = -1
         best_cos = -np.inf
         best_ip = -1
@@ -59,7 +70,7 @@ def descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf,
         if best_in >= 0:
             node = best_in
         elif cnt < W and depth[node] + 1 <= max_depth:
-            return ln, node, -1, -np.inf
+            return ln, node, -1, np.inf
         else:
             node = best_ip
         path[ln] = node
@@ -67,14 +78,27 @@ def descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf,
     s0 = entry_start[node]
     n = entry_count[node]
     dup = -1
-    dip = -np.inf
-    if n > 0 and scan_leaf:
-        ips = np.dot(zbuf[s0: s0 + n], zf)  # BLAS gemv on the leaf's contiguous region
-        for r in range(n):
-            if ips[r] > dip:
-                dip = np.float64(ips[r])
-                dup = s0 + r
-    return ln, -1, dup, dip
+    dd = np.inf
+    if n > 0 and dup_tol > 0:
+        lo, hi = _x0_band(z0, dup_tol, c, x0_slack)
+        sy = 0.0
+        for t in range(1, zf.shape[0]):
+            sy += np.float64(zf[t]) * np.float64(zf[t])
+        for r in range(s0, s0 + n):
+            x0 = np.float64(zbuf[r, 0])
+            if x0 < lo or x0 > hi:
+                continue
+            sx = 0.0
+            dot = 0.0
+            for t in range(1, zf.shape[0]):
+                xv = np.float64(zbuf[r, t])
+                sx += xv * xv
+                dot += xv * np.float64(zf[t])
+            d = _dist_from_norms(sx, sy, dot, c)
+            if d < dd:
+                dd = d
+                dup = r
+    return ln, -1, dup, dd
 
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
@@ -121,54 +145,55 @@ def add_to_path(sums, centroid, snorm, c_c0, omega, cos_omega, path, ln, z, coun
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def place_and_write(centroid, c_c0, snorm, omega, cos_omega, sums, child_start, child_count, is_leaf, depth,
-                    entry_start, entry_count, entry_cap, zbuf, slot_row, zf, z, c, K, W, max_depth, path, scan_leaf,
-                    dup_screen, row, count):
+                    entry_start, entry_count, entry_cap, zbuf, slot_row, zf, z, c, K, W, max_depth, path, dup_tol,
+                    x0_slack, dup_screen, row, count):
     """:func:`descend` and, when the insertion needs nothing of Python, its write, in one GIL-free call.
 
-    Returns ``(length, branch_at, dup_slot, dup_ip, leaf)``: the first four as :func:`descend` returns them;
+    Returns ``(length, branch_at, dup_slot, dup_d, leaf)``: the first four as :func:`descend` returns them;
     ``leaf >= 0`` when ``z`` (float64, ``z[0]`` on the hyperboloid) went into the leaf's next free slot
     (``zbuf``, ``slot_row = row``) and the path's sums and centroids took ``count * z`` (:func:`add_to_path`);
     the caller then publishes the slot by raising ``entry_count[leaf]``. ``leaf = -1`` (nothing written) where
-    Eq. 4 opens a branch, the leaf's best match passes the near-duplicate screen (``-c <x, z>_L <
-    dup_screen``, confirmed in float64 by the caller), or the leaf's region is full."""
-    ln, branch_at, dslot, dip = descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf, depth,
-                                        entry_start, entry_count, zbuf, zf, z[0], c, W, max_depth, path, scan_leaf)
-    if branch_at >= 0 or (scan_leaf and dslot >= 0 and -dip * c < dup_screen):
-        return ln, branch_at, dslot, dip, -1
+    Eq. 4 opens a branch, the leaf's nearest candidate passes the near-duplicate screen (``dup_d <
+    dup_screen``, a little over ``dup_tol``; confirmed by the caller), or the leaf's region is full."""
+    ln, branch_at, dslot, dd = descend(centroid, c_c0, snorm, cos_omega, child_start, child_count, is_leaf, depth,
+                                        entry_start, entry_count, zbuf, zf, z[0], c, W, max_depth, path, dup_tol,
+                                        x0_slack)
+    if branch_at >= 0 or (dslot >= 0 and dd < dup_screen):
+        return ln, branch_at, dslot, dd, -1
     leaf = path[ln - 1]
     n = entry_count[leaf]
     if n >= entry_cap[leaf]:
-        return ln, branch_at, dslot, dip, -1
+        return ln, branch_at, dslot, dd, -1
     s = entry_start[leaf] + n
     for t in range(z.shape[0]):
         zbuf[s, t] = np.float32(z[t])
     slot_row[s] = row
     add_to_path(sums, centroid, snorm, c_c0, omega, cos_omega, path, ln, z, count, c, K)
-    return ln, branch_at, dslot, dip, leaf
+    return ln, branch_at, dslot, dd, leaf
 
 
 @njit(cache=True, nogil=True)
 def place_and_write_many(centroid, c_c0, snorm, omega, cos_omega, sums, child_start, child_count, is_leaf, depth,
                          entry_start, entry_count, entry_cap, zbuf, slot_row, zfs, zs, c, K, W, max_depth, path,
-                         scan_leaf, dup_screen, rows, counts, i0, since_check, leaf_capacity, min_split_size,
+                         dup_tol, x0_slack, dup_screen, rows, counts, i0, since_check, leaf_capacity, min_split_size,
                          check_every):
     """:func:`place_and_write` for rows ``i0, i0+1, ...`` of ``zs`` / ``zfs``, each published on its own
     (``entry_count[leaf] += 1`` after its slot and path are written) with the live tree's split check, in one
     GIL-free call: a writer beside busy readers takes the GIL once per batch, not once per entry.
 
     Stops at the first row that needs Python and returns ``(i, status, published, length, branch_at,
-    dup_slot, dup_ip, leaf)``: ``status`` 0 when every row is in (``i = len(zs)``), 1 when row ``i`` was not
+    dup_slot, dup_d, leaf)``: ``status`` 0 when every row is in (``i = len(zs)``), 1 when row ``i`` was not
     written (``place_and_write`` returned ``leaf = -1``; the descent fields are its), 2 when row ``i`` was
     published and its ``leaf`` is due for the Eq. 5 check (``since_check[leaf]`` already reset);
     ``published`` counts the rows this call published."""
     published = 0
     for i in range(i0, zs.shape[0]):
-        ln, branch_at, dslot, dip, leaf = place_and_write(
+        ln, branch_at, dslot, dd, leaf = place_and_write(
             centroid, c_c0, snorm, omega, cos_omega, sums, child_start, child_count, is_leaf, depth, entry_start,
-            entry_count, entry_cap, zbuf, slot_row, zfs[i], zs[i], c, K, W, max_depth, path, scan_leaf,
+            entry_count, entry_cap, zbuf, slot_row, zfs[i], zs[i], c, K, W, max_depth, path, dup_tol, x0_slack,
             dup_screen, rows[i], counts[i])
         if leaf < 0:
-            return i, 1, published, ln, branch_at, dslot, dip, -1
+            return i, 1, published, ln, branch_at, dslot, dd, -1
         n = entry_count[leaf] + 1
         entry_count[leaf] = n  # publishes the slot: after its row, its z and the path's centroids
         published += 1
@@ -176,5 +201,5 @@ def place_and_write_many(centroid, c_c0, snorm, omega, cos_omega, sums, child_st
         since_check[leaf] = k
         if n > leaf_capacity or (n >= min_split_size and k >= check_every):
             since_check[leaf] = 0
-            return i, 2, published, ln, branch_at, dslot, dip, leaf
-    return zs.shape[0], 0, published, 0, -1, -1, -np.inf, -1
+            return i, 2, published, ln, branch_at, dslot, dd, leaf
+    return zs.shape[0], 0, published, 0, -1, -1, np.inf, -1

@@ -32,7 +32,7 @@ import numpy as np
 
 from .builder import BuildNode, ConeTreeConfig, TreeBuilder, violation_ratio
 from .entry import EntryList, EntryTable, MemoryEntry, SearchResult
-from .lorentz_np import centroid_from_sum, dist_rows, half_aperture_np, two_means_np
+from .lorentz_np import centroid_from_sum, dist_rows, half_aperture_np, two_means_np, x0_band, x0_deviation
 from .resources import require_memory
 from .tree import ConeTree
 
@@ -319,6 +319,10 @@ class LiveConeTree:
         v.num_nodes = 1 + v.W
         self._view = v
         self._since_check = np.zeros(64, np.int64)  # per node: insertions since its last Eq. 5 check
+        # bound on |x_0 / x_0' - 1| over the stored rows (x_0' lifted from the space part, as dist_rows does):
+        # the near-duplicate band (lorentz_np.x0_band); inserted rows are float32 casts of on-hyperboloid float64
+        # vectors (<= 2^-23), from_tree measures the rows it copies
+        self._x0_slack = 1e-6
 
     # ------------------------------------------------------------------ construction from a built tree
     @classmethod
@@ -404,6 +408,7 @@ class LiveConeTree:
                 v.sums[v.parent[j]] += v.sums[j]
         v.num_nodes, v.slot_end, v.n_entries = m, pos, n
         v.max_depth = max(1, max(depth))
+        self._x0_slack = max(self._x0_slack, 2.0 * x0_deviation(tree.table.z, self.c))
         used = np.array([j for j, o in enumerate(old_of) if j == 0 or o != -1], np.int64)
         self._refresh(v, used)
         self._view = v
@@ -634,11 +639,11 @@ class LiveConeTree:
                 zf[i:ready] = z64[i:ready]
                 zf[i:ready, 0] = -zf[i:ready, 0]
             v = self._view  # a split or a region move publishes a new view: re-read it for every run
-            i_stop, status, published, ln, branch_at, dslot, dip, leaf = many(
+            i_stop, status, published, ln, branch_at, dslot, dd, leaf = many(
                 v.centroid, v.c_c0, v.snorm, v.omega, v.cos_omega, v.sums, v.child_start, v.child_count,
                 v.is_leaf, v.depth, v.entry_start, v.entry_count, v.entry_cap, v.zbuf, v.slot_row, zf[:ready],
                 z64[:ready], self.c, float(v.K), int(v.W) if self.new_branches else 1, int(cfg.max_depth),
-                self._path_buffer(v), tol > 0, self._dup_screen() if tol > 0 else 0.0, rows, counts, i,
+                self._path_buffer(v), tol, self._x0_slack, self._dup_screen() if tol > 0 else 0.0, rows, counts, i,
                 self._since(v), int(cfg.leaf_capacity), int(cfg.min_split_size), int(self.split_check_every))
             v.n_entries += int(published)
             out[i: i + int(published)] = rows[i: i + int(published)]
@@ -649,7 +654,7 @@ class LiveConeTree:
                 self._maybe_split(int(leaf))
             else:  # row i_stop needs Python: a new branch, a near-duplicate candidate or a full region
                 self._insert_slow(z64[i_stop], int(rows[i_stop]), chunk, int(i_stop),
-                                  (int(ln), int(branch_at), int(dslot), float(dip)), out)
+                                  (int(ln), int(branch_at), int(dslot), float(dd)), out)
             i = int(i_stop) + 1
 
     def _check_z(self, z: np.ndarray) -> np.ndarray:
@@ -675,13 +680,13 @@ class LiveConeTree:
         zf = z.astype(np.float32)
         zf[0] = -zf[0]
         tol = self.config.dedup_dist
-        ln, branch_at, dslot, dip, leaf = kern[2](
+        ln, branch_at, dslot, dd, leaf = kern[2](
             v.centroid, v.c_c0, v.snorm, v.omega, v.cos_omega, v.sums, v.child_start, v.child_count, v.is_leaf,
             v.depth, v.entry_start, v.entry_count, v.entry_cap, v.zbuf, v.slot_row, zf, z, c, float(v.K),
-            int(v.W) if self.new_branches else 1, int(self.config.max_depth), self._path_buffer(v), tol > 0,
-            self._dup_screen() if tol > 0 else 0.0, row, count)
+            int(v.W) if self.new_branches else 1, int(self.config.max_depth), self._path_buffer(v), tol,
+            self._x0_slack, self._dup_screen() if tol > 0 else 0.0, row, count)
         if leaf < 0:
-            return -1, (ln, branch_at, dslot, dip)
+            return -1, (ln, branch_at, dslot, dd)
         self._leaf = int(leaf)
         return row, None
 
@@ -701,9 +706,10 @@ class LiveConeTree:
         return self._since_check
 
     def _dup_screen(self) -> float:
-        """The near-duplicate screen on ``-c <x, z>_L`` of the leaf's best match: ``d_L < tol`` iff ``-c <x,
-        z>_L < cosh(sqrt(c) tol)``, widened (``4 tol`` and ``+1e-4``) for the float32 inner product."""
-        return math.cosh(4.0 * self.config.dedup_dist * math.sqrt(self.c)) + 1e-4
+        """The near-duplicate screen on the distance of the leaf's nearest candidate: wider than
+        ``dedup_dist`` (``2 tol + 1e-5``) because that distance is taken to the float32 copy of the point; the
+        caller confirms with :func:`.lorentz_np.dist_rows` to the point itself."""
+        return 2.0 * self.config.dedup_dist + 1e-5
 
     def _place(self, z: np.ndarray, _unused: Any, pre: tuple | None = None) -> int:
         """Descend by Eq. 4 (opening a branch where it says so); remember the path and leaf for
@@ -716,13 +722,13 @@ class LiveConeTree:
         kern = _live_kernels() if self.backend == "numba" else None
         if kern is not None:
             if pre is not None:
-                ln, branch_at, dslot, dip = pre
+                ln, branch_at, dslot, dd = pre
             else:
-                ln, branch_at, dslot, dip = kern[0](
+                ln, branch_at, dslot, dd = kern[0](
                     v.centroid, v.c_c0, v.snorm, v.cos_omega, v.child_start, v.child_count, v.is_leaf, v.depth,
                     v.entry_start, v.entry_count, v.zbuf, zf.astype(np.float32), float(z[0]), c,
                     int(v.W) if self.new_branches else 1, int(self.config.max_depth), self._path_buffer(v),
-                    self.config.dedup_dist > 0)
+                    float(self.config.dedup_dist), self._x0_slack)
             path = self._path_buf[:ln].tolist()
             if branch_at >= 0:
                 path.append(self._open_branch(branch_at, z))
@@ -746,27 +752,35 @@ class LiveConeTree:
                     break
                 node = a + ch
                 path.append(node)
-            dslot, dip = self._nearest_in_leaf(v, node, zf)
+            dslot, dd = self._nearest_in_leaf(v, node, zf, float(z[0]))
         self._path, self._leaf = path, node
         tol = self.config.dedup_dist
-        # near-duplicate: screen by the float32 inner product (_dup_screen), then confirm in float64
-        if tol > 0 and dslot >= 0 and -dip * c < self._dup_screen():
+        # near-duplicate: screen by the distance to the float32 point (_dup_screen), then confirm
+        if tol > 0 and dslot >= 0 and dd < self._dup_screen():
             v = self._view
             if dist_rows(v.zbuf[dslot], z, c) < tol:
                 self._dup_slot = int(dslot)
                 return int(v.slot_row[dslot])
         return -1
 
-    def _nearest_in_leaf(self, v: LiveView, leaf: int, zf: np.ndarray) -> tuple[int, float]:
-        """The slot of ``leaf``'s entry with the largest ``<x, z>_L`` and that value (for the near-duplicate
-        screen); ``(-1, -inf)`` for an empty leaf or without de-duplication."""
+    def _nearest_in_leaf(self, v: LiveView, leaf: int, zf: np.ndarray, z0: float) -> tuple[int, float]:
+        """Of ``leaf``'s entries that can lie within ``dedup_dist`` of the point (``x_0`` in
+        :func:`.lorentz_np.x0_band`), the nearest slot to the point's float32 copy ``zf`` (time-flipped; the
+        distance of :func:`.lorentz_np.dist_rows`) and that distance, for the near-duplicate screen; ``(-1,
+        inf)`` for none or without de-duplication (as ``_live_nb.descend``)."""
         n = int(v.entry_count[leaf])
-        if not n or self.config.dedup_dist <= 0:
-            return -1, -np.inf
+        tol = float(self.config.dedup_dist)
+        if not n or tol <= 0:
+            return -1, np.inf
         s0 = int(v.entry_start[leaf])
-        ipl = v.zbuf[s0: s0 + n] @ zf.astype(np.float32)
-        j = int(np.argmax(ipl))
-        return s0 + j, float(ipl[j])
+        lo, hi = x0_band(z0, tol, self.c, self._x0_slack)
+        x0 = v.zbuf[s0: s0 + n, 0].astype(np.float64)
+        cand = np.nonzero((x0 >= lo) & (x0 <= hi))[0]
+        if not cand.size:
+            return -1, np.inf
+        d = dist_rows(v.zbuf[s0 + cand], zf.astype(np.float32), self.c)
+        j = int(np.argmin(d))
+        return s0 + int(cand[j]), float(d[j])
 
     def _merge_duplicate(self, row: int, count: int) -> None:
         """The stored entry ``row`` (found by :meth:`_place`) absorbs ``count`` near-duplicates: its count

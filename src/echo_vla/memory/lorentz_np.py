@@ -11,6 +11,8 @@ Minkowski inner products precomputed by one matrix product against the *time-fli
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from echo_vla.geometry.kernels import np_dist_from_inner, np_dist_from_norms
@@ -23,6 +25,8 @@ __all__ = [
     "exterior_angle_from_inner",
     "centroid_from_sum",
     "two_means_np",
+    "x0_band",
+    "x0_deviation",
 ]
 
 _ANGLE_EPS = 1e-6
@@ -33,6 +37,36 @@ def flip_time(q: np.ndarray) -> np.ndarray:
     out = np.array(q, dtype=np.float32, copy=True)
     out[..., 0] = -out[..., 0]
     return out
+
+
+def x0_band(z0: float, tol: float, c: float, slack: float) -> tuple[float, float]:
+    r"""``(lo, hi)``: every stored point ``x`` within ``d_L(x, z) < tol`` of ``z`` has its time coordinate
+    ``x_0`` in ``[lo, hi]``, so a near-duplicate search reads one coordinate per row and scores only those.
+
+    ``d_L(x, z) >= |r_x - r_z|`` with ``r = acosh(sqrt(c) x_0') / sqrt(c)`` (the triangle inequality through the
+    origin), where ``x_0' = sqrt(1/c + |x_s|^2)`` is the time coordinate :func:`dist_rows` lifts from the space
+    part; ``slack`` bounds ``|x_0 / x_0' - 1|`` for the stored rows (their float32 rounding, or what a caller's
+    off-hyperboloid rows measure), and the float64 rounding of this function is covered by ``1e-9`` on ``tol``
+    and ``1e-12`` on the bounds. Scalars only (numba compiles it into the insertion kernel).
+    """
+    sc = math.sqrt(c)
+    r = math.acosh(max(sc * z0, 1.0)) / sc
+    t = tol * (1.0 + 1e-9)
+    lo = math.cosh(sc * max(r - t, 0.0)) / sc * (1.0 - slack) * (1.0 - 1e-12)
+    hi = math.cosh(sc * (r + t)) / sc * (1.0 + slack) * (1.0 + 1e-12)
+    return lo, hi
+
+
+def x0_deviation(z: np.ndarray, c: float = 1.0, chunk: int = 65536) -> float:
+    """``max_i |z_i,0 / z_i,0' - 1|``, with ``z_0' = sqrt(1/c + |z_s|^2)`` in float64: how far stored rows'
+    time coordinates are from the ones :func:`dist_rows` lifts (the ``slack`` of :func:`x0_band`); 0 for none."""
+    worst = 0.0
+    for a in range(0, len(z), chunk):
+        b = np.asarray(z[a: a + chunk], dtype=np.float64)
+        lift = np.sqrt(1.0 / c + np.einsum("ij,ij->i", b[:, 1:], b[:, 1:]))
+        if b.size:
+            worst = max(worst, float(np.max(np.abs(b[:, 0] / lift - 1.0))))
+    return worst
 
 
 def minkowski_rows(z: np.ndarray, q: np.ndarray) -> np.ndarray:
