@@ -512,7 +512,7 @@ def main() -> None:
     ap.add_argument("--slow-queries", type=int, default=50, help="queries for the exact scans at N >= 1e6")
     ap.add_argument("--dim", type=int, default=513)
     ap.add_argument("--beams", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8, 12, 16])
-    ap.add_argument("--leaf-budgets", nargs="*", default=["6:8", "8:8", "12:12", "16:12", "16:16"],
+    ap.add_argument("--leaf-budgets", nargs="*", default=["5:7", "6:7", "6:8", "8:8", "12:12", "16:16", "16:24", "24:24"],
                     help="BEAM:LEAVES settings of the cone tree searched after --beams (max_leaves)")
     ap.add_argument("--batch-beams", type=int, nargs="*", default=[4, 6], help="beams of the batch-64 rows")
     ap.add_argument("--batch-nprobes", type=int, nargs="*", default=[2, 4], help="nprobes of the batch-64 rows")

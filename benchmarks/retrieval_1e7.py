@@ -206,7 +206,7 @@ def main() -> None:
     ap.add_argument("--dim", type=int, default=513)
     ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--beams", type=int, nargs="+", default=[4, 6, 8, 12, 16])
-    ap.add_argument("--leaf-budgets", nargs="*", default=["12:12", "16:12", "16:16", "24:16", "24:20"],
+    ap.add_argument("--leaf-budgets", nargs="*", default=["16:16", "16:24", "20:20", "20:24", "24:24", "32:24"],
                     help="BEAM:LEAVES settings searched after --beams (ConeTreeRetriever max_leaves)")
     ap.add_argument("--part-rows", type=int, default=1 << 20)
     ap.add_argument("--build-threads", type=int, default=2)

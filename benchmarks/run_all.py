@@ -1,6 +1,7 @@
 """`make bench`: every benchmark, one after the other (they share 2 cores; never run them in parallel).
 
-    python benchmarks/run_all.py                 # retrieval (1e3..1e6), step overhead, serving load
+    python benchmarks/run_all.py                 # retrieval (1e3..1e6), the 1e5 interleaved comparison with
+                                                 # usearch-Lorentz, step overhead, serving load
     python benchmarks/run_all.py --quick         # smaller sizes, for a smoke run (minutes)
     python benchmarks/run_all.py --only retrieval step_overhead
     python benchmarks/run_all.py --with-1e7 /var/tmp/echo-1e7   # also the 1e7 bank (~22 min the first time, ~70 GB free there)
@@ -12,6 +13,7 @@ the machine and the date.
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import time
@@ -19,14 +21,23 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
+# goal 1 of issue 17 (BENCHMARKS.md): the cone tree and usearch-Lorentz interleaved in one process at 1e5
+_INTERLEAVED_ENV = {"BEAMS": "4 6", "BUDGETS": "5:7 6:7 6:8 8:8 8:10", "EFS": "16 32 64", "OPENBLAS_NUM_THREADS": "1"}
+
 FULL = {
     "retrieval": ["retrieval.py", "--sizes", "1000", "10000", "100000", "1000000"],
+    "interleaved_echo": ["retrieval_interleaved.py", "echo", "100000", "2",
+                         str(HERE / "results" / "retrieval_interleaved_1e5_echo.json")],
+    "interleaved_alt": ["retrieval_interleaved.py", "alt", "100000", "2",
+                        str(HERE / "results" / "retrieval_interleaved_1e5_alt.json")],
     "step_overhead": ["step_overhead.py", "--n", "100000"],
     "serve_load": ["serve_load.py", "--prepare", "/tmp/echo-vla-serve-bench", "--clients", "8", "--hz", "15",
                    "--seconds", "60"],
 }
 QUICK = {
     "retrieval": ["retrieval.py", "--sizes", "1000", "10000", "--out", "/tmp/echo-vla-retrieval-quick.json"],
+    "interleaved_echo": ["retrieval_interleaved.py", "echo", "10000", "2", "/tmp/echo-vla-interleaved-quick-echo.json"],
+    "interleaved_alt": ["retrieval_interleaved.py", "alt", "10000", "2", "/tmp/echo-vla-interleaved-quick-alt.json"],
     "step_overhead": ["step_overhead.py", "--n", "10000", "--repeats", "2", "--steps", "200",
                       "--out", "/tmp/echo-vla-step-quick.json"],
     "serve_load": ["serve_load.py", "--prepare", "/tmp/echo-vla-serve-bench", "--seconds", "10",
@@ -52,7 +63,8 @@ def main() -> int:
         cmd = [sys.executable, str(HERE / plan[name][0]), *plan[name][1:]]
         print(f"== {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
-        rc = subprocess.call(cmd)
+        env = dict(os.environ, **_INTERLEAVED_ENV) if name.startswith("interleaved") else None
+        rc = subprocess.call(cmd, env=env)
         print(f"== {name}: exit {rc} after {time.perf_counter() - t0:.0f} s", flush=True)
         if rc:
             failed.append(name)
