@@ -106,6 +106,13 @@ def parse_budgets(items: list[str]) -> list[tuple[int, int]]:
     return out
 
 
+def cone_settings(beams: list[int], budgets: list[str]) -> list[tuple[int, int | None, str]]:
+    """The cone-tree search settings of a run: ``(beam, max_leaves, param)`` for every beam (no budget) and
+    every ``BEAM:LEAVES`` budget, ``param`` as the rows name it (``beam_width=16,max_leaves=12``)."""
+    return [(bw, leaves, f"beam_width={bw}" + (f",max_leaves={leaves}" if leaves else ""))
+            for bw, leaves in [(int(b), None) for b in beams] + parse_budgets(budgets)]
+
+
 def measure(search, queries: np.ndarray, gt: np.ndarray, warmup: int = 5) -> dict:
     for q in queries[:warmup]:
         search(q)
@@ -230,12 +237,12 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
     for method, rank in (("cone_tree", "cone"), ("cone_tree_phi", "phi"), ("cone_tree_dist", "distance")):
         if rank not in args.ranks:
             continue
-        for bw, leaves in [(b, None) for b in args.beams] + parse_budgets(args.leaf_budgets):
+        for bw, leaves, param in cone_settings(args.beams, args.leaf_budgets):
             r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, rank=rank, max_leaves=leaves)
             res = measure(lambda x, r=r: id_of_row[r.search(x, K).entries[0].rows], q, gt)
             if leaves is None:
                 fresh[(rank, bw)] = res["recall_at_10"]
-            add(method, f"beam_width={bw}" + (f",max_leaves={leaves}" if leaves else ""), res, build_s,
+            add(method, param, res, build_s,
                 beam_width=bw, max_leaves=leaves, backend=r.backend, rank=rank, codes_s=codes_s,
                 hits_via="EntryList.rows",
                 **({"tree": stats, "config": tree.config.to_dict()} if method == "cone_tree" else {}))

@@ -39,7 +39,17 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from retrieval import DATASETS, K, build_threads, cpu_name, flip, log, one_thread, parse_budgets  # noqa: E402
+from retrieval import (  # noqa: E402
+    DATASETS,
+    K,
+    build_threads,
+    cone_settings,
+    cpu_name,
+    flip,
+    log,
+    one_thread,
+    parse_budgets,
+)
 
 from echo_vla import geometry as G  # noqa: E402
 from echo_vla.memory import ConeTree, ConeTreeConfig, ConeTreeRetriever, EntryTable, MemoryBank  # noqa: E402
@@ -184,9 +194,8 @@ def search_phase(args, work: Path, q: np.ndarray, info: dict) -> list[dict]:
     base = {k: v for k, v in info.items() if k != "gt0_ids"}
     base.update({"method": "cone_tree", "rank": "cone", "run": run, "bank_open_s": opens, "hits_via": "EntryList.rows"})
     rows = []
-    for beam, leaves in [(b, None) for b in args.beams] + parse_budgets(args.leaf_budgets):
+    for beam, leaves, setting in cone_settings(args.beams, args.leaf_budgets):
         retr = ConeTreeRetriever(tree, beam_width=beam, count_hits=False, max_leaves=leaves)
-        setting = f"beam_width={beam}" + (f",max_leaves={leaves}" if leaves else "")
         for pas in ("first", "repeat"):
             cold = drop_page_cache() if pas == "first" else False
             retr.warmup()  # the kernel (compiled once), one search of row 0

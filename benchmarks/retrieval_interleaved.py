@@ -51,13 +51,10 @@ def main() -> None:
     us_build = round(time.perf_counter() - t0, 1)
     B.log(f"usearch build {us_build} s ({threads} threads), load {os.getloadavg()}")
     searches = {}
-    for bw in [int(b) for b in os.environ.get("BEAMS", "4 6 8 12").split()]:
-        r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False)
-        searches[("cone_tree", f"beam_width={bw}")] = lambda x, r=r: id_of_row[r.search(x, B.K).entries[0].rows]
-    for bw, leaves in B.parse_budgets(os.environ.get("BUDGETS", "").split()):
+    settings = B.cone_settings(os.environ.get("BEAMS", "4 6 8 12").split(), os.environ.get("BUDGETS", "").split())
+    for bw, leaves, param in settings:
         r = ConeTreeRetriever(tree, beam_width=bw, count_hits=False, max_leaves=leaves)
-        searches[("cone_tree", f"beam_width={bw},max_leaves={leaves}")] = \
-            lambda x, r=r: id_of_row[r.search(x, B.K).entries[0].rows]
+        searches[("cone_tree", param)] = lambda x, r=r: id_of_row[r.search(x, B.K).entries[0].rows]
     for ef in [int(e) for e in os.environ.get("EFS", "16 32 64").split()]:
         def search_u(x, ef=ef):
             u.expansion_search = ef
@@ -87,9 +84,8 @@ def main() -> None:
                "measured_beside": "usearch_lorentz" if method == "cone_tree" else "cone_tree",
                "load_1m": [round(load0, 2), round(load1, 2)], "build_threads": 1 if method == "cone_tree" else threads}
         if method == "cone_tree":
-            setting = dict(kv.split("=") for kv in param.split(","))
-            row.update(rank="cone", hits_via="EntryList.rows", beam_width=int(setting["beam_width"]),
-                       max_leaves=int(setting["max_leaves"]) if "max_leaves" in setting else None)
+            bw, leaves = next((bw, leaves) for bw, leaves, name in settings if name == param)
+            row.update(rank="cone", hits_via="EntryList.rows", beam_width=bw, max_leaves=leaves)
         rows.append(row)
         B.log(f"{method:16s} {param:27s} recall {row['recall_at_10']:.3f} p50 {row['p50_ms']:.3f} p99 {row['p99_ms']:.3f}")
     Path(out).write_text(json.dumps(rows, indent=1))

@@ -7,6 +7,7 @@ import torch
 from echo_vla.memory import ConeTree, ConeTreeConfig, ConeTreeRetriever, EntryTable, HyperbolicKNN
 from echo_vla.memory.beam import cone_rank_key, select_leaves
 from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+from search_backends import backends
 
 CFG = SyntheticConfig(dim=129)
 
@@ -20,14 +21,6 @@ def tree():
 @pytest.fixture(scope="module")
 def queries():
     return synthetic_memories(60, CFG, seed=1)[0]
-
-
-def backends():
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return ["numpy"]
-    return ["numpy", "numba"]
 
 
 def test_select_leaves_keeps_the_best_keys_then_more_until_k_entries():

@@ -9,16 +9,9 @@ from echo_vla import geometry as G
 from echo_vla.memory import ConeTree, ConeTreeConfig, EntryTable, LiveConeTree, MemoryEntry
 from echo_vla.memory.lorentz_np import dist_rows, x0_band, x0_deviation
 from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+from search_backends import backends
 
 CFG = SyntheticConfig(dim=65)
-
-
-def backends():
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return ["numpy"]
-    return ["numpy", "numba"]
 
 
 @pytest.mark.parametrize("c", [1.0, 0.3])

@@ -339,13 +339,13 @@ class ConeTree:
         merging drops only new rows, into the stored one they duplicate). The returned tree's ``z`` is a memory
         map of ``workdir/build/z.npy``; the input copy is deleted."""
         config = config or self.config
+        if new.dim != self.dim:  # before anything is written
+            raise ValueError(f"new entries have dim {new.dim}, the tree {self.dim}")
         work = Path(workdir)
         work.mkdir(parents=True, exist_ok=True)
         inp = work / "input.npy"
         if inp.exists():
             raise ValueError(f"{inp} exists: give a partitioned consolidation an empty working directory")
-        if new.dim != self.dim:
-            raise ValueError(f"new entries have dim {new.dim}, the tree {self.dim}")
         total = len(self) + len(new)
         z_in = np.lib.format.open_memmap(inp, mode="w+", dtype=np.float32, shape=(total, self.dim))
         table = EntryTable.concat([self.table, new], z_out=z_in)
