@@ -141,6 +141,23 @@ def test_numba_codes_equal_the_numpy_codes(case):
     np.testing.assert_allclose(a.slack, b.slack, rtol=1e-6)  # norms summed in another order
 
 
+def test_codes_coded_by_two_threads_equal_one_thread(case):
+    """From split_rows rows on, two threads each code the leaves of half the rows into the same arrays: every
+    array equals the one-thread result, bit for bit (each leaf's arithmetic is the same, in one thread)."""
+    nb = pytest.importorskip("echo_vla.memory._beam_nb")
+    from echo_vla.memory.beam import code_gamma
+
+    tree, _ = case
+    leaves = np.nonzero(tree.is_leaf)[0]
+    assert leaves.size >= 2
+    args = (tree.table.z, leaves, tree.entry_start, tree.entry_count, tree.num_nodes, code_gamma(tree.dim - 1))
+    one = nb.quantize_leaves(*args, split_rows=len(tree) + 1)
+    two = nb.quantize_leaves(*args, split_rows=1)
+    for name, x, y in zip(("codes", "scale", "slack", "leaf_mu", "x0"), one, two, strict=True):
+        np.testing.assert_array_equal(x, y, err_msg=name)
+    assert np.count_nonzero(two[1]) == len(tree)  # every row coded (a scale is never 0)
+
+
 def test_prefetching_code_scan_gives_the_exact_integer_dot_products():
     """_idots_ahead (the leaf scan of int8 codes against the int16 query that prefetches the next rows, across
     into the next leaf) returns the exact dot products for every leaf length and look-ahead, at the end of

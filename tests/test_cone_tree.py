@@ -223,7 +223,8 @@ def _digest(tree) -> str:
     return h.hexdigest()
 
 
-def test_build_without_the_compiled_row_moves_gives_the_same_tree(monkeypatch):
+@pytest.mark.parametrize("parallel_rows", [1 << 16, 64])
+def test_build_without_the_compiled_row_moves_gives_the_same_tree(monkeypatch, parallel_rows):
     pytest.importorskip("numba")
     from echo_vla.memory import builder, entry
 
@@ -231,8 +232,10 @@ def test_build_without_the_compiled_row_moves_gives_the_same_tree(monkeypatch):
     z = np.concatenate([z, z[:300]])  # exact duplicates: de-duplication runs and drops rows
     ids = [str(i) for i in range(len(z))]
     cfg = ConeTreeConfig(leaf_capacity=128, min_split_size=32)
+    # 64: every node of more than 64 rows is moved by two threads (odd sizes included)
+    monkeypatch.setattr(builder, "_PARALLEL_ROWS", parallel_rows)
     fast = ConeTree.build(EntryTable.from_arrays(z, ids=ids), cfg)
-    monkeypatch.setattr(builder, "_partition_into_nb", None)
+    monkeypatch.setattr(builder, "_partition_range_nb", None)
     monkeypatch.setattr(entry, "_gather_rows_nb", None)
     slow = ConeTree.build(EntryTable.from_arrays(z, ids=ids), cfg)
     fast.check()

@@ -75,10 +75,27 @@ def test_two_means_settled_labels_are_the_assignment_to_the_returned_centroids()
             lab, cents, settled = L.two_means_np(z, iters=iters, seed=seed, return_settled=True)
             lab2, cents2 = L.two_means_np(z, iters=iters, seed=seed)
             assert np.array_equal(lab, lab2) and np.array_equal(cents, cents2)
-            flip = cents.copy()
-            flip[:, 0] = -flip[:, 0]
-            ip = z @ flip.T
             if settled:
-                assert np.array_equal(lab.astype(bool), ip[:, 1] > ip[:, 0])
+                assert np.array_equal(lab.astype(bool), L.nearer_second(z, cents))
             seen.add(settled)
     assert seen == {True, False}
+
+
+def test_nearer_second_is_the_nearer_centroid():
+    """One product with the centroids' difference decides as the two geodesic distances do (exact float64
+    distances; rows whose two distances are within 1e-4 of each other are the near-ties either side may
+    take), and an exact tie goes to the first centroid."""
+    from echo_vla.memory.synthetic import SyntheticConfig, synthetic_memories
+
+    z, _ = synthetic_memories(3000, SyntheticConfig(dim=65), seed=5)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        cents = z[rng.choice(len(z), 2, replace=False)].astype(np.float64)
+        got = L.nearer_second(z, cents)
+        z64 = z.astype(np.float64)
+        d = [np.arccosh(np.maximum(-(z64[:, 1:] @ c[1:] - z64[:, 0] * c[0]), 1.0)) for c in cents]
+        clear = np.abs(d[1] - d[0]) > 1e-4
+        assert clear.mean() > 0.99 and 0 < got.sum() < len(z)
+        assert np.array_equal(got[clear], (d[1] < d[0])[clear])
+    same = np.stack([z[0], z[0]])
+    assert not L.nearer_second(z, same).any()

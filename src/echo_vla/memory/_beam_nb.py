@@ -28,6 +28,8 @@ from numba.extending import intrinsic
 
 from echo_vla.geometry.kernels import np_dist_from_norms
 
+from ._threads import in_two_halves
+
 # the one formula of the hit distances (geometry.kernels), compiled into the search; numba's cache is keyed on
 # this file, so a change to that formula needs the cached kernel cleared (__pycache__/_beam_nb*.nbi/.nbc)
 _dist_from_norms = njit(inline="always")(np_dist_from_norms)
@@ -377,17 +379,13 @@ def beam_search(centroid, c_c0, snorm, omega, cos_omega, child_start, child_coun
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # no zero-division checks (scale is never 0): ~10% faster, same bits
-def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma):
-    """numba form of :func:`.beam.leaf_codes` (same arithmetic, one pass per leaf): ``(codes, scale, slack,
-    leaf_mu, x0)``; see there and :func:`.beam.code_error_slack` for the formulas. ``x0`` (the time
-    coordinates) comes from the same pass: a strided read of ``z[:, 0]`` alone touches every page of ``z``."""
-    n_rows, dim = z.shape
-    ns = dim - 1
-    codes = np.zeros((n_rows, ns), np.int8)
-    scale = np.zeros(n_rows, np.float32)
-    slack = np.zeros(n_rows, np.float32)
-    x0 = np.zeros(n_rows, np.float32)
-    leaf_mu = np.zeros((num_nodes, ns), np.float32)
+def quantize_leaves_into(z, leaves, entry_start, entry_count, gamma, codes, scale, slack, leaf_mu, x0):
+    """numba form of :func:`.beam.leaf_codes` (same arithmetic, one pass per leaf) for the given ``leaves``,
+    written into ``codes, scale, slack, leaf_mu, x0`` (the rows and nodes of other leaves are not touched, so
+    two threads can each code some of the leaves); see there and :func:`.beam.code_error_slack` for the
+    formulas. ``x0`` (the time coordinates) comes from the same pass: a strided read of ``z[:, 0]`` alone
+    touches every page of ``z``."""
+    ns = z.shape[1] - 1
     acc = np.zeros(ns, np.float64)
     mu = np.zeros(ns, np.float64)
     res = np.zeros(ns, np.float64)
@@ -427,4 +425,27 @@ def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma):
             scale[r] = sc
             s = math.sqrt(e2) * (1.0 + 1e-6) + gamma * (mun + math.sqrt(c2)) + 1e-30
             slack[r] = np.nextafter(np.float32(s), np.float32(np.inf))
-    return codes, scale, slack, leaf_mu, x0
+
+
+def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma, split_rows=1 << 16):
+    """``(codes, scale, slack, leaf_mu, x0)`` of every row of ``leaves`` (:func:`quantize_leaves_into`); from
+    ``split_rows`` rows on, two threads each code the leaves of about half of the rows (the same arrays)."""
+    n_rows, dim = z.shape
+    ns = dim - 1
+    codes = np.zeros((n_rows, ns), np.int8)
+    scale = np.zeros(n_rows, np.float32)
+    slack = np.zeros(n_rows, np.float32)
+    x0 = np.zeros(n_rows, np.float32)
+    leaf_mu = np.zeros((num_nodes, ns), np.float32)
+    out = (codes, scale, slack, leaf_mu, x0)
+    leaves = np.asarray(leaves, np.int64)
+    rows = np.cumsum(entry_count[leaves])
+    if leaves.size < 2 or n_rows < split_rows:
+        quantize_leaves_into(z, leaves, entry_start, entry_count, gamma, *out)
+        return out
+    half = int(np.searchsorted(rows, rows[-1] // 2))
+    half = min(max(half, 1), leaves.size - 1)
+    a, b = leaves[:half], leaves[half:]
+    in_two_halves(lambda: quantize_leaves_into(z, a, entry_start, entry_count, gamma, *out),
+                  lambda: quantize_leaves_into(z, b, entry_start, entry_count, gamma, *out))
+    return out

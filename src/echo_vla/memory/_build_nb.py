@@ -17,25 +17,27 @@ def _copy_row(src, i, dst, j):
 
 
 @njit(cache=True, nogil=True)
-def partition_into(src, mask, dst):
-    """``dst[:] = concatenate([src[~mask], src[mask]])``, a stable partition into another array without
-    temporaries; returns the number of rows with ``mask`` False. (One thread: numba's parallel workers
-    spin after a parallel loop and take the second core from the BLAS calls of the build.)"""
-    n = src.shape[0]
-    na = 0
-    for i in range(n):
-        if not mask[i]:
-            na += 1
-    ja = 0
-    jb = na
-    for i in range(n):
+def partition_range(src, mask, dst, lo, hi, ja, jb):
+    """Rows ``lo <= i < hi`` of ``src`` into ``dst``: those with ``mask`` False from row ``ja`` on, the others
+    from row ``jb`` on, each in row order (one half of a stable partition; the GIL is released, so two threads
+    can each move one half of a big node)."""
+    for i in range(lo, hi):
         if mask[i]:
             _copy_row(src, i, dst, jb)
             jb += 1
         else:
             _copy_row(src, i, dst, ja)
             ja += 1
-    return na
+
+
+@njit(cache=True, nogil=True)
+def count_false(mask, lo, hi):
+    """``(~mask[lo:hi]).sum()`` without a temporary."""
+    k = 0
+    for i in range(lo, hi):
+        if not mask[i]:
+            k += 1
+    return k
 
 
 @njit(cache=True, nogil=True)

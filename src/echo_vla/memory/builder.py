@@ -19,27 +19,46 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ._threads import in_two_halves
 from .beam import TreeView, beam_search_numpy
 from .entry import EntryTable, StringColumn, take_rows
 from .lorentz_np import (
     centroid_from_sum,
     dist_rows,
     exterior_angle_from_inner,
+    flip_time,
     half_aperture_np,
+    nearer_second,
     two_means_np,
 )
 
 try:  # row moves of the bulk build without temporaries; the numpy fallback builds the same tree
-    from ._build_nb import partition_into as _partition_into_nb
+    from ._build_nb import count_false as _count_false_nb
+    from ._build_nb import partition_range as _partition_range_nb
 except ImportError:  # pragma: no cover - numba is an optional extra
-    _partition_into_nb = None
+    _partition_range_nb = None
+
+_PARALLEL_ROWS = 1 << 16  # a node this big is moved by two threads (each half of its rows)
 
 
 def _partition_into(src: np.ndarray, mask: np.ndarray, dst: np.ndarray) -> int:
-    """``dst[:] = concatenate([src[~mask], src[mask]])``; returns ``(~mask).sum()``."""
-    if _partition_into_nb is not None:
-        return int(_partition_into_nb(src, mask, dst))
-    na = int(src.shape[0] - np.count_nonzero(mask))
+    """``dst[:] = concatenate([src[~mask], src[mask]])``; returns ``(~mask).sum()``.
+
+    With numba, a big node's rows are moved by two threads, one half of the rows each: the copy and the first
+    touch of a new buffer's pages (which cost more than the copy on this project's VMs) run on both cores.
+    The result is the same array either way."""
+    n = int(src.shape[0])
+    if _partition_range_nb is not None:
+        na = int(_count_false_nb(mask, 0, n))
+        if n < _PARALLEL_ROWS:
+            _partition_range_nb(src, mask, dst, 0, n, 0, na)
+            return na
+        mid = n // 2
+        a_lo = int(_count_false_nb(mask, 0, mid))
+        in_two_halves(lambda: _partition_range_nb(src, mask, dst, 0, mid, 0, na),
+                      lambda: _partition_range_nb(src, mask, dst, mid, n, a_lo, na + mid - a_lo))
+        return na
+    na = n - int(np.count_nonzero(mask))
     dst[:na] = src[~mask]
     dst[na:] = src[mask]
     return na
@@ -158,9 +177,10 @@ def build_layout(table: EntryTable, config: ConeTreeConfig) -> TreeLayout:
 
 
 class _TopNode:
-    """A node of the sampled top of a partitioned build: ``flip`` holds its two children's 2-means centroids
-    with the time coordinate negated (a row goes to the second child when its product with the second is
-    larger, the nearer centroid), ``None`` for a partition."""
+    """A node of the sampled top of a partitioned build: ``flip`` holds the difference of its two children's
+    2-means centroids (second minus first) with the time coordinate negated (a row goes to the second child
+    when its product with it is positive: the nearer centroid, :func:`nearer_second`), ``None`` for a
+    partition."""
 
     __slots__ = ("parent", "depth", "sample", "flip", "children", "part")
 
@@ -192,13 +212,10 @@ def _sampled_top(sample: np.ndarray, weights: np.ndarray, n_total: int, part_row
         else:
             xf, wf = x, w
         _, cents = two_means_np(xf, wf, iters=config.kmeans_iters, seed=int(rng.integers(1 << 31)), c=config.c)
-        flip = cents.astype(np.float32)
-        flip[:, 0] = -flip[:, 0]
-        ip = x @ np.ascontiguousarray(flip.T)
-        second = ip[:, 1] > ip[:, 0]
+        second = nearer_second(x, cents)
         if second.all() or not second.any():
             continue  # the sample cannot be separated: this node is a partition, whatever its size
-        nd.flip = flip
+        nd.flip = flip_time(cents[1].astype(np.float64) - cents[0])  # the test of nearer_second, kept for _route
         a, b = len(nodes), len(nodes) + 1
         nodes.append(_TopNode(i, nd.depth + 1, nd.sample[~second]))
         nodes.append(_TopNode(i, nd.depth + 1, nd.sample[second]))
@@ -212,7 +229,7 @@ def _sampled_top(sample: np.ndarray, weights: np.ndarray, n_total: int, part_row
 
 
 def _route(x: np.ndarray, nodes: list[_TopNode]) -> np.ndarray:
-    """The partition of every row of ``x``: down the sampled top, one pair of products per level."""
+    """The partition of every row of ``x``: down the sampled top, one product per level (:func:`nearer_second`)."""
     internal = [i for i, nd in enumerate(nodes) if nd.flip is not None]
     part = np.array([nd.part for nd in nodes], np.int64)
     if not internal:
@@ -220,7 +237,7 @@ def _route(x: np.ndarray, nodes: list[_TopNode]) -> np.ndarray:
     col = np.full(len(nodes), -1, np.int64)
     col[internal] = np.arange(len(internal))
     kids = np.array([nd.children for nd in nodes], np.int64)
-    prod = x @ np.ascontiguousarray(np.concatenate([nodes[i].flip for i in internal]).T)  # [rows, 2 * internal]
+    prod = x @ np.ascontiguousarray(np.stack([nodes[i].flip for i in internal]).T)  # [rows, internal]
     cur = np.zeros(x.shape[0], np.int64)
     rows = np.arange(x.shape[0])
     while True:
@@ -229,7 +246,7 @@ def _route(x: np.ndarray, nodes: list[_TopNode]) -> np.ndarray:
         if not inner.any():
             return part[cur]
         kk = np.where(inner, k, 0)
-        second = prod[rows, 2 * kk + 1] > prod[rows, 2 * kk]
+        second = prod[rows, kk] > 0
         cur = np.where(inner, kids[cur, second.astype(np.int64)], cur)
 
 
@@ -507,10 +524,7 @@ class TreeBuilder:
         if settled and sample is x:  # the last step's labels are the assignment to these centroids
             mask = labels.astype(bool)
         else:
-            flip = cents.copy()
-            flip[:, 0] = -flip[:, 0]
-            ip = x @ np.ascontiguousarray(flip.T)  # the same product as the steps' (same bits), a little faster
-            mask = ip[:, 1] > ip[:, 0]
+            mask = nearer_second(x, cents)  # the steps' assignment, now over every row
         k = int(mask.sum())
         if k == 0 or k == rows.size:
             return None

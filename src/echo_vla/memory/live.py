@@ -32,7 +32,15 @@ import numpy as np
 
 from .builder import BuildNode, ConeTreeConfig, TreeBuilder, violation_ratio
 from .entry import EntryList, EntryTable, MemoryEntry, SearchResult
-from .lorentz_np import centroid_from_sum, dist_rows, half_aperture_np, two_means_np, x0_band, x0_deviation
+from .lorentz_np import (
+    centroid_from_sum,
+    dist_rows,
+    half_aperture_np,
+    nearer_second,
+    two_means_np,
+    x0_band,
+    x0_deviation,
+)
 from .resources import require_memory
 from .tree import ConeTree
 
@@ -882,10 +890,7 @@ class LiveConeTree:
             fit = np.sort(self._rng.choice(n, cfg.kmeans_sample, replace=False))
         _, cents = two_means_np(block[fit], w[fit], iters=cfg.kmeans_iters, seed=int(self._rng.integers(1 << 31)),
                                 c=self.c)
-        flip = cents.copy()
-        flip[:, 0] = -flip[:, 0]
-        ip = block @ flip.T
-        mask = ip[:, 1] > ip[:, 0]
+        mask = nearer_second(block, cents)
         if mask.all() or not mask.any():
             return
         self._split(leaf, mask)

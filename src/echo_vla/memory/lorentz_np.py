@@ -25,6 +25,7 @@ __all__ = [
     "exterior_angle_from_inner",
     "centroid_from_sum",
     "two_means_np",
+    "nearer_second",
     "x0_band",
     "x0_deviation",
 ]
@@ -160,29 +161,35 @@ def two_means_np(
     total = float(d2.sum())
     second = int(rng.choice(n, p=d2 / total)) if total > 0 else int(rng.integers(n))
     cents = np.stack([x[first], x[second]]).astype(np.float64)
-    labels = np.full(n, -1, np.int64)
+    labels: np.ndarray | None = None
     w32 = w.astype(np.float32)
     total_sum = (w32 @ x).astype(np.float64)
-    x64: np.ndarray | None = None  # the float64 x that ``(w32 * labels) @ x`` casts to: cast once, not per step
     settled = False
     for _ in range(iters):
-        cf = cents.astype(np.float32)
-        cf[:, 0] = -cf[:, 0]
-        ip = x @ cf.T
-        new = (ip[:, 1] > ip[:, 0]).astype(np.int64)
-        moved = bool(new.min() == new.max())
+        new = nearer_second(x, cents.astype(np.float32))  # the centroids returned: `settled` holds for them
+        moved = bool(new.all() or not new.any())
         if moved:  # keep both clusters non-empty: move the worst-fitting point
-            far = int(np.argmin(ip[np.arange(n), new]))
-            new[far] = 1 - new[far]
-        changed = int((new != labels).sum())
+            far = int(np.argmin(x @ flip_time(cents[int(new[0])])))
+            new[far] = not new[far]
+        changed = n if labels is None else int(np.count_nonzero(new != labels))
         labels = new
         if changed == 0:
             settled = not moved
             break
-        if x64 is None:
-            x64 = x.astype(np.float64)
-        s1 = (w32 * labels) @ x64  # float32 * int64 is float64: the product numpy ran on the cast x
+        s1 = ((w32 * labels) @ x).astype(np.float64)  # in float32 like total_sum: no float64 copy of x
         cents = centroid_from_sum(np.stack([total_sum - s1, s1]), c)
+    labels = labels.astype(np.int64)
     if return_settled:
         return labels, cents.astype(np.float32), settled
     return labels, cents.astype(np.float32)
+
+
+def nearer_second(x: np.ndarray, cents: np.ndarray) -> np.ndarray:
+    r"""Rows of ``x`` nearer to ``cents[1]`` than to ``cents[0]`` (the assignment step of :func:`two_means_np`).
+
+    ``d_L`` decreases in ``<x, mu>_L``, so the test is ``<x, mu_1 - mu_0>_L > 0``: one float32 product of ``x``
+    with the time-flipped difference (taken in float64), which also avoids the cancellation of comparing two
+    large inner products. Ties go to ``cents[0]``.
+    """
+    diff = np.asarray(cents[1], np.float64) - np.asarray(cents[0], np.float64)
+    return (np.asarray(x, np.float32) @ flip_time(diff)) > 0
