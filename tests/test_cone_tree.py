@@ -162,6 +162,10 @@ def test_config_rejects_bad_values():
         ConeTreeConfig(tau_split=1.5)
     with pytest.raises(ValueError, match="min_split_size"):
         ConeTreeConfig(leaf_capacity=8, min_split_size=16)
+    with pytest.raises(ValueError, match="kmeans_iters"):
+        ConeTreeConfig(kmeans_iters=0)
+    with pytest.raises(ValueError, match="kmeans_sample"):
+        ConeTreeConfig(kmeans_sample=1)
 
 
 def test_empty_tree():

@@ -99,3 +99,5 @@ def test_nearer_second_is_the_nearer_centroid():
         assert np.array_equal(got[clear], (d[1] < d[0])[clear])
     same = np.stack([z[0], z[0]])
     assert not L.nearer_second(z, same).any()
+    with pytest.raises(ValueError, match="iters"):
+        L.two_means_np(z, iters=0)

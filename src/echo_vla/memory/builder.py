@@ -107,6 +107,9 @@ class ConeTreeConfig:
             raise ValueError("min_split_size must not exceed leaf_capacity")
         if self.max_children < 2:
             raise ValueError(f"max_children must be >= 2, got {self.max_children}")
+        if self.kmeans_iters < 1 or self.kmeans_sample < 2:
+            raise ValueError(f"kmeans_iters must be >= 1 and kmeans_sample >= 2, got {self.kmeans_iters} and "
+                             f"{self.kmeans_sample}")
         if self.max_depth < 1:
             raise ValueError(f"max_depth must be >= 1, got {self.max_depth}")
         if self.dedup_dist < 0:

@@ -154,6 +154,8 @@ def two_means_np(
     n = x.shape[0]
     if n < 2:
         raise ValueError(f"two_means_np needs at least 2 points, got {n}")
+    if iters < 1:
+        raise ValueError(f"two_means_np needs iters >= 1, got {iters}")
     w = np.ones(n, np.float64) if weights is None else np.asarray(weights, dtype=np.float64)
     rng = np.random.default_rng(seed)
     first = int(rng.integers(n))
