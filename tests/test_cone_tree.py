@@ -276,3 +276,35 @@ def test_string_column_knows_when_every_row_holds_one_string():
     tree = ConeTree.build(EntryTable.from_arrays(z, subgoal=["reach"] * 600), ConeTreeConfig(leaf_capacity=64,
                                                                                           min_split_size=16))
     assert set(tree.labels.to_list()) == {"reach"}
+
+
+def test_two_thread_moves_work_in_a_forked_child():
+    """The shared worker of the two-thread row moves is forgotten in a forked child (its thread is not there):
+    a child that builds after the parent did finishes, with the parent's tree."""
+    import multiprocessing as mp
+
+    from echo_vla.memory import _threads
+
+    done = []
+    _threads.in_two_halves(lambda: done.append(1), lambda: done.append(2))
+    assert sorted(done) == [1, 2] and _threads._worker is not None
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("no fork on this platform")
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_child_halves, args=(q,))
+    p.start()
+    p.join(60)
+    alive = p.is_alive()
+    if alive:
+        p.kill()
+    assert not alive, "the child hung on the parent's worker"
+    assert q.get(timeout=5) == [1, 2]
+
+
+def _child_halves(q) -> None:
+    from echo_vla.memory import _threads
+
+    out = []
+    _threads.in_two_halves(lambda: out.append(1), lambda: out.append(2))
+    q.put(sorted(out))

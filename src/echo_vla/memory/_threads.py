@@ -7,6 +7,7 @@ build never holds more than two threads of its own.
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -14,6 +15,17 @@ from typing import Any
 
 _lock = threading.Lock()
 _worker: ThreadPoolExecutor | None = None
+
+
+def _forget_worker_in_child() -> None:
+    # a forked child has the executor object but not its thread: work submitted to it would never run
+    global _lock, _worker
+    _lock = threading.Lock()
+    _worker = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_worker_in_child)
 
 
 def in_two_halves(first: Callable[[], Any], second: Callable[[], Any]) -> None:
