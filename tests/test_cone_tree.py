@@ -280,7 +280,7 @@ def test_string_column_knows_when_every_row_holds_one_string():
 
 def test_two_thread_moves_work_in_a_forked_child():
     """The shared worker of the two-thread row moves is forgotten in a forked child (its thread is not there):
-    a child that builds after the parent did finishes, with the parent's tree."""
+    a child that splits work in two after the parent did gets both halves done instead of waiting forever."""
     import multiprocessing as mp
 
     from echo_vla.memory import _threads
