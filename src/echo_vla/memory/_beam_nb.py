@@ -439,10 +439,10 @@ def quantize_leaves(z, leaves, entry_start, entry_count, num_nodes, gamma, split
     leaf_mu = np.zeros((num_nodes, ns), np.float32)
     out = (codes, scale, slack, leaf_mu, x0)
     leaves = np.asarray(leaves, np.int64)
-    rows = np.cumsum(entry_count[leaves])
     if leaves.size < 2 or n_rows < split_rows:
         quantize_leaves_into(z, leaves, entry_start, entry_count, gamma, *out)
         return out
+    rows = np.cumsum(entry_count[leaves])
     half = int(np.searchsorted(rows, rows[-1] // 2))
     half = min(max(half, 1), leaves.size - 1)
     a, b = leaves[:half], leaves[half:]

@@ -26,9 +26,9 @@ from .lorentz_np import (
     centroid_from_sum,
     dist_rows,
     exterior_angle_from_inner,
-    flip_time,
     half_aperture_np,
     nearer_second,
+    split_direction,
     two_means_np,
 )
 
@@ -218,7 +218,7 @@ def _sampled_top(sample: np.ndarray, weights: np.ndarray, n_total: int, part_row
         second = nearer_second(x, cents)
         if second.all() or not second.any():
             continue  # the sample cannot be separated: this node is a partition, whatever its size
-        nd.flip = flip_time(cents[1].astype(np.float64) - cents[0])  # the test of nearer_second, kept for _route
+        nd.flip = split_direction(cents)  # nearer_second's test vector, kept for _route
         a, b = len(nodes), len(nodes) + 1
         nodes.append(_TopNode(i, nd.depth + 1, nd.sample[~second]))
         nodes.append(_TopNode(i, nd.depth + 1, nd.sample[second]))

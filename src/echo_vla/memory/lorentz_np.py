@@ -26,6 +26,7 @@ __all__ = [
     "centroid_from_sum",
     "two_means_np",
     "nearer_second",
+    "split_direction",
     "x0_band",
     "x0_deviation",
 ]
@@ -186,12 +187,17 @@ def two_means_np(
     return labels, cents.astype(np.float32)
 
 
+def split_direction(cents: np.ndarray) -> np.ndarray:
+    """``flip_time(mu_1 - mu_0)`` in float32, the difference taken in float64: the vector whose product with a
+    row is ``<x, mu_1 - mu_0>_L`` (the test of :func:`nearer_second`)."""
+    return flip_time(np.asarray(cents[1], np.float64) - np.asarray(cents[0], np.float64))
+
+
 def nearer_second(x: np.ndarray, cents: np.ndarray) -> np.ndarray:
     r"""Rows of ``x`` nearer to ``cents[1]`` than to ``cents[0]`` (the assignment step of :func:`two_means_np`).
 
     ``d_L`` decreases in ``<x, mu>_L``, so the test is ``<x, mu_1 - mu_0>_L > 0``: one float32 product of ``x``
-    with the time-flipped difference (taken in float64), which also avoids the cancellation of comparing two
-    large inner products. Ties go to ``cents[0]``.
+    with :func:`split_direction`, which also avoids the cancellation of comparing two large inner products.
+    Ties go to ``cents[0]``.
     """
-    diff = np.asarray(cents[1], np.float64) - np.asarray(cents[0], np.float64)
-    return (np.asarray(x, np.float32) @ flip_time(diff)) > 0
+    return (np.asarray(x, np.float32) @ split_direction(cents)) > 0
