@@ -304,7 +304,7 @@ def test_one_call_insertion_writes_what_the_step_by_step_path_writes(data, new_b
             monkeypatch.setattr(live, "_write_fast", counting)
             monkeypatch.setattr(live, "_insert_slow", slow)
         else:  # the descent kernel, then Python, for every row
-            monkeypatch.setattr(live, "_write_fast", lambda *a: (-1, None))
+            monkeypatch.setattr(live, "_write_fast", lambda zin, *a, live=live: (-1, None, live._check_z(zin)))
             monkeypatch.setattr(live, "_insert_run", lambda many, z, first, chunk, out, live=live:
                                 live._insert_rows(z, first, chunk, out))
         for i in range(600):
@@ -398,3 +398,67 @@ def test_insert_many_refuses_a_bad_batch_whole(data):
         live.insert_many([*good, z[56]])
     assert len(live) == 50
     live.check()
+
+
+@pytest.mark.parametrize("backend", ["auto", "numpy"])
+def test_insert_reads_any_entry_z_as_its_float32_values(data, backend):
+    """insert takes the entry's z as a view where it can (float32 on the CPU, no autograd) and converts it
+    otherwise (a tensor that requires grad, a strided view); float64 put on the entry after construction is read
+    in float64: the same tree, bit for bit, as plain float32 entries (the values are float32's); a z of another
+    length is refused by name."""
+    z, _ = data
+    zz = z[:400]
+    views = []
+    for variant in ("plain", "grad", "strided", "float64"):
+        live = LiveConeTree(z.shape[1], SMALL, backend=backend)
+        for i, x in enumerate(zz):
+            e = MemoryEntry(z=torch.from_numpy(x.copy()), id=f"e{i}")
+            if variant == "grad":
+                e.z = e.z.clone().requires_grad_(True)
+            elif variant == "strided":
+                e.z = torch.from_numpy(np.repeat(x[:, None], 2, axis=1))[:, 1]
+                assert not e.z.is_contiguous()
+            elif variant == "float64":
+                e.z = e.z.double()
+            live.insert(e)
+        live.check()
+        views.append(live.live_view())
+    a = views[0]
+    for b in views[1:]:
+        for name in ("entry_count", "child_count", "centroid", "sums"):
+            np.testing.assert_array_equal(getattr(a, name)[: a.num_nodes], getattr(b, name)[: b.num_nodes],
+                                          err_msg=name)
+        np.testing.assert_array_equal(a.zbuf[: a.slot_end], b.zbuf[: b.slot_end])
+    e = MemoryEntry(z=torch.from_numpy(z[500]), id="x")
+    e.z = torch.zeros(z.shape[1] - 1)
+    with pytest.raises(ValueError, match=rf"finite \[{z.shape[1]}\] Lorentz vector, got shape \({z.shape[1] - 1},\)"):
+        live.insert(e)
+    assert len(live) == len(zz)
+
+
+def test_the_kernel_lift_is_the_hyperboloid_lift(data):
+    """lift_row (one insert's lift, in the kernel) against the float64 formula z_0 = sqrt(1/c + |z_s|^2): equal to
+    rounding, for float32 and float64 input; the float32 copy is time-flipped; a NaN or Inf anywhere is refused;
+    lift_rows gives the rows lift_row gives and names the first bad row."""
+    pytest.importorskip("numba")
+    from echo_vla.memory._live_nb import lift_row, lift_rows
+
+    z, _ = data
+    c = 0.7
+    x = z[:64].astype(np.float32)
+    x[:, 0] = 123.0  # a stale time coordinate: recomputed, not kept
+    ref = x.astype(np.float64)
+    ref[:, 0] = np.sqrt(1.0 / c + (ref[:, 1:] ** 2).sum(1))
+    out, outf = np.empty_like(ref), np.empty(x.shape, np.float32)
+    assert lift_rows(x, c, out, outf) == -1
+    np.testing.assert_allclose(out, ref, rtol=1e-15, atol=0)
+    np.testing.assert_array_equal(outf[:, 1:], x[:, 1:])
+    np.testing.assert_array_equal(outf[:, 0], -ref[:, 0].astype(np.float32))
+    one, onef = np.empty(x.shape[1]), np.empty(x.shape[1], np.float32)
+    for i in (0, 17, 63):
+        assert lift_row(x[i].astype(np.float64), c, one, onef)
+        np.testing.assert_array_equal(one, out[i])  # the same bits from float64 input
+    bad = x.copy()
+    bad[5, 0], bad[9, 3] = np.nan, np.inf
+    assert lift_rows(bad, c, out, outf) == 5
+    assert not lift_row(bad[9], c, one, onef)

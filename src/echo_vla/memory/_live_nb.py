@@ -6,7 +6,8 @@ checks that both build the same tree): the Eq. 4 descent (``eq4_choose_child`` a
 
 They release the GIL (``nogil``), so that a search in another thread runs while the writer descends;
 :func:`place_and_write` does a whole common-case insertion in one call (each return to Python must take the
-GIL back, which a busy reader's Python holds); none changes the tree's structure (``add_to_path`` rewrites float rows in place, which a concurrent search may see
+GIL back, which a busy reader's Python holds; :func:`lift_place_and_write` adds the lift of the raw vector, so
+that one ``insert`` is one call); none changes the tree's structure (``add_to_path`` rewrites float rows in place, which a concurrent search may see
 half-written: a ranking drift of one insert, never an invalid node; see ``live.py``).
 """
 
@@ -143,6 +144,39 @@ def add_to_path(sums, centroid, snorm, c_c0, omega, cos_omega, path, ln, z, coun
         cos_omega[i] = math.cos(om)
 
 
+@njit(cache=True, nogil=True)
+def lift_row(zin, c, z, zf):
+    """``z``: ``zin`` in float64 with ``z_0 = sqrt(1/c + ||z_s||^2)`` recomputed on the hyperboloid (Eq. 1), the
+    squares summed in order; ``zf``: ``z`` in float32 with its time coordinate negated (the descent's
+    float32 product with it is the Lorentz inner product). Returns False, and leaves both half written, when
+    ``zin[0]`` or a space coordinate is not finite (``||z_s||^2`` is finite iff every one is).
+
+    Compiled without fastmath, and not inlined by numba, so that every caller (one row, a batch, the step by
+    step path) gets the same bits."""
+    n2 = 0.0
+    for t in range(1, zin.shape[0]):
+        x = np.float64(zin[t])
+        z[t] = x
+        n2 += x * x
+    if not (math.isfinite(n2) and math.isfinite(np.float64(zin[0]))):
+        return False
+    z[0] = math.sqrt(1.0 / c + n2)
+    for t in range(z.shape[0]):
+        zf[t] = np.float32(z[t])
+    zf[0] = -zf[0]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def lift_rows(zin, c, z, zf):
+    """:func:`lift_row` for every row of ``zin [B, n+1]`` into ``z`` / ``zf``; returns the first row that is not
+    finite, or -1."""
+    for i in range(zin.shape[0]):
+        if not lift_row(zin[i], c, z[i], zf[i]):
+            return i
+    return -1
+
+
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def place_and_write(centroid, c_c0, snorm, omega, cos_omega, sums, child_start, child_count, is_leaf, depth,
                     entry_start, entry_count, entry_cap, zbuf, slot_row, zf, z, c, K, W, max_depth, path, dup_tol,
@@ -170,6 +204,21 @@ def place_and_write(centroid, c_c0, snorm, omega, cos_omega, sums, child_start, 
     slot_row[s] = row
     add_to_path(sums, centroid, snorm, c_c0, omega, cos_omega, path, ln, z, count, c, K)
     return ln, branch_at, dslot, dd, leaf
+
+
+@njit(cache=True, nogil=True)
+def lift_place_and_write(centroid, c_c0, snorm, omega, cos_omega, sums, child_start, child_count, is_leaf, depth,
+                         entry_start, entry_count, entry_cap, zbuf, slot_row, zin, z, zf, c, K, W, max_depth, path,
+                         dup_tol, x0_slack, dup_screen, row, count):
+    """One ``insert`` in one GIL-free call: :func:`lift_row` of the raw vector ``zin`` into the buffers ``z`` /
+    ``zf``, then :func:`place_and_write`. Returns its five values; ``leaf = -2`` (nothing read or written) when
+    ``zin`` is not finite. A writer beside a searching thread gives the GIL up once per entry, not once per
+    numpy call of the lift."""
+    if not lift_row(zin, c, z, zf):
+        return 0, -1, -1, np.inf, -2
+    return place_and_write(centroid, c_c0, snorm, omega, cos_omega, sums, child_start, child_count, is_leaf, depth,
+                           entry_start, entry_count, entry_cap, zbuf, slot_row, zf, z, c, K, W, max_depth, path,
+                           dup_tol, x0_slack, dup_screen, row, count)
 
 
 @njit(cache=True, nogil=True)

@@ -26,9 +26,10 @@ import bisect
 import math
 import threading
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
+import torch
 
 from .builder import BuildNode, ConeTreeConfig, TreeBuilder, violation_ratio
 from .entry import EntryList, EntryTable, MemoryEntry, SearchResult
@@ -50,14 +51,23 @@ __all__ = ["LiveConeTree", "LiveView", "eq4_choose_child", "cos_exterior_angle"]
 _KERNELS: list = []
 
 
-def _live_kernels() -> tuple | None:
-    """``(descend, add_to_path, place_and_write, place_and_write_many)`` of :mod:`._live_nb`, or None without numba (or when they
-    cannot build)."""
+class _Kernels(NamedTuple):
+    descend: Any
+    add_to_path: Any
+    place_and_write_many: Any
+    lift_row: Any
+    lift_rows: Any
+    lift_place_and_write: Any
+
+
+def _live_kernels() -> _Kernels | None:
+    """The insertion kernels of :mod:`._live_nb`, or None without numba (or when they cannot build)."""
     if not _KERNELS:
         try:
-            from ._live_nb import add_to_path, descend, place_and_write, place_and_write_many
+            from . import _live_nb as nb
 
-            _KERNELS.append((descend, add_to_path, place_and_write, place_and_write_many))
+            _KERNELS.append(_Kernels(nb.descend, nb.add_to_path, nb.place_and_write_many, nb.lift_row, nb.lift_rows,
+                                     nb.lift_place_and_write))
         except ImportError:
             _KERNELS.append(None)
     return _KERNELS[0]
@@ -312,6 +322,7 @@ class LiveConeTree:
             raise ValueError("backend='numba' needs numba (pip install echo-vla[fast])")
         self.backend = "numba" if backend != "numpy" and _live_kernels() is not None else "numpy"
         self._path_buf = np.zeros(64, np.int64)
+        self._lift_buf = (np.zeros(dim, np.float64), np.zeros(dim, np.float32))  # the writer's, under _write
         self.new_branches = bool(new_branches)
         self.config = config or ConeTreeConfig()
         self.c = float(c if c is not None else self.config.c)
@@ -540,9 +551,16 @@ class LiveConeTree:
         """Insert one entry (Eq. 4); returns its row, or the row of the stored entry it duplicates."""
         if not isinstance(entry, MemoryEntry):
             raise ValueError(f"insert expects a MemoryEntry, got {type(entry).__name__}")
-        z = self._check_z(entry.z.detach().cpu().numpy())
+        t = entry.z
+        if t.requires_grad or t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
+            t = t.detach().to("cpu", torch.float32 if t.dtype != torch.float64 else torch.float64)
+        zin = t.numpy()  # a view: no numpy call here hands the GIL to a searching thread
+        if zin.shape != (self.dim,):
+            raise ValueError(f"z must be a finite [{self.dim}] Lorentz vector, got shape {zin.shape}")
+        if not zin.flags.c_contiguous:
+            zin = np.ascontiguousarray(zin)
         with self._write:
-            row, pre = self._write_fast(z, len(self.table), float(entry.count))
+            row, pre, z = self._write_fast(zin, len(self.table), float(entry.count))
             if row >= 0:  # written by the kernel: the table gets the entry before the slot is published
                 first = self.table.append(entry)
                 assert first == row, "live table row out of step with the slot written"
@@ -598,7 +616,7 @@ class LiveConeTree:
         with self._write:
             first = self.table.append(chunk)
             if kern is not None:
-                self._insert_run(kern[3], z, first, chunk, out)
+                self._insert_run(kern, z, first, chunk, out)
             else:
                 self._insert_rows(z, first, chunk, out)
         return out
@@ -606,8 +624,7 @@ class LiveConeTree:
     def _insert_rows(self, z: np.ndarray, first: int, chunk: EntryTable, out: np.ndarray) -> None:
         """:meth:`insert_arrays` one row at a time, as :meth:`insert` goes."""
         for i in range(len(z)):
-            zi = self._check_z(z[i])
-            row, pre = self._write_fast(zi, first + i, float(chunk.count[i]))
+            row, pre, zi = self._write_fast(z[i], first + i, float(chunk.count[i]))
             if row >= 0:
                 self._publish(self._leaf)
                 out[i] = row
@@ -626,31 +643,27 @@ class LiveConeTree:
             self._commit(z, row, float(chunk.count[i]))
             out[i] = row
 
-    _RUN = 16  # rows prepared in Python per kernel call: a busy reader waits for the GIL ~100 us at most
-
-    def _insert_run(self, many: Any, z: np.ndarray, first: int, chunk: EntryTable, out: np.ndarray) -> None:
-        """:meth:`insert_arrays` on the numba backend: runs of common insertions in one GIL-free kernel call
-        each (:func:`._live_nb.place_and_write_many`), Python only for the rows that need it."""
+    def _insert_run(self, kern: _Kernels, z: np.ndarray, first: int, chunk: EntryTable, out: np.ndarray) -> None:
+        """:meth:`insert_arrays` on the numba backend: the rows lifted onto the hyperboloid in one call
+        (:func:`._live_nb.lift_rows`, the bits ``insert`` computes), then runs of common insertions in one GIL-free
+        kernel call each (:func:`._live_nb.place_and_write_many`), Python only for the rows that need it."""
         n = len(z)
         z64 = np.empty((n, self.dim), np.float64)
         zf = np.empty((n, self.dim), np.float32)
+        if kern.lift_rows(z, self.c, z64, zf) >= 0:  # the callers refuse a batch with a row that is not finite
+            raise AssertionError("a row that is not finite reached the insertion kernels")
         rows = np.arange(first, first + n, dtype=np.int64)
         counts = chunk.count.astype(np.float64)
         tol = self.config.dedup_dist
         cfg = self.config
-        i = ready = 0
+        many = kern.place_and_write_many
+        i = 0
         while i < n:
-            if i == ready:  # z_0 on the hyperboloid exactly as insert() computes it, a few rows at a time
-                ready = min(n, i + self._RUN)
-                for j in range(i, ready):
-                    z64[j] = self._check_z(z[j])
-                zf[i:ready] = z64[i:ready]
-                zf[i:ready, 0] = -zf[i:ready, 0]
             v = self._view  # a split or a region move publishes a new view: re-read it for every run
             i_stop, status, published, ln, branch_at, dslot, dd, leaf = many(
                 v.centroid, v.c_c0, v.snorm, v.omega, v.cos_omega, v.sums, v.child_start, v.child_count,
-                v.is_leaf, v.depth, v.entry_start, v.entry_count, v.entry_cap, v.zbuf, v.slot_row, zf[:ready],
-                z64[:ready], self.c, float(v.K), int(v.W) if self.new_branches else 1, int(cfg.max_depth),
+                v.is_leaf, v.depth, v.entry_start, v.entry_count, v.entry_cap, v.zbuf, v.slot_row, zf,
+                z64, self.c, float(v.K), int(v.W) if self.new_branches else 1, int(cfg.max_depth),
                 self._path_buffer(v), tol, self._x0_slack, self._dup_screen() if tol > 0 else 0.0, rows, counts, i,
                 self._since(v), int(cfg.leaf_capacity), int(cfg.min_split_size), int(self.split_check_every))
             v.n_entries += int(published)
@@ -667,36 +680,48 @@ class LiveConeTree:
 
     def _check_z(self, z: np.ndarray) -> np.ndarray:
         """``z`` as a new float64 vector with ``z_0`` recomputed on the hyperboloid; refuses a wrong shape or
-        a coordinate that is not finite (``|z_s|^2`` is finite iff every space coordinate is)."""
+        a coordinate that is not finite (``|z_s|^2`` is finite iff every space coordinate is). On the numba
+        backend the kernels' :func:`._live_nb.lift_row` computes it, so that every insertion path lifts a
+        vector to the same bits."""
         z = np.array(z, dtype=np.float64).reshape(-1)
-        n2 = float(z[1:] @ z[1:]) if z.shape == (self.dim,) else math.nan
+        bad = ValueError(f"z must be a finite [{self.dim}] Lorentz vector")
+        if z.shape != (self.dim,):
+            raise bad
+        kern = _live_kernels() if self.backend == "numba" else None
+        if kern is not None:
+            if not kern.lift_row(z, self.c, z, np.empty(self.dim, np.float32)):
+                raise bad
+            return z
+        n2 = float(z[1:] @ z[1:])
         if not (math.isfinite(n2) and math.isfinite(z[0])):
-            raise ValueError(f"z must be a finite [{self.dim}] Lorentz vector")
+            raise bad
         z[0] = math.sqrt(1.0 / self.c + n2)
         return z
 
-    def _write_fast(self, z: np.ndarray, row: int, count: float) -> tuple[int, tuple | None]:
-        """The common insertion in one kernel call (numba backend): Eq. 4's descent, the slot's write and the
-        path's centroids (:func:`._live_nb.place_and_write`). Returns ``(row, None)`` with :attr:`_leaf` set
-        when it wrote the slot (the caller publishes it), else ``(-1, descent)`` for :meth:`_place` to finish
-        (new branch, near-duplicate candidate, full region); ``(-1, None)`` without the kernel."""
+    def _write_fast(self, zin: np.ndarray, row: int, count: float) -> tuple[int, tuple | None, np.ndarray | None]:
+        """The common insertion of the raw vector ``zin [n+1]`` (C-contiguous float32 or float64) in one
+        GIL-free kernel call (numba backend): the lift onto the hyperboloid, Eq. 4's descent, the slot's write
+        and the path's centroids (:func:`._live_nb.lift_place_and_write`). Returns ``(row, None, None)`` with
+        :attr:`_leaf` set when it wrote the slot (the caller publishes it), else ``(-1, descent, z)`` for
+        :meth:`_place` to finish with the lifted float64 ``z`` (new branch, near-duplicate candidate, full
+        region); ``(-1, None, z)`` without the kernel. Refuses a ``zin`` that is not finite."""
         kern = _live_kernels() if self.backend == "numba" else None
         if kern is None:
-            return -1, None
+            return -1, None, self._check_z(zin)
         v = self._view
-        c = self.c
-        zf = z.astype(np.float32)
-        zf[0] = -zf[0]
         tol = self.config.dedup_dist
-        ln, branch_at, dslot, dd, leaf = kern[2](
+        z, zf = self._lift_buf
+        ln, branch_at, dslot, dd, leaf = kern.lift_place_and_write(
             v.centroid, v.c_c0, v.snorm, v.omega, v.cos_omega, v.sums, v.child_start, v.child_count, v.is_leaf,
-            v.depth, v.entry_start, v.entry_count, v.entry_cap, v.zbuf, v.slot_row, zf, z, c, float(v.K),
+            v.depth, v.entry_start, v.entry_count, v.entry_cap, v.zbuf, v.slot_row, zin, z, zf, self.c, float(v.K),
             int(v.W) if self.new_branches else 1, int(self.config.max_depth), self._path_buffer(v), tol,
             self._x0_slack, self._dup_screen() if tol > 0 else 0.0, row, count)
-        if leaf < 0:
-            return -1, (ln, branch_at, dslot, dd)
-        self._leaf = int(leaf)
-        return row, None
+        if leaf >= 0:
+            self._leaf = int(leaf)
+            return row, None, None
+        if leaf == -2:
+            raise ValueError(f"z must be a finite [{self.dim}] Lorentz vector")
+        return -1, (ln, branch_at, dslot, dd), z.copy()
 
     def _path_buffer(self, v: LiveView) -> np.ndarray:
         """The buffer the descent kernels write the path into, long enough for ``v``'s depth."""
@@ -732,7 +757,7 @@ class LiveConeTree:
             if pre is not None:
                 ln, branch_at, dslot, dd = pre
             else:
-                ln, branch_at, dslot, dd = kern[0](
+                ln, branch_at, dslot, dd = kern.descend(
                     v.centroid, v.c_c0, v.snorm, v.cos_omega, v.child_start, v.child_count, v.is_leaf, v.depth,
                     v.entry_start, v.entry_count, v.zbuf, zf.astype(np.float32), float(z[0]), c,
                     int(v.W) if self.new_branches else 1, int(self.config.max_depth), self._path_buffer(v),
@@ -802,7 +827,7 @@ class LiveConeTree:
         kern = _live_kernels() if self.backend == "numba" else None
         idx = np.asarray(path, np.int64)
         if kern is not None:
-            kern[1](v.sums, v.centroid, v.snorm, v.c_c0, v.omega, v.cos_omega, idx, idx.size,
+            kern.add_to_path(v.sums, v.centroid, v.snorm, v.c_c0, v.omega, v.cos_omega, idx, idx.size,
                     np.ascontiguousarray(z, np.float64), float(count), self.c, float(v.K))
         else:
             v.sums[idx] += count * z
