@@ -2,7 +2,7 @@
 
     python benchmarks/run_all.py                 # retrieval (1e3..1e6), the 1e5 interleaved comparison with
                                                  # usearch-Lorentz, grown vs fresh trees over 5 build seeds
-                                                 # at 1e6, step overhead, serving load
+                                                 # at 1e6, the insert rate at 1e6, step overhead, serving load
     python benchmarks/run_all.py --quick         # smaller sizes, for a smoke run (minutes)
     python benchmarks/run_all.py --only retrieval step_overhead
     python benchmarks/run_all.py --with-1e7 /var/tmp/echo-1e7   # also the 1e7 bank (~22 min the first time, ~70 GB free there)
@@ -32,6 +32,7 @@ FULL = {
     "interleaved_alt": ["retrieval_interleaved.py", "alt", "100000", "2",
                         str(HERE / "results" / "retrieval_interleaved_1e5_alt.json")],
     "grown_vs_fresh": ["grown_vs_fresh.py", "--n", "1000000", "--seeds", "0", "1", "2", "3", "4"],
+    "insert_rate": ["insert_rate.py", "--n", "1000000", "--previous"],
     "step_overhead": ["step_overhead.py", "--n", "100000"],
     "serve_load": ["serve_load.py", "--prepare", "/tmp/echo-vla-serve-bench", "--clients", "8", "--hz", "15",
                    "--seconds", "60"],
@@ -42,6 +43,8 @@ QUICK = {
     "interleaved_alt": ["retrieval_interleaved.py", "alt", "10000", "2", "/tmp/echo-vla-interleaved-quick-alt.json"],
     "grown_vs_fresh": ["grown_vs_fresh.py", "--n", "10000", "--seeds", "0", "1", "--out",
                        "/tmp/echo-vla-grown-quick.json"],
+    "insert_rate": ["insert_rate.py", "--n", "20000", "--block", "200", "--previous", "--out",
+                    "/tmp/echo-vla-insert-rate-quick.json"],
     "step_overhead": ["step_overhead.py", "--n", "10000", "--repeats", "2", "--steps", "200",
                       "--out", "/tmp/echo-vla-step-quick.json"],
     "serve_load": ["serve_load.py", "--prepare", "/tmp/echo-vla-serve-bench", "--seconds", "10",

@@ -1,14 +1,16 @@
 r"""Optional numba kernels of :class:`~echo_vla.memory.live.LiveConeTree` insertion (Eq. 4), used when numba
-is installed. They compute exactly what the numpy path of ``live.py`` computes (``tests/test_memory_live.py``
-checks that both build the same tree): the Eq. 4 descent (``eq4_choose_child`` at every node, through
-``cos_exterior_angle``), the near-duplicate screen of the leaf, and the centroid refresh of the path
-(``centroid_from_sum``, ``half_aperture_np``). Import fails cleanly without numba.
+is installed. They compute what the numpy path of ``live.py`` computes (``tests/test_memory_live.py`` checks
+that both build the same tree; the lift's ``|z_s|^2`` is summed in order here and by BLAS there, so ``z_0``
+may differ in its last bit): the lift onto the hyperboloid, the Eq. 4 descent (``eq4_choose_child`` at every
+node, through ``cos_exterior_angle``), the near-duplicate screen of the leaf, and the centroid refresh of the
+path (``centroid_from_sum``, ``half_aperture_np``). Import fails cleanly without numba.
 
-They release the GIL (``nogil``), so that a search in another thread runs while the writer descends;
-:func:`place_and_write` does a whole common-case insertion in one call (each return to Python must take the
-GIL back, which a busy reader's Python holds; :func:`lift_place_and_write` adds the lift of the raw vector, so
-that one ``insert`` is one call); none changes the tree's structure (``add_to_path`` rewrites float rows in place, which a concurrent search may see
-half-written: a ranking drift of one insert, never an invalid node; see ``live.py``).
+They release the GIL (``nogil``), so that a search in another thread runs while the writer descends. Each
+return to Python must take the GIL back, which a busy reader's Python holds, so the common-case insertion is
+one call: :func:`lift_place_and_write` (one ``insert``: lift, descent, slot, path centroids) and
+:func:`place_and_write_many` (a stretch of a batch). None changes the tree's structure (``add_to_path``
+rewrites float rows in place, which a concurrent search may see half-written: a ranking drift of one insert,
+never an invalid node; see ``live.py``).
 """
 
 from __future__ import annotations
