@@ -170,15 +170,19 @@ def build_phase(args, work: Path, q: np.ndarray) -> dict:
             "build": "ConeTree.build_partitioned", "part_rows": args.part_rows, "build_threads": args.build_threads,
             "tree": stats, "config": config.to_dict(), "bank_bytes": bank_bytes, "bank_save_s": round(save_s, 1),
             "generate_s": round(gen_s, 1), "table_s": round(table_s, 1), "ground_truth_s": round(gt_s, 1),
-            "build_peak_rss_gb": rss_gb(), "gt0_ids": gt_ids, "built": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+            "build_peak_rss_gb": rss_gb(), "gt0_ids": gt_ids, "query_seed": args.query_seed, "built": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     (work / "build.json").write_text(json.dumps(info, indent=1))
     return info
 
 
 def search_phase(args, work: Path, q: np.ndarray, info: dict) -> list[dict]:
     """Open the bank (quick and full check, page cache dropped before each) and search it: per beam, a first
-    pass over the queries after the page cache is dropped, then a repeat pass."""
-    gt = np.load(work / "gt.npy")
+    pass over the queries after the page cache is dropped, then a repeat pass. Queries of another
+    ``--query-seed`` than the build's (held out, to choose settings on) get their exact top-K here, one pass
+    over the bank's ``z`` (``WORK/gt-seed{S}.npy``, kept)."""
+    held_out = args.query_seed != info.get("query_seed", 1)
+    gt_path = work / (f"gt-seed{args.query_seed}.npy" if held_out else "gt.npy")
+    gt = np.load(gt_path) if gt_path.exists() else None
     opens = {}
     for mode in ("quick", True):
         cold = drop_page_cache()
@@ -189,10 +193,17 @@ def search_phase(args, work: Path, q: np.ndarray, info: dict) -> list[dict]:
             bank.close()
     log(f"bank open: {opens}")
     tree = bank.tree
-    assert [tree.table.ids[int(r)] for r in gt[0]] == info["gt0_ids"]  # the bank keeps the tree's row order
+    if gt is None:  # held-out queries met for the first time
+        t0 = time.perf_counter()
+        gt = ground_truth(tree.table.z, q)
+        np.save(gt_path, gt)
+        log(f"exact top-{K} of {len(q)} held-out queries (seed {args.query_seed}) in {time.perf_counter() - t0:.0f} s")
+    elif not held_out:
+        assert [tree.table.ids[int(r)] for r in gt[0]] == info["gt0_ids"]  # the bank keeps the tree's row order
     run = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     base = {k: v for k, v in info.items() if k != "gt0_ids"}
-    base.update({"method": "cone_tree", "rank": "cone", "run": run, "bank_open_s": opens, "hits_via": "EntryList.rows"})
+    base.update({"method": "cone_tree", "rank": "cone", "run": run, "bank_open_s": opens, "hits_via": "EntryList.rows",
+                 "query_seed": args.query_seed})
     rows = []
     for beam, leaves, setting in cone_settings(args.beams, args.leaf_budgets):
         retr = ConeTreeRetriever(tree, beam_width=beam, count_hits=False, max_leaves=leaves)
@@ -214,8 +225,10 @@ def main() -> None:
     ap.add_argument("--dataset", choices=sorted(DATASETS), default="echo")
     ap.add_argument("--dim", type=int, default=513)
     ap.add_argument("--queries", type=int, default=200)
+    ap.add_argument("--query-seed", type=int, default=1, help="seed of the queries (1: the benchmark's; another, with "
+                    "--search-only and an --out of its own, for held-out queries to choose settings on)")
     ap.add_argument("--beams", type=int, nargs="+", default=[4, 6, 8, 12, 16])
-    ap.add_argument("--leaf-budgets", nargs="*", default=["16:16", "16:24", "20:20", "20:24", "24:24", "32:24"],
+    ap.add_argument("--leaf-budgets", nargs="*", default=["16:16", "16:24", "20:20", "20:24", "24:24", "24:28", "28:28", "24:32", "32:24"],
                     help="BEAM:LEAVES settings searched after --beams (ConeTreeRetriever max_leaves)")
     ap.add_argument("--part-rows", type=int, default=1 << 20)
     ap.add_argument("--build-threads", type=int, default=2)
@@ -231,14 +244,23 @@ def main() -> None:
     load0 = [round(x, 2) for x in os.getloadavg()]
     t_all = time.perf_counter()
     make_cfg, hseed = DATASETS[args.dataset]
-    q, _ = synthetic_memories(args.queries, make_cfg(args.dim), seed=1, hierarchy_seed=hseed)
+    if args.query_seed == 0:
+        raise SystemExit("--query-seed 0 is the memories' own seed: the queries would be stored rows")
+    q, _ = synthetic_memories(args.queries, make_cfg(args.dim), seed=args.query_seed, hierarchy_seed=hseed)
     if args.search_only:
         if not (work / "build.json").exists() or not (work / "bank" / "bank.json").exists():
             raise SystemExit(f"--search-only: no bank and build.json in {work} (run without it first)")
         info = json.loads((work / "build.json").read_text())
+        if args.query_seed != info.get("query_seed", 1) and Path(args.out).resolve() == (
+                Path(__file__).resolve().parent / "results" / "retrieval.json"):
+            raise SystemExit("--query-seed other than the build's: give --out a file of its own (the held-out rows "
+                             "must not replace the benchmark's)")
         if (info["n"], info["dataset"], info["queries"]) != (args.n, args.dataset, len(q)):
             raise SystemExit(f"--search-only: {work} holds n={info['n']} {info['dataset']} ({info['queries']} queries)")
     else:
+        if args.query_seed != 1:
+            raise SystemExit("--query-seed other than 1 only with --search-only (the build measures the benchmark's "
+                             "queries)")
         info = build_phase(args, work, q)
     rows = search_phase(args, work, q, info)
     cpu = cpu_name()
