@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import math
 import os
 import sys
@@ -26,7 +25,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from retrieval import DATASETS, K, build_threads, ground_truth, log, one_thread  # noqa: E402
+from retrieval import DATASETS, K, build_threads, ground_truth, log, one_thread, write_json  # noqa: E402
 
 from echo_vla.memory import ConeTree, ConeTreeConfig, ConeTreeRetriever, EntryTable  # noqa: E402
 from echo_vla.memory.live import LiveConeTree  # noqa: E402
@@ -122,10 +121,7 @@ def main() -> None:
         raise SystemExit(f"--seeds must be distinct, got {args.seeds}")
     one_thread()
     rows = [r for d in args.datasets for r in run(d, args)]
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(rows, fh, indent=1)
-    log(f"wrote {args.out}")
+    write_json(args.out, rows)
 
 
 if __name__ == "__main__":

@@ -26,18 +26,16 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import math
 import os
 import sys
-import threading
 import time
 
 import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from retrieval import DATASETS, K, build_threads, cpu_name, log, one_thread  # noqa: E402
+from retrieval import DATASETS, K, build_threads, cpu_name, insert_rate, log, one_thread, write_json  # noqa: E402
 
 from echo_vla.memory import ConeTree, ConeTreeConfig, ConeTreeRetriever, EntryTable, MemoryEntry  # noqa: E402
 from echo_vla.memory.live import LiveConeTree  # noqa: E402
@@ -70,42 +68,7 @@ def insert_previous(live: LiveConeTree, entry: MemoryEntry) -> int:
             live.table.append(entry)
             live._publish(int(leaf))
             return row
-        dup = live._place(z, None, (ln, branch_at, dslot, dd))
-        if dup >= 0:
-            live._merge_duplicate(dup, int(entry.count))
-            return dup
-        row = live.table.append(entry)
-        live._commit(z, row, float(entry.count))
-        return row
-
-
-def timed(work, with_reader: bool, reader, q: np.ndarray, lat: list[float]) -> float:
-    """Entries per second of ``work()`` (which inserts ``len`` entries and returns how many), alone or from a
-    writer thread while this thread searches back to back (latencies appended to ``lat``)."""
-    if not with_reader:
-        t0 = time.perf_counter()
-        count = work()
-        return count / (time.perf_counter() - t0)
-    done = threading.Event()
-    out: list[float] = []
-
-    def writer() -> None:
-        t1 = time.perf_counter()
-        count = work()
-        out.append(count / (time.perf_counter() - t1))
-        done.set()
-
-    th = threading.Thread(target=writer)
-    th.start()
-    while not done.is_set():
-        for x in q:
-            t1 = time.perf_counter_ns()
-            reader.search(x, K)
-            lat.append((time.perf_counter_ns() - t1) / 1e6)
-            if done.is_set():
-                break
-    th.join()
-    return out[0]
+        return live._insert_entry_slow(entry, z, (ln, branch_at, dslot, dd))
 
 
 def run(dataset: str, args) -> dict:
@@ -161,7 +124,7 @@ def run(dataset: str, args) -> dict:
         order = ways if rounds % 2 == 0 else ways[::-1]
         for with_reader in (False, True):
             for way in order:
-                r = timed(work_for(way, pos, pos + args.block), with_reader, reader, q, lat[way])
+                r = insert_rate(work_for(way, pos, pos + args.block), reader if with_reader else None, q, lat[way])
                 rates[way]["with_reader" if with_reader else "alone"].append(round(r, 1))
                 pos += args.block
         rounds += 1
@@ -223,10 +186,7 @@ def main() -> None:
     doc = {"machine": cpu_name(), "cores": os.cpu_count(), "started": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                                      time.gmtime(t0)),
            "seconds": round(time.time() - t0, 1), "results": results}
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(doc, f, indent=1)
-    log(f"wrote {args.out}")
+    write_json(args.out, doc)
 
 
 if __name__ == "__main__":

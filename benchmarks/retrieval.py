@@ -402,6 +402,44 @@ def run_size(n: int, args, rows: list, dataset: str = "echo") -> None:
     gc.collect()
 
 
+def write_json(path: str, doc) -> None:
+    """``doc`` as indented JSON at ``path`` (its folder made), logged."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(doc, fh, indent=1)
+    log(f"wrote {path}")
+
+
+def insert_rate(work, reader, queries: np.ndarray, lat: list[float]) -> float:
+    """Entries per second of ``work()`` (which inserts and returns how many it inserted): alone when ``reader``
+    is None, else from a writer thread while this thread searches with ``reader`` back to back (each search's
+    latency in ms appended to ``lat``)."""
+    if reader is None:
+        t0 = time.perf_counter()
+        count = work()
+        return count / (time.perf_counter() - t0)
+    done = threading.Event()
+    out: list[float] = []
+
+    def writer() -> None:
+        t1 = time.perf_counter()
+        count = work()
+        out.append(count / (time.perf_counter() - t1))
+        done.set()
+
+    th = threading.Thread(target=writer)
+    th.start()
+    while not done.is_set():
+        for x in queries:
+            t1 = time.perf_counter_ns()
+            reader.search(x, K)
+            lat.append((time.perf_counter_ns() - t1) / 1e6)
+            if done.is_set():
+                break
+    th.join()
+    return out[0]
+
+
 def grow(n: int, z: np.ndarray, q: np.ndarray, gt: np.ndarray, args, rows: list, fresh: dict,
          dataset: str) -> None:
     """Build on the first 90%, insert the last 10% by single-entry insertion (Eq. 4; per-entry calls and
@@ -441,31 +479,12 @@ def grow(n: int, z: np.ndarray, q: np.ndarray, gt: np.ndarray, args, rows: list,
     def timed(a: int, b: int, batched: bool, with_reader: bool) -> tuple[float, list[float]]:
         a = max(a, n0 + 2)
         work = prepared(a, b, batched)
-        if not with_reader:
-            t0 = time.perf_counter()
-            insert_range(work, batched)
-            return (b - a) / (time.perf_counter() - t0), []
-        done = threading.Event()
-        t_w: list[float] = []
-
-        def writer() -> None:
-            t1 = time.perf_counter()
-            insert_range(work, batched)
-            t_w.append(time.perf_counter() - t1)
-            done.set()
-
-        th = threading.Thread(target=writer)
         lat: list[float] = []
-        th.start()
-        while not done.is_set():
-            for x in q:
-                t1 = time.perf_counter_ns()
-                reader.search(x, K)
-                lat.append((time.perf_counter_ns() - t1) / 1e6)
-                if done.is_set():
-                    break
-        th.join()
-        return (b - a) / t_w[0], lat
+
+        def go() -> int:
+            insert_range(work, batched)
+            return b - a
+        return insert_rate(go, reader if with_reader else None, q, lat), lat
 
     rate, _ = timed(bounds[0], bounds[1], False, False)
     rate_b, _ = timed(bounds[1], bounds[2], True, False)

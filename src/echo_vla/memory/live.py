@@ -566,13 +566,19 @@ class LiveConeTree:
                 assert first == row, "live table row out of step with the slot written"
                 self._publish(self._leaf)
                 return row
-            dup = self._place(z, None, pre)
-            if dup >= 0:
-                self._merge_duplicate(dup, int(entry.count))
-                return dup
-            row = self.table.append(entry)
-            self._commit(z, row, float(entry.count))
-            return row
+            return self._insert_entry_slow(entry, z, pre)
+
+    def _insert_entry_slow(self, entry: MemoryEntry, z: np.ndarray, pre: tuple | None) -> int:
+        """The rest of :meth:`insert` (under the write lock) for an entry the kernel did not write: Python
+        places the lifted ``z`` (a new branch, a near-duplicate, a full region) from the kernel's descent
+        ``pre``; a near-duplicate is merged into the stored entry, whose row is returned."""
+        dup = self._place(z, None, pre)
+        if dup >= 0:
+            self._merge_duplicate(dup, int(entry.count))
+            return dup
+        row = self.table.append(entry)
+        self._commit(z, row, float(entry.count))
+        return row
 
     def insert_arrays(self, z: np.ndarray, *, ids: Sequence[str] | None = None, **columns: Any) -> np.ndarray:
         """Insert rows of ``z [B, n+1]`` one at a time (each by Eq. 4, exactly as :meth:`insert`); extra
