@@ -553,7 +553,8 @@ class LiveConeTree:
             raise ValueError(f"insert expects a MemoryEntry, got {type(entry).__name__}")
         t = entry.z
         if t.requires_grad or t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
-            t = t.detach().to("cpu", torch.float32 if t.dtype != torch.float64 else torch.float64)
+            t = t.detach().cpu()
+            t = t if t.dtype == torch.float64 else t.float()
         zin = t.numpy()  # a view: no numpy call here hands the GIL to a searching thread
         if zin.shape != (self.dim,):
             raise ValueError(f"z must be a finite [{self.dim}] Lorentz vector, got shape {zin.shape}")
