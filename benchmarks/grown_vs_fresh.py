@@ -30,8 +30,10 @@ from retrieval import DATASETS, K, build_threads, ground_truth, log, one_thread,
 from echo_vla.memory import ConeTree, ConeTreeConfig, ConeTreeRetriever, EntryTable  # noqa: E402
 from echo_vla.memory.live import LiveConeTree  # noqa: E402
 
-# two-sided 97.5% quantiles of Student's t for 1..9 degrees of freedom (scipy is an optional extra)
-_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+# 97.5% quantiles of Student's t for 1..30 degrees of freedom (scipy is an optional extra); 1.96 beyond
+_T975 = dict(enumerate((12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+                        2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+                        2.060, 2.056, 2.052, 2.048, 2.045, 2.042), start=1))
 
 
 def per_query_recall(tree, q: np.ndarray, gt: np.ndarray, beam: int) -> np.ndarray:

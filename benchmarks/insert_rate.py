@@ -12,7 +12,10 @@ and the same machine state; per way the median, the minimum and every block's ra
 * ``insert_arrays``: ``insert_arrays`` of ``--batch`` entries (each still placed by Eq. 4 and published on
   its own);
 * with ``--previous``, also ``insert_previous``: the ``insert`` path before 2026-12-24 (the lift in numpy, the
-  entry's tensor through ``detach().cpu().numpy()``, then ``_live_nb.place_and_write``), for a paired A/B.
+  entry's tensor through ``detach().cpu().numpy()``, then ``_live_nb.place_and_write``), for a paired A/B;
+* with ``--python-split``, also ``insert_python_split``: ``insert`` with the Eq. 5 split checks on the numpy
+  path (``builder.violation_ratio``, ``two_means_np``, the rows moved by numpy; the live tree's splits before
+  the split kernels of ``_live_nb.split_mask`` / ``split_write``), for a paired A/B of those.
 
 Each way is timed alone and from a writer thread while the main thread searches the growing tree back to
 back (beam 4, default ranking); the reader's p50 / p99 are reported too. The entries exist before the clock
@@ -83,9 +86,10 @@ def run(dataset: str, args) -> dict:
     live = LiveConeTree.from_tree(base, reserve=args.n - n0)
     del base
     gc.collect()
-    if live.backend != "numba" and args.previous:
-        raise SystemExit("--previous needs the numba backend (pip install echo-vla[fast])")
-    ways = ["insert", "insert_arrays"] + (["insert_previous"] if args.previous else [])
+    if live.backend != "numba" and (args.previous or args.python_split):
+        raise SystemExit("--previous and --python-split need the numba backend (pip install echo-vla[fast])")
+    ways = (["insert", "insert_arrays"] + (["insert_previous"] if args.previous else [])
+            + (["insert_python_split"] if args.python_split else []))
     ents = [MemoryEntry(z=torch.from_numpy(z[i]), id=str(i)) for i in range(n0, args.n)]
     live.insert(ents[0])  # the kernels are loaded before timing
     live.insert_arrays(z[n0 + 1: n0 + 2], ids=[str(n0 + 1)])
@@ -108,11 +112,17 @@ def run(dataset: str, args) -> dict:
                 return b - a
             return go
         block = ents[a - n0: b - n0]
-        one = live.insert if way == "insert" else (lambda e: insert_previous(live, e))
+        one = (lambda e: insert_previous(live, e)) if way == "insert_previous" else live.insert
+        kernels = live._split_kernels
 
         def go() -> int:
-            for e in block:
-                one(e)
+            if way == "insert_python_split":
+                live._split_kernels = None
+            try:
+                for e in block:
+                    one(e)
+            finally:
+                live._split_kernels = kernels
             return len(block)
         return go
 
@@ -148,13 +158,15 @@ def run(dataset: str, args) -> dict:
             f"  beside the reader median {row['with_reader']['median_per_s']:9,.0f}/s (min "
             f"{row['with_reader']['min_per_s']:,.0f}); reader p50 / p99 {row['reader_p50_ms']:.3f} / "
             f"{row['reader_p99_ms']:.3f} ms")
-    if args.previous:
+    for other, key in (("insert_previous", "previous"), ("insert_python_split", "python_split")):
+        if other not in ways:
+            continue
         for mode in ("alone", "with_reader"):
-            ratio = np.array(rates["insert"][mode]) / np.array(rates["insert_previous"][mode])
-            out["ways"]["insert"][f"ratio_to_previous_{mode}"] = {
+            ratio = np.array(rates["insert"][mode]) / np.array(rates[other][mode])
+            out["ways"]["insert"][f"ratio_to_{key}_{mode}"] = {
                 "median": round(float(np.median(ratio)), 3), "min": round(float(ratio.min()), 3),
                 "max": round(float(ratio.max()), 3)}
-            log(f"  insert / insert_previous {mode}: paired ratio median {np.median(ratio):.2f} (min "
+            log(f"  insert / {other} {mode}: paired ratio median {np.median(ratio):.2f} (min "
                 f"{ratio.min():.2f}, max {ratio.max():.2f}, {ratio.size} pairs)")
     return out
 
@@ -170,6 +182,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=None, help="at most this many rounds (default: until the last "
                     "10%% is in)")
     ap.add_argument("--previous", action="store_true", help="also time the insert path before 2026-12-24")
+    ap.add_argument("--python-split", action="store_true", help="also time insert with the numpy Eq. 5 split "
+                    "path (before the split kernels)")
     ap.add_argument("--build-threads", type=int, default=2)
     ap.add_argument("--out", default="benchmarks/results/insert_rate_1e6.json")
     args = ap.parse_args()

@@ -263,6 +263,98 @@ def test_numba_and_numpy_insertion_build_the_same_tree(data):
     np.testing.assert_allclose(trees[0][1], trees[1][1], atol=1e-5)
 
 
+def _leaf_blocks(z, sizes, seed):
+    """Contiguous runs of ``z`` in a random order (mixtures of a few branches, like an over-full leaf)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for n in sizes:
+        rows = np.sort(rng.choice(len(z), n, replace=False))
+        out.append(np.ascontiguousarray(z[rows]))
+    return out
+
+
+def test_split_kernels_decide_and_move_rows_as_the_numpy_path(data):
+    """The Eq. 5 kernels of the numba backend (_live_nb.violation_ratio_rows, split_mask, split_write) on 60
+    leaf-like blocks against the numpy path (builder.violation_ratio, two_means_np + nearer_second on the same
+    draws, the halves' rows and sums): the same ratio to 1e-12, the same assignment of every row, the same rows
+    in the same order and the same sums; a sample of the rows (n > kmeans_sample) and a block of one repeated
+    point (all squared distances zero) included."""
+    pytest.importorskip("numba")
+    from echo_vla.memory import _live_nb as nb
+    from echo_vla.memory.builder import violation_ratio
+    from echo_vla.memory.lorentz_np import centroid_from_sum, nearer_second, two_means_np
+
+    z, _ = data
+    blocks = _leaf_blocks(z, [int(n) for n in np.random.default_rng(5).integers(2, 400, 58)], seed=6)
+    blocks += [np.repeat(z[:1], 40, axis=0), np.concatenate([np.repeat(z[:1], 30, axis=0), z[1:3]])]
+    rng = np.random.default_rng(7)
+    splits = 0
+    for b, block in enumerate(blocks):
+        n = len(block)
+        counts = rng.integers(1, 4, n).astype(np.int64)
+        slot_row = rng.permutation(n).astype(np.int64)  # the table rows behind the slots
+        count_of_row = np.empty(n, np.int64)
+        count_of_row[slot_row] = counts
+        w = counts.astype(np.float64)
+        cent = centroid_from_sum((w.astype(np.float32) @ block).astype(np.float64)).astype(np.float32)
+        ratio = nb.violation_ratio_rows(cent, block, w, 0.1, 1.0)
+        assert abs(ratio - violation_ratio(cent, block, w, K=0.1, c=1.0)) < 1e-12
+        fit = np.sort(rng.choice(n, min(n, 128), replace=False)) if b % 3 == 0 else np.arange(n)
+        seed = int(rng.integers(1 << 31))
+        _, cents = two_means_np(block[fit], w[fit], iters=6, seed=seed)
+        want = nearer_second(block, cents)
+        g = np.random.default_rng(seed)
+        first, u = int(g.integers(len(fit))), float(g.random())
+        # the block as the leaf's region of a larger slot buffer
+        zbuf = np.zeros((n + 7 + 2 * (n + 16), z.shape[1]), np.float32)
+        zbuf[7: 7 + n] = block
+        rows = np.full(len(zbuf), -1, np.int64)
+        rows[7: 7 + n] = slot_row
+        mask = np.empty(n, np.bool_)
+        code = nb.split_mask(zbuf, 7, n, rows, count_of_row, cent, 0.1, 1.0, 0.3, False, fit, first, u, 6, mask)
+        if want.all() or not want.any():
+            assert code == 2
+            continue
+        assert code == 1
+        np.testing.assert_array_equal(mask, want, err_msg=f"block {b} (n={n})")
+        assert nb.split_mask(zbuf, 7, n, rows, count_of_row, cent, 0.1, 1.0, 1.0, True, fit, first, u, 6,
+                             mask) == 0  # the check: a ratio never exceeds tau = 1
+        splits += 1
+        starts = np.array([7 + n, 7 + n + n + 16], np.int64)
+        sums = np.zeros((3, z.shape[1]))
+        k0, k1 = nb.split_write(zbuf, rows, count_of_row, 7, n, want, starts, sums, np.array([2, 0], np.int64))
+        assert (k0, k1) == (n - want.sum(), want.sum())
+        w32 = counts.astype(np.float32)
+        for t, h, st in ((2, ~want, starts[0]), (0, want, starts[1])):
+            np.testing.assert_array_equal(zbuf[st: st + h.sum()], block[h])
+            np.testing.assert_array_equal(rows[st: st + h.sum()], slot_row[h])
+            np.testing.assert_allclose(sums[t], (w32[h] @ block[h]).astype(np.float64), rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(zbuf[7: 7 + n], block)  # the leaf's region is read, not written
+    assert splits >= 40
+
+
+def test_both_backends_split_alike_with_sampled_two_means(data):
+    """The numba and numpy live trees through splits whose 2-means fits a sample of the leaf
+    (kmeans_sample < leaf_capacity) and whose violation check runs (min_split_size < leaf_capacity): the same
+    leaves and centroids, the same draws of the tree's generator."""
+    pytest.importorskip("numba")
+    z, _ = data
+    cfg = ConeTreeConfig(leaf_capacity=160, min_split_size=40, kmeans_sample=64, max_children=4, seed=3)
+    trees = []
+    for backend in ("numba", "numpy"):
+        live = LiveConeTree(z.shape[1], cfg, backend=backend, split_check_every=8)
+        for i in range(2000):
+            live.insert(MemoryEntry(z=torch.from_numpy(z[i]), id=str(i)))
+        live.check()
+        v = live.live_view()
+        trees.append(([sorted(v.slot_row[v.entry_start[i]: v.entry_start[i] + v.entry_count[i]].tolist())
+                       for i in v.leaves()], v.centroid[: v.num_nodes].copy(), live._rng.integers(1 << 62)))
+    assert len(trees[0][0]) >= 20  # many splits happened
+    assert trees[0][0] == trees[1][0]
+    np.testing.assert_allclose(trees[0][1], trees[1][1], atol=1e-5)
+    assert trees[0][2] == trees[1][2]
+
+
 def test_batched_search_of_a_live_tree_matches_single_searches(data):
     z, q = data
     live = LiveConeTree(z.shape[1], SMALL)

@@ -254,3 +254,217 @@ def place_and_write_many(centroid, c_c0, snorm, omega, cos_omega, sums, child_st
             since_check[leaf] = 0
             return i, 2, published, ln, branch_at, dslot, dd, leaf
     return zs.shape[0], 0, published, 0, -1, -1, np.inf, -1
+
+
+# ---------------------------------------------------------------------------------------------- Eq. 5 splits
+# What LiveConeTree._maybe_split and _split compute with numpy (builder.violation_ratio, lorentz_np.two_means_np,
+# nearer_second, the halves' sums), in two GIL-free calls: a split check beside a searching thread gives the GIL
+# up twice, not at each of the ~100 numpy calls of the Python path. The products are float32 BLAS (np.dot) as
+# there, the rest float64 in the same order of operations, so that both backends make the same decisions on
+# the same draws; reductions that numpy sums pairwise are summed in order here (last-bit differences).
+
+@njit(cache=True, nogil=True)
+def _flip32(x, out):
+    for t in range(x.shape[0]):
+        out[t] = np.float32(x[t])
+    out[0] = -out[0]
+
+
+@njit(cache=True, nogil=True)
+def violation_ratio_rows(centroid, block, w, K, c):
+    r"""``r_viol(mu) = sum_z w_z 1[phi(mu, z) > omega(mu)] / sum_z w_z`` (Eq. 5) of the rows ``block`` under the
+    float32 centroid row ``centroid``: ``phi`` from ``<mu, z>_L`` (float32 product) as
+    ``lorentz_np.exterior_angle_from_inner``, ``omega`` as ``half_aperture_np`` (``builder.violation_ratio``)."""
+    flip = np.empty(centroid.shape[0], np.float32)
+    _flip32(centroid, flip)
+    ip = np.dot(block, flip)
+    sn2 = 0.0
+    for t in range(1, centroid.shape[0]):
+        x = np.float64(centroid[t])
+        sn2 += x * x
+    snorm = math.sqrt(sn2)
+    r = snorm if snorm > 1e-6 else 1e-6
+    ratio = 2.0 * K / (math.sqrt(c) * r)
+    if ratio > 1.0 - 1e-6:
+        ratio = 1.0 - 1e-6
+    omega = math.asin(ratio)
+    apex0 = np.float64(centroid[0])
+    sd = snorm if snorm > 1e-12 else 1e-12
+    num = 0.0
+    den = 0.0
+    for i in range(block.shape[0]):
+        cip = c * np.float64(ip[i])
+        d2 = cip * cip - 1.0
+        if d2 < 1e-12:
+            d2 = 1e-12
+        cphi = (np.float64(block[i, 0]) + cip * apex0) / (sd * math.sqrt(d2))
+        cphi = min(max(cphi, -1.0 + 1e-6), 1.0 - 1e-6)
+        if math.acos(cphi) > omega:
+            num += w[i]
+        den += w[i]
+    return num / den
+
+
+@njit(cache=True, nogil=True)
+def _centroid_from_sum_row(s, c, out):
+    """``lorentz_np.centroid_from_sum`` of one float64 sum into ``out`` (float64)."""
+    ss = 0.0
+    for t in range(1, s.shape[0]):
+        ss += s[t] * s[t]
+    sq = -(s[0] * s[0]) + ss
+    scale = 1.0 / (math.sqrt(c) * math.sqrt(max(-sq, 1e-30)))
+    xs2 = 0.0
+    for t in range(1, s.shape[0]):
+        x = s[t] * scale
+        out[t] = x
+        xs2 += x * x
+    out[0] = math.sqrt(1.0 / c + xs2)
+
+
+@njit(cache=True, nogil=True)
+def _direction(cents, out):
+    """``lorentz_np.split_direction`` of the float32-rounded centroids: ``flip_time(mu_1 - mu_0)``, the
+    difference in float64, the result in float32."""
+    for t in range(cents.shape[1]):
+        out[t] = np.float32(np.float64(np.float32(cents[1, t])) - np.float64(np.float32(cents[0, t])))
+    out[0] = -out[0]
+
+
+@njit(cache=True, nogil=True)
+def two_means_rows(x, w, first, u, iters, c):
+    r"""``lorentz_np.two_means_np(x, w, iters=iters, c=c)`` (App. B.1) given its generator's two draws:
+    ``first`` (``rng.integers(n)``) and ``u`` (the ``rng.random()`` behind ``rng.choice(n, p=d2 / d2.sum())``,
+    the k-means++ second centre by inverse CDF). Returns the float64 centroids ``[2, n+1]`` (the caller rounds
+    them to float32, as ``two_means_np`` returns them). All squared distances zero (every row ``x[first]``):
+    the second centre is row ``int(u n)``, where numpy draws another integer."""
+    n, dim = x.shape
+    flip = np.empty(dim, np.float32)
+    _flip32(x[first], flip)
+    ip = np.dot(x, flip)
+    sc = math.sqrt(c)
+    cdf = np.empty(n)
+    total = 0.0
+    for i in range(n):
+        d = math.acosh(max(-c * np.float64(ip[i]), 1.0)) / sc
+        cdf[i] = d * d
+        total += cdf[i]
+    if total > 0:
+        acc = 0.0
+        for i in range(n):
+            acc += cdf[i] / total
+            cdf[i] = acc
+        last = cdf[n - 1]
+        second = n - 1
+        for i in range(n):  # searchsorted(cdf / cdf[-1], u, side="right")
+            if cdf[i] / last > u:
+                second = i
+                break
+    else:
+        second = min(int(u * n), n - 1)
+    cents = np.empty((2, dim))
+    for t in range(dim):
+        cents[0, t] = np.float64(x[first, t])
+        cents[1, t] = np.float64(x[second, t])
+    w32 = np.empty(n, np.float32)
+    for i in range(n):
+        w32[i] = np.float32(w[i])
+    total_sum = np.dot(w32, x)
+    labels = np.zeros(n, np.bool_)
+    new = np.zeros(n, np.bool_)
+    wl = np.empty(n, np.float32)
+    d32 = np.empty(dim, np.float32)
+    s = np.empty(dim)
+    for it in range(iters):
+        _direction(cents, d32)
+        prod = np.dot(x, d32)
+        k = 0
+        for i in range(n):
+            new[i] = prod[i] > 0
+            k += new[i]
+        if k == 0 or k == n:  # keep both clusters non-empty: move the worst-fitting point
+            _flip32(cents[1] if new[0] else cents[0], flip)
+            fit = np.dot(x, flip)
+            far = 0
+            for i in range(1, n):
+                if fit[i] < fit[far]:
+                    far = i
+            new[far] = not new[far]
+        changed = 0
+        for i in range(n):
+            if it == 0 or new[i] != labels[i]:
+                changed += 1
+            labels[i] = new[i]
+        if changed == 0:
+            break
+        for i in range(n):
+            wl[i] = w32[i] if labels[i] else np.float32(0.0)
+        s1 = np.dot(wl, x)
+        for t in range(dim):
+            s[t] = np.float64(total_sum[t]) - np.float64(s1[t])
+        _centroid_from_sum_row(s, c, cents[0])
+        for t in range(dim):
+            s[t] = np.float64(s1[t])
+        _centroid_from_sum_row(s, c, cents[1])
+    return cents
+
+
+@njit(cache=True, nogil=True)
+def split_mask(zbuf, s, n, slot_row, count, centroid, K, c, tau, check_violation, fit, first, u, iters, mask):
+    """Eq. 5 on the leaf whose rows are ``zbuf[s:s+n]`` (``LiveConeTree._maybe_split``): with
+    ``check_violation``, nothing when its violation ratio is ``<= tau``; else Lorentzian 2-means on the rows
+    ``fit`` (all, or the caller's sample) and ``mask`` the rows nearer the second centroid. Returns 1 when
+    ``mask`` splits the leaf, 0 when the cone holds (``mask`` unwritten), 2 when 2-means leaves one side empty."""
+    block = zbuf[s: s + n]
+    w = np.empty(n)
+    for i in range(n):
+        w[i] = np.float64(count[slot_row[s + i]])
+    if check_violation and violation_ratio_rows(centroid, block, w, K, c) <= tau:
+        return 0
+    if fit.shape[0] == n:
+        cents = two_means_rows(block, w, first, u, iters, c)
+    else:
+        x = np.empty((fit.shape[0], block.shape[1]), np.float32)
+        wf = np.empty(fit.shape[0])
+        for j in range(fit.shape[0]):
+            for t in range(block.shape[1]):
+                x[j, t] = block[fit[j], t]
+            wf[j] = w[fit[j]]
+        cents = two_means_rows(x, wf, first, u, iters, c)
+    d32 = np.empty(block.shape[1], np.float32)
+    _direction(cents, d32)
+    prod = np.dot(block, d32)
+    k = 0
+    for i in range(n):
+        mask[i] = prod[i] > 0
+        k += mask[i]
+    return 1 if 0 < k < n else 2
+
+
+@njit(cache=True, nogil=True)
+def split_write(zbuf, slot_row, count, s, n, mask, starts, sums, targets):
+    """The rows ``zbuf[s:s+n]`` and their ``slot_row`` into the regions ``starts[0]`` (``mask`` False) and
+    ``starts[1]`` (True), each in row order, and ``sums[targets[h]]`` the count-weighted sum of half ``h``
+    (float32 product, stored in float64, as ``LiveConeTree._split`` computes it). Returns the halves' sizes.
+    The regions are new: the rows read are not overwritten (a search of the previous view still reads them)."""
+    dim = zbuf.shape[1]
+    j = np.empty(2, np.int64)
+    j[0] = starts[0]
+    j[1] = starts[1]
+    for i in range(n):
+        h = 1 if mask[i] else 0
+        r = s + i
+        d = j[h]
+        for t in range(dim):
+            zbuf[d, t] = zbuf[r, t]
+        slot_row[d] = slot_row[r]
+        j[h] = d + 1
+    for h in range(2):
+        a = starts[h]
+        m = j[h] - a
+        wh = np.empty(m, np.float32)
+        for i in range(m):
+            wh[i] = np.float32(count[slot_row[a + i]])
+        sm = np.dot(wh, zbuf[a: a + m])
+        for t in range(dim):
+            sums[targets[h], t] = np.float64(sm[t])
+    return j[0] - starts[0], j[1] - starts[1]

@@ -58,6 +58,9 @@ class _Kernels(NamedTuple):
     lift_row: Any
     lift_rows: Any
     lift_place_and_write: Any
+    violation_ratio_rows: Any
+    split_mask: Any
+    split_write: Any
 
 
 def _live_kernels() -> _Kernels | None:
@@ -67,7 +70,8 @@ def _live_kernels() -> _Kernels | None:
             from . import _live_nb as nb
 
             _KERNELS.append(_Kernels(nb.descend, nb.add_to_path, nb.place_and_write_many, nb.lift_row, nb.lift_rows,
-                                     nb.lift_place_and_write))
+                                     nb.lift_place_and_write, nb.violation_ratio_rows, nb.split_mask,
+                                     nb.split_write))
         except ImportError:
             _KERNELS.append(None)
     return _KERNELS[0]
@@ -321,6 +325,9 @@ class LiveConeTree:
         if backend == "numba" and _live_kernels() is None:
             raise ValueError("backend='numba' needs numba (pip install echo-vla[fast])")
         self.backend = "numba" if backend != "numpy" and _live_kernels() is not None else "numpy"
+        # Eq. 5 splits in kernels on the numba backend (None: the numpy path, which benchmarks/insert_rate.py
+        # also times on the numba backend for a paired A/B)
+        self._split_kernels = _live_kernels() if self.backend == "numba" else None
         self._path_buf = np.zeros(64, np.int64)
         self._lift_buf = (np.zeros(dim, np.float64), np.zeros(dim, np.float32))  # the writer's, under _write
         self.new_branches = bool(new_branches)
@@ -906,10 +913,17 @@ class LiveConeTree:
 
     # ------------------------------------------------------------------ Eq. 5 splits
     def _maybe_split(self, leaf: int) -> None:
+        """Eq. 5 on ``leaf``: split it in two by Lorentzian 2-means when it is over ``leaf_capacity`` or its
+        violation ratio is over ``tau_split``. On the numba backend the check, the 2-means and the rows' move
+        are GIL-free kernels (:func:`._live_nb.split_mask`, :func:`._live_nb.split_write`) fed the same draws of
+        the tree's generator, so that both backends split alike."""
         v = self._view
         cfg = self.config
         n, s = int(v.entry_count[leaf]), int(v.entry_start[leaf])
         if int(v.depth[leaf]) >= cfg.max_depth or n < 2:
+            return
+        if self._split_kernels is not None:
+            self._maybe_split_nb(self._split_kernels, v, leaf, n, s)
             return
         block = v.zbuf[s: s + n]
         rows = v.slot_row[s: s + n]
@@ -917,26 +931,47 @@ class LiveConeTree:
         if n <= cfg.leaf_capacity:
             if violation_ratio(v.centroid[leaf], block, w, K=v.K, c=self.c) <= cfg.tau_split:
                 return
-        fit = np.arange(n)
-        if n > cfg.kmeans_sample:
-            fit = np.sort(self._rng.choice(n, cfg.kmeans_sample, replace=False))
-        _, cents = two_means_np(block[fit], w[fit], iters=cfg.kmeans_iters, seed=int(self._rng.integers(1 << 31)),
-                                c=self.c)
+        fit, seed = self._split_draws(n)
+        _, cents = two_means_np(block[fit], w[fit], iters=cfg.kmeans_iters, seed=seed, c=self.c)
         mask = nearer_second(block, cents)
         if mask.all() or not mask.any():
             return
         self._split(leaf, mask)
 
-    def _split(self, leaf: int, mask: np.ndarray) -> None:
+    def _split_draws(self, n: int) -> tuple[np.ndarray, int]:
+        """The rows 2-means fits on (all, or ``kmeans_sample`` of them drawn without replacement) and its seed:
+        the tree generator's draws for one split, in the same order on both backends."""
+        fit = np.arange(n)
+        if n > self.config.kmeans_sample:
+            fit = np.sort(self._rng.choice(n, self.config.kmeans_sample, replace=False))
+        return fit, int(self._rng.integers(1 << 31))
+
+    def _maybe_split_nb(self, kern: _Kernels, v: LiveView, leaf: int, n: int, s: int) -> None:
+        """:meth:`_maybe_split` in kernels: the violation ratio (one call, before any draw, so that a leaf whose
+        cone holds leaves the generator where the numpy path leaves it), then the draws of
+        :func:`.lorentz_np.two_means_np` made here (``first``, and the uniform behind its k-means++ choice) and
+        the 2-means and assignment in a second call."""
+        cfg = self.config
+        count = self.table._count
+        if n <= cfg.leaf_capacity:
+            w = count[v.slot_row[s: s + n]].astype(np.float64)
+            if kern.violation_ratio_rows(v.centroid[leaf], v.zbuf[s: s + n], w, float(v.K), self.c) <= cfg.tau_split:
+                return
+        fit, seed = self._split_draws(n)
+        g = np.random.default_rng(seed)
+        first, u = int(g.integers(len(fit))), float(g.random())
+        mask = np.empty(n, np.bool_)
+        if kern.split_mask(v.zbuf, s, n, v.slot_row, count, v.centroid[leaf], float(v.K), self.c,
+                           float(cfg.tau_split), False, fit, first, u, int(cfg.kmeans_iters), mask) == 1:
+            self._split(leaf, mask, kern)
+
+    def _split(self, leaf: int, mask: np.ndarray, kern: _Kernels | None = None) -> None:
         """Publish a copy in which ``leaf``'s entries are two leaves: ``leaf`` keeps ``~mask`` and a sibling
-        takes ``mask`` when the parent has a free slot; otherwise ``leaf`` becomes a node over two leaves."""
+        takes ``mask`` when the parent has a free slot; otherwise ``leaf`` becomes a node over two leaves.
+        ``kern``: move the rows and sum the halves in one GIL-free call (:func:`._live_nb.split_write`)."""
         v = self._view.copy_struct()
         n, s = int(v.entry_count[leaf]), int(v.entry_start[leaf])
-        block = v.zbuf[s: s + n].copy()
-        rows = v.slot_row[s: s + n].copy()
-        w = self.table._count[rows].astype(np.float32)
         par = int(v.parent[leaf])
-        halves = [~mask, mask]
         if par >= 0 and v.child_count[par] < v.W:
             targets = [leaf, int(v.child_start[par] + v.child_count[par])]
             self._init_node(v, targets[1], parent=par, depth=int(v.depth[leaf]), leaf=True)
@@ -954,15 +989,24 @@ class LiveConeTree:
             v.child_start[leaf], v.child_count[leaf] = a, 2
             v.max_depth = max(v.max_depth, int(v.depth[leaf]) + 1)
             touched = [leaf]
-        for t, h in zip(targets, halves, strict=True):
-            cnt = int(h.sum())
+        second = int(np.count_nonzero(mask))
+        for t, cnt in zip(targets, (n - second, second), strict=True):
+            # new regions: the leaf's rows stay where a search of the previous view reads them
             self._new_region(v, t, max(cnt + 16, cnt + cnt // 2))
-            st = int(v.entry_start[t])
-            v.zbuf[st: st + cnt] = block[h]
-            v.slot_row[st: st + cnt] = rows[h]
             v.entry_count[t] = cnt
-            v.sums[t] = (w[h] @ block[h]).astype(np.float64)
             self._since(v)[t] = 0
+        if kern is not None:
+            kern.split_write(v.zbuf, v.slot_row, self.table._count, s, n, mask,
+                             v.entry_start[targets], v.sums, np.asarray(targets, np.int64))
+        else:
+            block = v.zbuf[s: s + n]
+            rows = v.slot_row[s: s + n].copy()
+            w = self.table._count[rows].astype(np.float32)
+            for t, h in zip(targets, (~mask, mask), strict=True):
+                st, cnt = int(v.entry_start[t]), int(v.entry_count[t])
+                v.zbuf[st: st + cnt] = block[h]
+                v.slot_row[st: st + cnt] = rows[h]
+                v.sums[t] = (w[h] @ block[h]).astype(np.float64)
         self._refresh(v, targets + touched)
         self._view = v
 
