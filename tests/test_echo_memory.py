@@ -98,7 +98,7 @@ def test_retrieval_trace_ranges_and_slots(world, variant):
     syn = geometry.expmap0(slots[:, 4])
     # the synthesised memory lies on the geodesic between the two best hits
     d = geometry.dist(zi, syn) + geometry.dist(syn, zj) - geometry.dist(zi, zj)
-    assert float(d.abs().max()) < 1e-3
+    assert float(d.detach().abs().max()) < 1e-3
 
 
 def test_null_slot_without_synthesis_and_partial_memory(world):
