@@ -2,15 +2,17 @@ r"""Optional numba kernels of :class:`~echo_vla.memory.live.LiveConeTree` insert
 is installed. They compute what the numpy path of ``live.py`` computes (``tests/test_memory_live.py`` checks
 that both build the same tree; the lift's ``|z_s|^2`` is summed in order here and by BLAS there, so ``z_0``
 may differ in its last bit): the lift onto the hyperboloid, the Eq. 4 descent (``eq4_choose_child`` at every
-node, through ``cos_exterior_angle``), the near-duplicate screen of the leaf, and the centroid refresh of the
-path (``centroid_from_sum``, ``half_aperture_np``). Import fails cleanly without numba.
+node, through ``cos_exterior_angle``), the near-duplicate screen of the leaf, the centroid refresh of the
+path (``centroid_from_sum``, ``half_aperture_np``) and the Eq. 5 split (the violation ratio, Lorentzian 2-means
+on the draws of the numpy path, the rows' move into the halves' regions). Import fails cleanly without numba.
 
 They release the GIL (``nogil``), so that a search in another thread runs while the writer descends. Each
 return to Python must take the GIL back, which a busy reader's Python holds, so the common-case insertion is
 one call: :func:`lift_place_and_write` (one ``insert``: lift, descent, slot, path centroids) and
-:func:`place_and_write_many` (a stretch of a batch). None changes the tree's structure (``add_to_path``
-rewrites float rows in place, which a concurrent search may see half-written: a ranking drift of one insert,
-never an invalid node; see ``live.py``).
+:func:`place_and_write_many` (a stretch of a batch); a split check is at most three
+(:func:`violation_ratio_rows`, :func:`split_mask`, :func:`split_write`). None changes the published structure (``add_to_path`` rewrites float rows in place, which
+a concurrent search may see half-written: a ranking drift of one insert, never an invalid node;
+``split_write`` fills new regions of the copy that ``live.py`` publishes after it; see ``live.py``).
 """
 
 from __future__ import annotations
@@ -258,8 +260,8 @@ def place_and_write_many(centroid, c_c0, snorm, omega, cos_omega, sums, child_st
 
 # ---------------------------------------------------------------------------------------------- Eq. 5 splits
 # What LiveConeTree._maybe_split and _split compute with numpy (builder.violation_ratio, lorentz_np.two_means_np,
-# nearer_second, the halves' sums), in two GIL-free calls: a split check beside a searching thread gives the GIL
-# up twice, not at each of the ~100 numpy calls of the Python path. The products are float32 BLAS (np.dot) as
+# nearer_second, the halves' sums), in at most three GIL-free calls: a split check beside a searching thread
+# gives the GIL up two or three times, not at each of the dozens of numpy calls of the Python path. The products are float32 BLAS (np.dot) as
 # there, the rest float64 in the same order of operations, so that both backends make the same decisions on
 # the same draws; reductions that numpy sums pairwise are summed in order here (last-bit differences).
 
