@@ -9,8 +9,8 @@ not among the memories) at the same beam widths (default ranking). Printed and w
 tree's recall@10 per seed and its mean, the spread of the fresh builds (min-max), and grown - fresh with a 95%
 t-interval over the seeds. Timings are not measured here.
 
-    .venv/bin/python benchmarks/grown_vs_fresh.py --n 1000000 --datasets echo alt --seeds 0 1 2 3 4 \
-        --out benchmarks/results/grown_vs_fresh_1e6.json
+    .venv/bin/python benchmarks/grown_vs_fresh.py --n 1000000 --datasets echo alt --seeds $(seq 0 19) \
+        --queries 1000 --out benchmarks/results/grown_vs_fresh_1e6.json      # ~40 min on 2 cores
 """
 
 from __future__ import annotations

@@ -915,8 +915,9 @@ class LiveConeTree:
     def _maybe_split(self, leaf: int) -> None:
         """Eq. 5 on ``leaf``: split it in two by Lorentzian 2-means when it is over ``leaf_capacity`` or its
         violation ratio is over ``tau_split``. On the numba backend the check, the 2-means and the rows' move
-        are GIL-free kernels (:func:`._live_nb.split_mask`, :func:`._live_nb.split_write`) fed the same draws of
-        the tree's generator, so that both backends split alike."""
+        are GIL-free kernels (:func:`._live_nb.violation_ratio_rows`, :func:`._live_nb.split_mask`,
+        :func:`._live_nb.split_write`) fed the same draws of the tree's generator, so that both backends split
+        alike."""
         v = self._view
         cfg = self.config
         n, s = int(v.entry_count[leaf]), int(v.entry_start[leaf])
