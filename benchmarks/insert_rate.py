@@ -12,7 +12,8 @@ and the same machine state; per way the median, the minimum and every block's ra
 * ``insert_arrays``: ``insert_arrays`` of ``--batch`` entries (each still placed by Eq. 4 and published on
   its own);
 * with ``--previous``, also ``insert_previous``: the ``insert`` path before 2026-12-24 (the lift in numpy, the
-  entry's tensor through ``detach().cpu().numpy()``, then ``_live_nb.place_and_write``), for a paired A/B;
+  entry's tensor through ``detach().cpu().numpy()``, then ``_live_nb.place_and_write``; its split checks are
+  the live tree's own, so kernels since the split kernels came), for a paired A/B;
 * with ``--python-split``, also ``insert_python_split``: ``insert`` with the Eq. 5 split checks on the numpy
   path (``builder.violation_ratio``, ``two_means_np``, the rows moved by numpy; the live tree's splits before
   the split kernels of ``_live_nb.split_mask`` / ``split_write``), for a paired A/B of those.

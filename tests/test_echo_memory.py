@@ -117,7 +117,7 @@ def test_null_slot_without_synthesis_and_partial_memory(world):
     echo3 = EchoMemory(hae, E, memory=small, config=EchoConfig(variant="cone_tree", k_ret=3, max_leaves=1))
     assert echo3.retrieve(z).valid.tolist() == [[True, False, False]] * 2 and echo3._retriever.max_leaves == 1
     out = echo2.fuse(torch.randn(2, D), z, None, f2.z, f2.valid)
-    assert float(out.attention[:, 1:3].abs().max()) == 0.0
+    assert float(out.attention[:, 1:3].detach().abs().max()) == 0.0
 
 
 def test_short_term_buffer_resets_per_episode(world):

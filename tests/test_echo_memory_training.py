@@ -114,7 +114,7 @@ def test_module_lr_zero_trains_proj_only_and_val_episodes_are_the_validation_set
                                 val_episodes=[episode(k) for k in range(8, 12)])
     assert hist["train_episodes"] == 8 and hist["val_episodes"] == 4
     assert all(torch.equal(frozen[n], p) for n, p in echo.named_parameters() if n in frozen)
-    assert float(echo.injector.proj.weight.abs().sum()) > 0  # proj moved off its zero initialisation
+    assert float(echo.injector.proj.weight.detach().abs().sum()) > 0  # proj moved off its zero initialisation
     with pytest.raises(ValueError, match="module_lr"):
         PathwayTrainConfig(module_lr=-1.0)
     with pytest.raises(ValueError, match="val_episodes is empty"):

@@ -33,7 +33,7 @@ def test_alignment_shapes_heads_and_masking():
     z_mem, w = att(q, mem, valid)
     assert z_mem.shape == (2, 512) and w.shape == (2, 5)
     assert torch.allclose(w.sum(1), torch.ones(2), atol=1e-5)
-    assert float(w[1, 2:4].abs().max()) == 0.0
+    assert float(w[1, 2:4].detach().abs().max()) == 0.0
     # identity value/output projections: each head averages its 64 coordinates of the slots, so identical
     # slots give back exactly that slot, and one valid slot is returned as is
     same = torch.randn(2, 1, 512).expand(2, 5, 512)
@@ -68,7 +68,7 @@ def test_gate_is_in_unit_interval_and_mixes():
     with torch.no_grad():
         gate.net[2].weight.normal_(0, 5.0)  # push the logits far out on both sides
     zs, zm = torch.randn(64, 512) * 10, torch.randn(64, 512) * 10
-    beta = gate(zs, zm)
+    beta = gate(zs, zm).detach()
     assert beta.shape == (64, 1)
     assert float(beta.min()) >= 0.0 and float(beta.max()) <= 1.0
     assert torch.allclose(gate_mix(torch.ones(64, 1), zs, zm), zs)
@@ -84,12 +84,12 @@ def test_alpha_range_and_zero_initialised_injection():
     assert torch.allclose(a[2], torch.tensor(0.009))
     inj = ResidualInjector(32, 16, alpha_0=0.03)
     v, h = torch.randn(5, 32), torch.randn(5, 32)
-    res, alpha = inj(v, h, torch.rand(5))
+    res, alpha = (t.detach() for t in inj(v, h, torch.rand(5)))
     assert res.shape == (5, 1, 16) and float(res.abs().max()) == 0.0  # proj zero-initialised
     assert float(alpha.max()) <= 0.03
     with torch.no_grad():
         inj.proj.weight.normal_()
-    res, alpha = inj(v, h, torch.tensor([0.0, 0.5, 1.0, 1.0, 1.0]))
+    res, alpha = (t.detach() for t in inj(v, h, torch.tensor([0.0, 0.5, 1.0, 1.0, 1.0])))
     assert float(res[0].abs().max()) == 0.0  # alpha_t = 0: no injection at all (no bias)
     assert torch.allclose(res[2, 0], inj.proj.weight @ (0.03 * (v[2] - h[2])), atol=1e-5)
     with pytest.raises(ValueError):

@@ -333,6 +333,19 @@ def _direction(cents, out):
 
 
 @njit(cache=True, nogil=True)
+def _assign(x, cents, d32, out):
+    """``out[i] = <x_i, mu_1 - mu_0>_L > 0`` (``lorentz_np.nearer_second``; ``d32`` a work buffer); returns how
+    many rows went to the second centroid."""
+    _direction(cents, d32)
+    prod = np.dot(x, d32)
+    k = 0
+    for i in range(x.shape[0]):
+        out[i] = prod[i] > 0
+        k += out[i]
+    return k
+
+
+@njit(cache=True, nogil=True)
 def two_means_rows(x, w, first, u, iters, c):
     r"""``lorentz_np.two_means_np(x, w, iters=iters, c=c)`` (App. B.1) given its generator's two draws:
     ``first`` (``rng.integers(n)``) and ``u`` (the ``rng.random()`` behind ``rng.choice(n, p=d2 / d2.sum())``,
@@ -377,12 +390,7 @@ def two_means_rows(x, w, first, u, iters, c):
     d32 = np.empty(dim, np.float32)
     s = np.empty(dim)
     for it in range(iters):
-        _direction(cents, d32)
-        prod = np.dot(x, d32)
-        k = 0
-        for i in range(n):
-            new[i] = prod[i] > 0
-            k += new[i]
+        k = _assign(x, cents, d32, new)
         if k == 0 or k == n:  # keep both clusters non-empty: move the worst-fitting point
             _flip32(cents[1] if new[0] else cents[0], flip)
             fit = np.dot(x, flip)
@@ -432,13 +440,7 @@ def split_mask(zbuf, s, n, slot_row, count, centroid, K, c, tau, check_violation
                 x[j, t] = block[fit[j], t]
             wf[j] = w[fit[j]]
         cents = two_means_rows(x, wf, first, u, iters, c)
-    d32 = np.empty(block.shape[1], np.float32)
-    _direction(cents, d32)
-    prod = np.dot(block, d32)
-    k = 0
-    for i in range(n):
-        mask[i] = prod[i] > 0
-        k += mask[i]
+    k = _assign(block, cents, np.empty(block.shape[1], np.float32), mask)
     return 1 if 0 < k < n else 2
 
 
