@@ -126,7 +126,7 @@ def test_attention_matches_multihead_attention(B, S):
     out, w = attend(att.attn, q, mem, valid)
     assert torch.allclose(out, ref_out, rtol=1e-4, atol=1e-5)
     assert torch.allclose(w, ref_w, rtol=1e-5, atol=1e-6)
-    assert float(w[-1, 0]) == 0.0
+    assert float(w[-1, 0].detach()) == 0.0
     out_all, w_all = attend(att.attn, q, mem, None)
     assert torch.allclose(out_all, att(q, mem)[0], rtol=1e-4, atol=1e-5)
     # differentiable: training through the pathway reaches the attention's parameters
@@ -188,7 +188,7 @@ def test_fuse_agrees_with_the_checked_reference(c):
     z_short = geometry.logmap0(z, c=c) * 0.5
     out = echo.fuse(h_last, z, z_short, found.z, found.valid)
     residual, alpha, beta, s_t, attn = reference_fuse(echo, h_last, z, z_short, found.z, found.valid)
-    assert float(residual.abs().max()) > 0
+    assert float(residual.detach().abs().max()) > 0
     assert torch.allclose(out.residual, residual, rtol=1e-4, atol=1e-6)
     for a, b in ((out.alpha_t, alpha), (out.beta, beta), (out.s_t, s_t), (out.attention, attn)):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)

@@ -299,6 +299,8 @@ def test_split_kernels_decide_and_move_rows_as_the_numpy_path(data):
         cent = centroid_from_sum((w.astype(np.float32) @ block).astype(np.float64)).astype(np.float32)
         ratio = nb.violation_ratio_rows(cent, block, w, 0.1, 1.0)
         assert abs(ratio - violation_ratio(cent, block, w, K=0.1, c=1.0)) < 1e-12
+        if b == 0:  # no weight at all: NaN on both paths (not a ZeroDivisionError in the writer)
+            assert np.isnan(nb.violation_ratio_rows(cent, block, np.zeros(n), 0.1, 1.0))
         fit = np.sort(rng.choice(n, min(n, 128), replace=False)) if b % 3 == 0 else np.arange(n)
         seed = int(rng.integers(1 << 31))
         _, cents = two_means_np(block[fit], w[fit], iters=6, seed=seed)

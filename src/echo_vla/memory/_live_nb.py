@@ -304,7 +304,7 @@ def violation_ratio_rows(centroid, block, w, K, c):
         if math.acos(cphi) > omega:
             num += w[i]
         den += w[i]
-    return num / den
+    return num / den if den > 0 else np.nan  # no weight: NaN, as numpy's 0 / 0 (never <= tau, so it splits)
 
 
 @njit(cache=True, nogil=True)
