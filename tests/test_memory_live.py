@@ -313,14 +313,12 @@ def test_split_kernels_decide_and_move_rows_as_the_numpy_path(data):
         rows = np.full(len(zbuf), -1, np.int64)
         rows[7: 7 + n] = slot_row
         mask = np.empty(n, np.bool_)
-        code = nb.split_mask(zbuf, 7, n, rows, count_of_row, cent, 0.1, 1.0, 0.3, False, fit, first, u, 6, mask)
+        code = nb.split_mask(zbuf[7: 7 + n], w, fit, first, u, 6, 1.0, mask)
         if want.all() or not want.any():
             assert code == 2
             continue
         assert code == 1
         np.testing.assert_array_equal(mask, want, err_msg=f"block {b} (n={n})")
-        assert nb.split_mask(zbuf, 7, n, rows, count_of_row, cent, 0.1, 1.0, 1.0, True, fit, first, u, 6,
-                             mask) == 0  # the check: a ratio never exceeds tau = 1
         splits += 1
         starts = np.array([7 + n, 7 + n + n + 16], np.int64)
         sums = np.zeros((3, z.shape[1]))

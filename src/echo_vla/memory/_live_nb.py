@@ -419,17 +419,12 @@ def two_means_rows(x, w, first, u, iters, c):
 
 
 @njit(cache=True, nogil=True)
-def split_mask(zbuf, s, n, slot_row, count, centroid, K, c, tau, check_violation, fit, first, u, iters, mask):
-    """Eq. 5 on the leaf whose rows are ``zbuf[s:s+n]`` (``LiveConeTree._maybe_split``): with
-    ``check_violation``, nothing when its violation ratio is ``<= tau``; else Lorentzian 2-means on the rows
-    ``fit`` (all, or the caller's sample) and ``mask`` the rows nearer the second centroid. Returns 1 when
-    ``mask`` splits the leaf, 0 when the cone holds (``mask`` unwritten), 2 when 2-means leaves one side empty."""
-    block = zbuf[s: s + n]
-    w = np.empty(n)
-    for i in range(n):
-        w[i] = np.float64(count[slot_row[s + i]])
-    if check_violation and violation_ratio_rows(centroid, block, w, K, c) <= tau:
-        return 0
+def split_mask(block, w, fit, first, u, iters, c, mask):
+    """The Eq. 5 split of a leaf whose rows are ``block`` (count weights ``w``; ``LiveConeTree._maybe_split``,
+    after its violation check): Lorentzian 2-means on the rows ``fit`` (all, or the caller's sample) and
+    ``mask`` the rows nearer the second centroid. Returns 1 when ``mask`` splits the leaf, 2 when 2-means
+    leaves one side empty."""
+    n = block.shape[0]
     if fit.shape[0] == n:
         cents = two_means_rows(block, w, first, u, iters, c)
     else:

@@ -953,17 +953,16 @@ class LiveConeTree:
         :func:`.lorentz_np.two_means_np` made here (``first``, and the uniform behind its k-means++ choice) and
         the 2-means and assignment in a second call."""
         cfg = self.config
-        count = self.table._count
+        block = v.zbuf[s: s + n]
+        w = self.table._count[v.slot_row[s: s + n]].astype(np.float64)
         if n <= cfg.leaf_capacity:
-            w = count[v.slot_row[s: s + n]].astype(np.float64)
-            if kern.violation_ratio_rows(v.centroid[leaf], v.zbuf[s: s + n], w, float(v.K), self.c) <= cfg.tau_split:
+            if kern.violation_ratio_rows(v.centroid[leaf], block, w, float(v.K), self.c) <= cfg.tau_split:
                 return
         fit, seed = self._split_draws(n)
         g = np.random.default_rng(seed)
         first, u = int(g.integers(len(fit))), float(g.random())
         mask = np.empty(n, np.bool_)
-        if kern.split_mask(v.zbuf, s, n, v.slot_row, count, v.centroid[leaf], float(v.K), self.c,
-                           float(cfg.tau_split), False, fit, first, u, int(cfg.kmeans_iters), mask) == 1:
+        if kern.split_mask(block, w, fit, first, u, int(cfg.kmeans_iters), self.c, mask) == 1:
             self._split(leaf, mask, kern)
 
     def _split(self, leaf: int, mask: np.ndarray, kern: _Kernels | None = None) -> None:
